@@ -1,0 +1,84 @@
+//! Command dispatch: resolves the config once and runs one command, returning its exit code.
+
+use std::io::Write;
+
+use crate::cli::{Cli, Command, RunArgs};
+use crate::config::Config;
+use crate::error::{ConfigError, Error, ExitCode, Result};
+
+/// Base config: defaults, then `--config FILE`.
+fn base_config(cli: &Cli) -> Result<Config> {
+    let mut cfg = match &cli.global.config {
+        Some(p) => Config::from_file(p)?,
+        None => Config::default(),
+    };
+    cli.global.apply(&mut cfg);
+    Ok(cfg)
+}
+
+fn usage(key: &str, msg: String) -> Error {
+    Error::Config(ConfigError::Invalid { key: key.into(), value: String::new(), reason: msg })
+}
+
+/// Runs the parsed command line.
+pub fn run(cli: Cli) -> Result<ExitCode> {
+    let cfg = base_config(&cli)?;
+    match &cli.command {
+        None => run_main(&cli, &cli.run, cfg),
+        Some(Command::Run(args)) => run_main(&cli, args, cfg),
+        Some(Command::Info(args)) => {
+            if cli.global.dump_config {
+                return dump(&cfg);
+            }
+            let mut failed: Option<Error> = None;
+            let stdout = std::io::stdout();
+            for f in &args.files {
+                match crate::info::file_info(f, args.allow_truncated || cfg.input.allow_truncated) {
+                    Ok(info) => {
+                        let mut out = stdout.lock();
+                        let text = if args.json { serde_json::to_string(&info).unwrap_or_default() } else { info.to_text() };
+                        let _ = writeln!(out, "{text}");
+                    }
+                    Err(e) => {
+                        tracing::error!("{e}");
+                        failed.get_or_insert(e.into());
+                    }
+                }
+            }
+            match failed {
+                Some(e) => Err(e),
+                None => Ok(ExitCode::Ok),
+            }
+        }
+        Some(Command::Validate(args)) => {
+            if cli.global.dump_config {
+                return dump(&cfg);
+            }
+            cfg.validate()?;
+            crate::mesh::validate::run_cli(&args.mesh, args.json)
+        }
+    }
+}
+
+fn dump(cfg: &Config) -> Result<ExitCode> {
+    cfg.validate()?;
+    print!("{}", cfg.to_toml());
+    Ok(ExitCode::Ok)
+}
+
+fn run_main(cli: &Cli, args: &RunArgs, mut cfg: Config) -> Result<ExitCode> {
+    args.apply(&mut cfg).map_err(|m| usage("--classes", m))?;
+    cfg.validate()?;
+    if cli.global.dump_config {
+        return dump(&cfg);
+    }
+    for input in &args.inputs {
+        // Fail early and clearly on inputs that cannot be read.
+        crate::io::detect_format(input)?;
+    }
+    Err(Error::Config(ConfigError::Unsupported(
+        "the tiled reconstruction pipeline (`run`) is not implemented yet in this build; \
+         no mesh was written"
+            .into(),
+    )))
+}

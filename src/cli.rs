@@ -1,0 +1,176 @@
+//! Command line (clap derive). `ppsurf-stream INPUT... -o OUTPUT` is the same as `run`.
+
+use std::path::PathBuf;
+
+use clap::{Args, Parser, Subcommand, ValueEnum};
+
+use crate::config::{Config, parse_bytes};
+
+/// Streaming PPSurf reconstruction of huge raw scans into one watertight mesh.
+#[derive(Debug, Parser)]
+#[command(name = "ppsurf-stream", version, about, args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
+pub struct Cli {
+    /// Subcommand; without one, the main job (`run`).
+    #[command(subcommand)]
+    pub command: Option<Command>,
+    /// Main-job arguments when no subcommand is given.
+    #[command(flatten)]
+    pub run: RunArgs,
+    /// Global options.
+    #[command(flatten)]
+    pub global: GlobalArgs,
+}
+
+/// Options every command takes.
+#[derive(Debug, Args, Clone)]
+pub struct GlobalArgs {
+    /// Configuration file (TOML, see pipeline.toml); flags override it.
+    #[arg(long, global = true, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Print the effective configuration and exit.
+    #[arg(long, global = true)]
+    pub dump_config: bool,
+    /// More log output (-v debug, -vv trace).
+    #[arg(short, long, global = true, action = clap::ArgAction::Count)]
+    pub verbose: u8,
+    /// Less log output (-q warnings, -qq errors only).
+    #[arg(short, long, global = true, action = clap::ArgAction::Count)]
+    pub quiet: u8,
+    /// Log format on stderr.
+    #[arg(long, global = true, value_enum, default_value_t = LogFormat::Human)]
+    pub log_format: LogFormat,
+    /// Worker threads (0 = all available).
+    #[arg(long, global = true, value_name = "N")]
+    pub threads: Option<u32>,
+}
+
+/// Log formats.
+#[derive(Debug, Clone, Copy, ValueEnum, PartialEq, Eq)]
+pub enum LogFormat {
+    /// Human-readable lines.
+    Human,
+    /// JSON lines.
+    Json,
+}
+
+/// Subcommands.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// The main job: tiled reconstruction of INPUT... into one mesh.
+    Run(RunArgs),
+    /// Describe point files: format, counts, bounds, CRS and unit.
+    Info(InfoArgs),
+    /// Check a mesh: closed, manifold, oriented, no degenerate/duplicate faces, no self-intersections.
+    Validate(ValidateArgs),
+}
+
+/// Options that select and filter input records.
+#[derive(Debug, Args, Clone, Default)]
+pub struct InputArgs {
+    /// LAS classes to drop, comma-separated (default 7,18; "none" keeps all).
+    #[arg(long, value_name = "LIST")]
+    pub classes: Option<String>,
+    /// Read the valid prefix of truncated files (with a warning) instead of failing.
+    #[arg(long)]
+    pub allow_truncated: bool,
+}
+
+/// Main-job arguments.
+#[derive(Debug, Args, Clone, Default)]
+pub struct RunArgs {
+    /// Input point files (LAS, LAZ, PLY, XYZ).
+    #[arg(value_name = "INPUT", required = true)]
+    pub inputs: Vec<PathBuf>,
+    /// Output mesh (binary PLY).
+    #[arg(short, long, value_name = "OUTPUT", required = true)]
+    pub output: Option<PathBuf>,
+    /// Tile edge length in the input's horizontal unit.
+    #[arg(long, value_name = "SIZE")]
+    pub tile: Option<f64>,
+    /// Lattice voxel size (default: derived from the median point spacing).
+    #[arg(long, value_name = "SIZE")]
+    pub voxel_size: Option<f64>,
+    /// Hard memory budget, e.g. 2GiB.
+    #[arg(long, value_name = "BYTES", value_parser = parse_bytes)]
+    pub memory: Option<u64>,
+    /// Write float coordinates minus an offset instead of doubles.
+    #[arg(long)]
+    pub float_with_offset: bool,
+    /// Input filtering.
+    #[command(flatten)]
+    pub input: InputArgs,
+}
+
+/// `info` arguments.
+#[derive(Debug, Args)]
+pub struct InfoArgs {
+    /// Point files.
+    #[arg(value_name = "FILE", required = true)]
+    pub files: Vec<PathBuf>,
+    /// One JSON object per file on stdout.
+    #[arg(long)]
+    pub json: bool,
+    /// Read the valid prefix of truncated files.
+    #[arg(long)]
+    pub allow_truncated: bool,
+}
+
+/// `validate` arguments.
+#[derive(Debug, Args)]
+pub struct ValidateArgs {
+    /// Mesh file (PLY, OBJ, OFF).
+    #[arg(value_name = "MESH")]
+    pub mesh: PathBuf,
+    /// Print the report as JSON on stdout.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Parses `--classes`.
+pub fn parse_classes(s: &str) -> Result<Vec<u8>, String> {
+    if s.trim().eq_ignore_ascii_case("none") || s.trim().is_empty() {
+        return Ok(Vec::new());
+    }
+    s.split(',').map(|t| t.trim().parse::<u8>().map_err(|_| format!("--classes: {t:?} is not a class code 0-255"))).collect()
+}
+
+impl GlobalArgs {
+    /// Applies the global flags on top of `cfg`.
+    pub fn apply(&self, cfg: &mut Config) {
+        if let Some(t) = self.threads {
+            cfg.pipeline.threads = t;
+        }
+    }
+}
+
+impl InputArgs {
+    /// Applies input flags on top of `cfg`.
+    pub fn apply(&self, cfg: &mut Config) -> Result<(), String> {
+        if let Some(c) = &self.classes {
+            cfg.input.classes_dropped = parse_classes(c)?;
+        }
+        if self.allow_truncated {
+            cfg.input.allow_truncated = true;
+        }
+        Ok(())
+    }
+}
+
+impl RunArgs {
+    /// Applies main-job flags on top of `cfg`.
+    pub fn apply(&self, cfg: &mut Config) -> Result<(), String> {
+        if let Some(t) = self.tile {
+            cfg.tiling.tile_size = t;
+        }
+        if let Some(v) = self.voxel_size {
+            cfg.tiling.voxel_size = v;
+        }
+        if let Some(m) = self.memory {
+            cfg.pipeline.memory_budget_bytes = m;
+        }
+        if self.float_with_offset {
+            cfg.output.double_coordinates = false;
+        }
+        self.input.apply(cfg)
+    }
+}

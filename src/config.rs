@@ -1,0 +1,188 @@
+//! Effective configuration: built-in defaults < `--config FILE` < command-line flags.
+//!
+//! Every section denies unknown keys, so a typo is an error that names the key. The committed
+//! `pipeline.toml` documents every setting with its default; a test asserts it parses to exactly
+//! [`Config::default`]. Lengths are in the input CRS's horizontal unit (metres or feet).
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::ConfigError;
+
+/// Input filtering.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct InputConfig {
+    /// LAS classification codes dropped before reconstruction (withheld points always are).
+    pub classes_dropped: Vec<u8>,
+    /// Read the valid prefix of a truncated file (with a warning) instead of failing.
+    pub allow_truncated: bool,
+}
+
+impl Default for InputConfig {
+    fn default() -> Self {
+        InputConfig { classes_dropped: vec![7, 18], allow_truncated: false }
+    }
+}
+
+/// Tiling of the main job.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TilingConfig {
+    /// Tile edge, snapped to a multiple of the voxel size.
+    pub tile_size: f64,
+    /// Lattice voxel size; 0 = derived from the median point spacing.
+    pub voxel_size: f64,
+}
+
+impl Default for TilingConfig {
+    fn default() -> Self {
+        TilingConfig { tile_size: 1.0, voxel_size: 0.0 }
+    }
+}
+
+/// Meshing.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MeshConfig {
+    /// Lattice cells along the largest side of an object (`recon`).
+    pub resolution: u32,
+    /// Regula-falsi refinement evaluations per vertex (0 = linear interpolation only).
+    pub refine_iterations: u32,
+    /// Connected components with fewer faces than this are removed.
+    pub min_component_faces: u32,
+    /// Accept meshes that fail validation (written with a warning) instead of exit 70.
+    pub allow_open: bool,
+    /// Queries per occupancy batch.
+    pub batch_queries: u32,
+}
+
+impl Default for MeshConfig {
+    fn default() -> Self {
+        MeshConfig { resolution: 256, refine_iterations: 3, min_component_faces: 7, allow_open: false, batch_queries: 16384 }
+    }
+}
+
+/// Resources.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PipelineConfig {
+    /// Worker threads; 0 = all the CPUs the process may use.
+    pub threads: u32,
+    /// Hard budget on peak resident memory.
+    pub memory_budget_bytes: u64,
+}
+
+impl Default for PipelineConfig {
+    fn default() -> Self {
+        PipelineConfig { threads: 0, memory_budget_bytes: 2 << 30 }
+    }
+}
+
+/// Output file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct OutputConfig {
+    /// Write `double` world coordinates; false writes `float` minus an offset recorded in the file.
+    pub double_coordinates: bool,
+}
+
+impl Default for OutputConfig {
+    fn default() -> Self {
+        OutputConfig { double_coordinates: true }
+    }
+}
+
+/// The whole configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(default, deny_unknown_fields)]
+pub struct Config {
+    /// `[input]`
+    pub input: InputConfig,
+    /// `[tiling]`
+    pub tiling: TilingConfig,
+    /// `[mesh]`
+    pub mesh: MeshConfig,
+    /// `[pipeline]`
+    pub pipeline: PipelineConfig,
+    /// `[output]`
+    pub output: OutputConfig,
+}
+
+impl Config {
+    /// Parses TOML text; `origin` names the file in errors.
+    pub fn from_toml(text: &str, origin: &Path) -> Result<Config, ConfigError> {
+        toml::from_str(text)
+            .map_err(|e| ConfigError::Parse { path: origin.to_path_buf(), message: e.message().to_string() + &span_hint(text, e.span()) })
+    }
+
+    /// Reads a config file.
+    pub fn from_file(path: &Path) -> Result<Config, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: path.to_path_buf(), source })?;
+        Config::from_toml(&text, path)
+    }
+
+    /// The effective config as TOML.
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).unwrap_or_else(|e| format!("# cannot serialise config: {e}\n"))
+    }
+
+    /// Cross-field checks, once, after merging.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let inv = |key: &str, value: String, reason: &str| Err(ConfigError::Invalid { key: key.into(), value, reason: reason.into() });
+        if !(self.tiling.tile_size.is_finite() && self.tiling.tile_size > 0.0) {
+            return inv("tiling.tile_size", self.tiling.tile_size.to_string(), "must be a positive length");
+        }
+        if !(self.tiling.voxel_size.is_finite() && self.tiling.voxel_size >= 0.0) {
+            return inv("tiling.voxel_size", self.tiling.voxel_size.to_string(), "must be 0 (derive) or a positive length");
+        }
+        if self.tiling.voxel_size > 0.0 && self.tiling.voxel_size > self.tiling.tile_size {
+            return inv("tiling.voxel_size", self.tiling.voxel_size.to_string(), "must not exceed tiling.tile_size");
+        }
+        if !(8..=4096).contains(&self.mesh.resolution) {
+            return inv("mesh.resolution", self.mesh.resolution.to_string(), "must be in 8..=4096");
+        }
+        if self.mesh.refine_iterations > 50 {
+            return inv("mesh.refine_iterations", self.mesh.refine_iterations.to_string(), "must be at most 50");
+        }
+        if self.mesh.batch_queries == 0 {
+            return inv("mesh.batch_queries", "0".into(), "must be positive");
+        }
+        if self.pipeline.memory_budget_bytes < 64 << 20 {
+            return inv("pipeline.memory_budget_bytes", self.pipeline.memory_budget_bytes.to_string(), "too small to run (minimum 64 MiB)");
+        }
+        Ok(())
+    }
+}
+
+fn span_hint(text: &str, span: Option<std::ops::Range<usize>>) -> String {
+    match span {
+        Some(r) => {
+            let line = text[..r.start.min(text.len())].matches('\n').count() + 1;
+            format!(" (line {line})")
+        }
+        None => String::new(),
+    }
+}
+
+/// Parses a byte size such as `2GiB`, `512M`, `1000000`.
+pub fn parse_bytes(s: &str) -> Result<u64, String> {
+    let t = s.trim();
+    let split = t.find(|c: char| !(c.is_ascii_digit() || c == '.')).unwrap_or(t.len());
+    let (num, unit) = t.split_at(split);
+    let v: f64 = num.parse().map_err(|_| format!("{s:?} is not a size (examples: 2GiB, 512M, 1000000)"))?;
+    let mult: f64 = match unit.trim().to_ascii_lowercase().as_str() {
+        "" | "b" => 1.0,
+        "k" | "kib" => 1024.0,
+        "kb" => 1e3,
+        "m" | "mib" => 1024.0 * 1024.0,
+        "mb" => 1e6,
+        "g" | "gib" => 1024.0 * 1024.0 * 1024.0,
+        "gb" => 1e9,
+        "t" | "tib" => 1024f64.powi(4),
+        "tb" => 1e12,
+        u => return Err(format!("unknown size unit {u:?} in {s:?}")),
+    };
+    Ok((v * mult) as u64)
+}

@@ -1,0 +1,20 @@
+//! ppsurf-stream: streaming, tiled PPSurf reconstruction of huge raw scans into one watertight mesh.
+//!
+//! Data flow (DESIGN.md §2), one direction:
+//!
+//! ```text
+//! source ──► plan ──► bin ──► tile ──► infer ──► field ──► mesh ──► write
+//! ```
+//!
+//! Modules follow it: [`io`] (sources and the PLY writer), [`mesh`] (lattice, region growing,
+//! marching cubes, validation), plus [`config`], [`cli`], [`error`].
+#![warn(missing_docs)]
+
+pub mod app;
+pub mod cli;
+pub mod config;
+pub mod error;
+pub mod info;
+pub mod io;
+pub mod logging;
+pub mod mesh;

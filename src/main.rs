@@ -1,0 +1,22 @@
+//! Thin binary: parse arguments, init logging, run, map errors to exit codes.
+
+use clap::Parser;
+
+fn main() -> std::process::ExitCode {
+    let cli = match ppsurf_stream::cli::Cli::try_parse() {
+        Ok(c) => c,
+        Err(e) => {
+            let code = if e.use_stderr() { 64 } else { 0 };
+            let _ = e.print();
+            return std::process::ExitCode::from(code);
+        }
+    };
+    ppsurf_stream::logging::init(cli.global.log_format, cli.global.verbose, cli.global.quiet);
+    match ppsurf_stream::app::run(cli) {
+        Ok(code) => std::process::ExitCode::from(code as u8),
+        Err(e) => {
+            tracing::error!("{e}");
+            std::process::ExitCode::from(e.exit_code() as u8)
+        }
+    }
+}

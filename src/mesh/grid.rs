@@ -1,0 +1,111 @@
+//! Sparse storage over the i64 lattice in 8³ blocks: field values (NaN = not evaluated) and
+//! cell flags. Memory grows with the surface, not the volume.
+
+use rustc_hash::FxHashMap;
+
+const B: i64 = 8;
+const BN: usize = 512;
+
+#[inline]
+fn split(p: [i64; 3]) -> ([i64; 3], usize) {
+    let b = [p[0].div_euclid(B), p[1].div_euclid(B), p[2].div_euclid(B)];
+    let l = [p[0].rem_euclid(B), p[1].rem_euclid(B), p[2].rem_euclid(B)];
+    (b, (l[0] + B * (l[1] + B * l[2])) as usize)
+}
+
+/// Field values per lattice point.
+#[derive(Default)]
+pub struct SparseField {
+    blocks: FxHashMap<[i64; 3], Box<[f32; BN]>>,
+    len: usize,
+}
+
+impl SparseField {
+    /// The value, if evaluated.
+    #[inline]
+    pub fn get(&self, p: [i64; 3]) -> Option<f32> {
+        let (b, i) = split(p);
+        let v = self.blocks.get(&b)?[i];
+        (!v.is_nan()).then_some(v)
+    }
+
+    /// Stores a value. NaN values are stored as +1 (outside): a model that returns NaN must not
+    /// make a lattice point look unevaluated.
+    #[inline]
+    pub fn set(&mut self, p: [i64; 3], v: f32) {
+        let (b, i) = split(p);
+        let blk = self.blocks.entry(b).or_insert_with(|| Box::new([f32::NAN; BN]));
+        if blk[i].is_nan() {
+            self.len += 1;
+        }
+        blk[i] = if v.is_nan() { 1.0 } else { v };
+    }
+
+    /// Number of evaluated points.
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    /// Whether nothing is stored.
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+}
+
+/// A set of lattice cells.
+#[derive(Default)]
+pub struct CellSet {
+    blocks: FxHashMap<[i64; 3], Box<[u64; BN / 64]>>,
+    len: usize,
+}
+
+impl CellSet {
+    /// Inserts; returns true if it was absent.
+    #[inline]
+    pub fn insert(&mut self, c: [i64; 3]) -> bool {
+        let (b, i) = split(c);
+        let blk = self.blocks.entry(b).or_insert_with(|| Box::new([0; BN / 64]));
+        let (w, bit) = (i / 64, 1u64 << (i % 64));
+        if blk[w] & bit != 0 {
+            return false;
+        }
+        blk[w] |= bit;
+        self.len += 1;
+        true
+    }
+
+    /// Membership.
+    #[inline]
+    pub fn contains(&self, c: [i64; 3]) -> bool {
+        let (b, i) = split(c);
+        self.blocks.get(&b).is_some_and(|blk| blk[i / 64] & (1u64 << (i % 64)) != 0)
+    }
+
+    /// Number of cells.
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    /// Whether empty.
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// All cells in a deterministic (sorted) order.
+    pub fn sorted(&self) -> Vec<[i64; 3]> {
+        let mut keys: Vec<&[i64; 3]> = self.blocks.keys().collect();
+        keys.sort_unstable();
+        let mut out = Vec::with_capacity(self.len);
+        for b in keys {
+            let blk = &self.blocks[b];
+            for i in 0..BN {
+                if blk[i / 64] & (1u64 << (i % 64)) != 0 {
+                    let l = [i as i64 % B, (i as i64 / B) % B, i as i64 / (B * B)];
+                    out.push([b[0] * B + l[0], b[1] * B + l[1], b[2] * B + l[2]]);
+                }
+            }
+        }
+        out.sort_unstable();
+        out
+    }
+}

@@ -1,0 +1,514 @@
+//! Region growing over the lattice, marching cubes on complete cells, edge refinement, cleanup.
+//!
+//! Growth keeps the closure invariant of DESIGN.md §3: whenever a lattice edge of a grown cell
+//! changes sign, all four cells around that edge are grown (all 8 corners evaluated) too. Marching
+//! cubes runs exactly on the grown cells, whose faces are cut by the face rule of
+//! [`super::tables`], so every mesh edge is shared by two triangles: closed by construction.
+//! Every lattice point is evaluated at most once (the field is the cache), in sorted batches.
+
+use rustc_hash::FxHashMap;
+
+use super::grid::{CellSet, SparseField};
+use super::tables::{EDGE_CORNERS, cases, corner_offset, edge_axis};
+use super::{Lattice, Occupancy, TriMesh};
+use crate::error::MeshError;
+
+/// Value of lattice points outside the domain: outside, never evaluated.
+pub const OUTSIDE: f32 = 1.0;
+
+/// Refined vertices stay within `[EDGE_EPS, 1 - EDGE_EPS]` of their edge.
+pub const EDGE_EPS: f64 = 1e-3;
+
+/// Settings of one reconstruction.
+#[derive(Debug, Clone)]
+pub struct GrowConfig {
+    /// Refinement evaluations per edge vertex (0 = linear interpolation).
+    pub refine_iterations: u32,
+    /// Components with fewer faces are removed.
+    pub min_component_faces: u32,
+    /// Points per occupancy batch.
+    pub batch_queries: usize,
+    /// Cap on lattice evaluations (runaway growth fails instead of stalling).
+    pub max_evaluations: u64,
+    /// Inclusive lattice-point range that may be evaluated; points outside are [`OUTSIDE`].
+    pub domain: Option<([i64; 3], [i64; 3])>,
+}
+
+impl Default for GrowConfig {
+    fn default() -> Self {
+        GrowConfig { refine_iterations: 3, min_component_faces: 7, batch_queries: 16384, max_evaluations: 2_000_000_000, domain: None }
+    }
+}
+
+/// Counters of one reconstruction.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct GrowStats {
+    /// Lattice points evaluated (each exactly once).
+    pub lattice_evaluations: u64,
+    /// Evaluations spent refining vertices.
+    pub refine_evaluations: u64,
+    /// Cells grown.
+    pub cells: u64,
+    /// Growth waves.
+    pub waves: u64,
+    /// Components removed as too small.
+    pub removed_components: u64,
+    /// Faces removed with them.
+    pub removed_faces: u64,
+}
+
+fn in_domain(d: &Option<([i64; 3], [i64; 3])>, p: [i64; 3]) -> bool {
+    match d {
+        None => true,
+        Some((lo, hi)) => (0..3).all(|a| p[a] >= lo[a] && p[a] <= hi[a]),
+    }
+}
+
+fn add(a: [i64; 3], b: [i64; 3]) -> [i64; 3] {
+    [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
+}
+
+/// Evaluates points in batches and stores them.
+fn evaluate(
+    points: &mut Vec<[i64; 3]>,
+    lattice: &Lattice,
+    occ: &mut dyn Occupancy,
+    field: &mut SparseField,
+    batch: usize,
+) -> Result<u64, MeshError> {
+    points.sort_unstable();
+    points.dedup();
+    let mut world = Vec::with_capacity(batch.min(points.len()));
+    let mut vals = Vec::new();
+    for chunk in points.chunks(batch.max(1)) {
+        world.clear();
+        world.extend(chunk.iter().map(|&p| lattice.world(p)));
+        occ.eval_batch(&world, &mut vals)?;
+        if vals.len() != chunk.len() {
+            return Err(MeshError::Occupancy(format!("returned {} values for {} points", vals.len(), chunk.len())));
+        }
+        for (p, v) in chunk.iter().zip(&vals) {
+            field.set(*p, *v);
+        }
+    }
+    Ok(points.len() as u64)
+}
+
+/// The grown field: values plus the set of complete cells.
+pub struct GrownField {
+    /// Lattice.
+    pub lattice: Lattice,
+    /// Values.
+    pub field: SparseField,
+    /// Complete cells.
+    pub cells: CellSet,
+    /// Domain.
+    pub domain: Option<([i64; 3], [i64; 3])>,
+}
+
+impl GrownField {
+    /// Value at a lattice point (outside the domain: [`OUTSIDE`]).
+    pub fn value(&self, p: [i64; 3]) -> Option<f32> {
+        if !in_domain(&self.domain, p) {
+            return Some(OUTSIDE);
+        }
+        self.field.get(p)
+    }
+}
+
+/// Grows from the cells containing `seeds` (world points) until the closure invariant holds.
+pub fn grow(
+    lattice: Lattice,
+    seeds: &[[f64; 3]],
+    occ: &mut dyn Occupancy,
+    cfg: &GrowConfig,
+    stats: &mut GrowStats,
+) -> Result<GrownField, MeshError> {
+    let mut g = GrownField { lattice, field: SparseField::default(), cells: CellSet::default(), domain: cfg.domain };
+    let mut wave: Vec<[i64; 3]> = Vec::new();
+    for s in seeds {
+        let c = lattice.cell_of(*s);
+        if g.cells.insert(c) {
+            wave.push(c);
+        }
+    }
+    let mut pending = Vec::new();
+    while !wave.is_empty() {
+        stats.waves += 1;
+        wave.sort_unstable();
+        pending.clear();
+        for &c in &wave {
+            for k in 0..8u8 {
+                let p = add(c, corner_offset(k));
+                if in_domain(&g.domain, p) && g.field.get(p).is_none() {
+                    pending.push(p);
+                }
+            }
+        }
+        if stats.lattice_evaluations + pending.len() as u64 > cfg.max_evaluations {
+            return Err(MeshError::EvaluationCap { cap: cfg.max_evaluations });
+        }
+        stats.lattice_evaluations += evaluate(&mut pending, &lattice, occ, &mut g.field, cfg.batch_queries)?;
+        let mut next = Vec::new();
+        for &c in &wave {
+            let v: [bool; 8] = std::array::from_fn(|k| g.value(add(c, corner_offset(k as u8))).is_some_and(|f| f < 0.0));
+            for (e, &(a, b)) in EDGE_CORNERS.iter().enumerate() {
+                if v[a as usize] == v[b as usize] {
+                    continue;
+                }
+                // The four cells around this edge: vary the two axes other than the edge's.
+                let lo = add(c, corner_offset(a));
+                let axis = edge_axis(e);
+                let (u, w) = ((axis + 1) % 3, (axis + 2) % 3);
+                for du in [-1i64, 0] {
+                    for dw in [-1i64, 0] {
+                        let mut n = lo;
+                        n[u] += du;
+                        n[w] += dw;
+                        if g.cells.insert(n) {
+                            next.push(n);
+                        }
+                    }
+                }
+            }
+        }
+        wave = next;
+    }
+    stats.cells = g.cells.len() as u64;
+    Ok(g)
+}
+
+/// One edge vertex to refine: the bracket along its lattice edge.
+#[derive(Clone, Copy)]
+struct EdgeVertex {
+    a: [f64; 3],
+    b: [f64; 3],
+    fa: f32,
+    fb: f32,
+}
+
+fn lerp(a: [f64; 3], b: [f64; 3], t: f64) -> [f64; 3] {
+    [a[0] + (b[0] - a[0]) * t, a[1] + (b[1] - a[1]) * t, a[2] + (b[2] - a[2]) * t]
+}
+
+/// The regula-falsi estimate on a bracket; an exact zero at an end is the root itself.
+#[inline]
+fn falsi(t0: f64, f0: f64, t1: f64, f1: f64) -> f64 {
+    if f0 == 0.0 {
+        return t0;
+    }
+    if f1 == 0.0 {
+        return t1;
+    }
+    let t = t0 - f0 * (t1 - t0) / (f1 - f0);
+    if t.is_finite() && t > t0.min(t1) && t < t0.max(t1) { t } else { 0.5 * (t0 + t1) }
+}
+
+/// Refines edge vertices with Illinois regula falsi on the field; returns parameters `t`.
+fn refine(
+    verts: &[EdgeVertex],
+    iterations: u32,
+    occ: &mut dyn Occupancy,
+    batch: usize,
+    stats: &mut GrowStats,
+) -> Result<Vec<f64>, MeshError> {
+    // Bracket per vertex: (t0, f0) on the side of corner a, (t1, f1) on the side of corner b.
+    let mut br: Vec<(f64, f64, f64, f64, i8)> = verts.iter().map(|v| (0.0, v.fa as f64, 1.0, v.fb as f64, 0)).collect();
+    let mut pts = Vec::new();
+    let mut vals = Vec::new();
+    let mut ts = Vec::new();
+    for _ in 0..iterations {
+        for start in (0..verts.len()).step_by(batch.max(1)) {
+            let end = (start + batch.max(1)).min(verts.len());
+            pts.clear();
+            ts.clear();
+            let mut idx = Vec::with_capacity(end - start);
+            for i in start..end {
+                let (t0, f0, t1, f1, _) = br[i];
+                if f0 == 0.0 || f1 == 0.0 {
+                    continue; // an exact root was hit: nothing left to refine
+                }
+                let t = falsi(t0, f0, t1, f1);
+                ts.push(t);
+                idx.push(i);
+                pts.push(lerp(verts[i].a, verts[i].b, t));
+            }
+            occ.eval_batch(&pts, &mut vals)?;
+            if vals.len() != pts.len() {
+                return Err(MeshError::Occupancy(format!("returned {} values for {} points", vals.len(), pts.len())));
+            }
+            stats.refine_evaluations += pts.len() as u64;
+            for (k, &i) in idx.iter().enumerate() {
+                let (t, f) = (ts[k], vals[k] as f64);
+                let f = if f.is_nan() { 1.0 } else { f };
+                let b = &mut br[i];
+                let inside_a = b.1 < 0.0;
+                if (f < 0.0) == inside_a {
+                    b.0 = t;
+                    b.1 = f;
+                    if b.4 == -1 {
+                        b.3 *= 0.5; // Illinois: the far end stuck twice, halve its weight.
+                    }
+                    b.4 = -1;
+                } else {
+                    b.2 = t;
+                    b.3 = f;
+                    if b.4 == 1 {
+                        b.1 *= 0.5;
+                    }
+                    b.4 = 1;
+                }
+            }
+        }
+    }
+    Ok(br.iter().map(|&(t0, f0, t1, f1, _)| falsi(t0, f0, t1, f1).clamp(EDGE_EPS, 1.0 - EDGE_EPS)).collect())
+}
+
+/// Moves each loop centre onto the surface along the loop normal, inside its cell: a bracket
+/// of half a voxel each way (clipped to the cell), refined like edge vertices. Without
+/// refinement, or without a sign change in the bracket, the centroid stays.
+fn refine_centres(
+    centres: &[(usize, [f64; 3], [f64; 3])],
+    _polys: &[Vec<u32>],
+    cells: &[[i64; 3]],
+    g: &GrownField,
+    occ: &mut dyn Occupancy,
+    cfg: &GrowConfig,
+    stats: &mut GrowStats,
+) -> Result<Vec<[f64; 3]>, MeshError> {
+    let mut out: Vec<[f64; 3]> = centres.iter().map(|c| c.1).collect();
+    if cfg.refine_iterations == 0 || centres.is_empty() {
+        return Ok(out);
+    }
+    let h = g.lattice.h;
+    let mut ends = Vec::with_capacity(centres.len() * 2);
+    let mut segs = Vec::with_capacity(centres.len());
+    for &(pi, c, n) in centres {
+        let lo = g.lattice.world(cells[pi]);
+        let margin = EDGE_EPS * h;
+        // Largest step along ±n that keeps the point inside the cell (minus a margin).
+        let mut r = 0.5 * h;
+        for a in 0..3 {
+            if n[a].abs() > 1e-12 {
+                let room_pos = ((lo[a] + h - margin) - c[a]) / n[a].abs();
+                let room_neg = (c[a] - (lo[a] + margin)) / n[a].abs();
+                r = r.min(room_pos.max(0.0)).min(room_neg.max(0.0));
+            }
+        }
+        let a = [c[0] - r * n[0], c[1] - r * n[1], c[2] - r * n[2]];
+        let b = [c[0] + r * n[0], c[1] + r * n[1], c[2] + r * n[2]];
+        ends.push(a);
+        ends.push(b);
+        segs.push((a, b, r));
+    }
+    let mut vals = Vec::new();
+    let mut fvals = Vec::with_capacity(ends.len());
+    for chunk in ends.chunks(cfg.batch_queries.max(1)) {
+        occ.eval_batch(chunk, &mut vals)?;
+        if vals.len() != chunk.len() {
+            return Err(MeshError::Occupancy(format!("returned {} values for {} points", vals.len(), chunk.len())));
+        }
+        fvals.extend_from_slice(&vals);
+    }
+    stats.refine_evaluations += ends.len() as u64;
+    let mut todo = Vec::new();
+    let mut which = Vec::new();
+    for (k, &(a, b, r)) in segs.iter().enumerate() {
+        let (fa, fb) = (fvals[2 * k], fvals[2 * k + 1]);
+        if r > 0.0 && fa < 0.0 && fb >= 0.0 {
+            todo.push(EdgeVertex { a, b, fa, fb });
+            which.push(k);
+        }
+    }
+    let iters = cfg.refine_iterations.saturating_sub(1).max(1);
+    let ts = refine(&todo, iters, occ, cfg.batch_queries, stats)?;
+    for ((k, v), t) in which.into_iter().zip(&todo).zip(ts) {
+        out[k] = lerp(v.a, v.b, t);
+    }
+    Ok(out)
+}
+
+/// Marching cubes over the grown cells, refinement, and removal of small components.
+pub fn extract(g: &GrownField, occ: &mut dyn Occupancy, cfg: &GrowConfig, stats: &mut GrowStats) -> Result<TriMesh, MeshError> {
+    let table = cases();
+    let mut edge_ids: FxHashMap<([i64; 3], u8), u32> = FxHashMap::default();
+    let mut verts: Vec<EdgeVertex> = Vec::new();
+    // Polygons as vertex-id loops; ids ≥ verts.len() are never used here (centroids come later).
+    let mut polys: Vec<Vec<u32>> = Vec::new();
+    let mut cells_of_polys: Vec<[i64; 3]> = Vec::new();
+    for c in g.cells.sorted() {
+        let mut f = [0f32; 8];
+        let mut case = 0usize;
+        for k in 0..8u8 {
+            let p = add(c, corner_offset(k));
+            let v = g.value(p).ok_or_else(|| {
+                MeshError::Occupancy(format!("closure violated: lattice point {p:?} of grown cell {c:?} was never evaluated"))
+            })?;
+            f[k as usize] = v;
+            if v < 0.0 {
+                case |= 1 << k;
+            }
+        }
+        if case == 0 || case == 255 {
+            continue;
+        }
+        for lp in &table[case].loops {
+            let mut ids = Vec::with_capacity(lp.len());
+            for &e in lp {
+                let (a, b) = EDGE_CORNERS[e as usize];
+                let lo = add(c, corner_offset(a));
+                let key = (lo, edge_axis(e as usize) as u8);
+                let id = *edge_ids.entry(key).or_insert_with(|| {
+                    let hi = add(c, corner_offset(b));
+                    verts.push(EdgeVertex { a: g.lattice.world(lo), b: g.lattice.world(hi), fa: f[a as usize], fb: f[b as usize] });
+                    (verts.len() - 1) as u32
+                });
+                ids.push(id);
+            }
+            polys.push(ids);
+            cells_of_polys.push(c);
+        }
+    }
+    let ts = refine(&verts, cfg.refine_iterations, occ, cfg.batch_queries, stats)?;
+    let mut positions: Vec<[f64; 3]> = verts.iter().zip(&ts).map(|(v, &t)| lerp(v.a, v.b, t)).collect();
+    // Loops of more than 4 vertices get a centre vertex: fans from a loop vertex could put a
+    // triangle into a cube face, a fan around an interior point cannot.
+    let mut centres: Vec<(usize, [f64; 3], [f64; 3])> = Vec::new(); // (poly, centroid, unit normal)
+    for (pi, poly) in polys.iter().enumerate() {
+        if poly.len() <= 4 {
+            continue;
+        }
+        let n = poly.len() as f64;
+        let mut c = [0.0; 3];
+        for &i in poly {
+            for a in 0..3 {
+                c[a] += positions[i as usize][a] / n;
+            }
+        }
+        // Newell normal of the loop (outward, as loops are oriented outward).
+        let mut nn = [0.0; 3];
+        for k in 0..poly.len() {
+            let p = positions[poly[k] as usize];
+            let q = positions[poly[(k + 1) % poly.len()] as usize];
+            nn[0] += (p[1] - q[1]) * (p[2] + q[2]);
+            nn[1] += (p[2] - q[2]) * (p[0] + q[0]);
+            nn[2] += (p[0] - q[0]) * (p[1] + q[1]);
+        }
+        let len = (nn[0] * nn[0] + nn[1] * nn[1] + nn[2] * nn[2]).sqrt();
+        let nn = if len > 0.0 { nn.map(|v| v / len) } else { [0.0; 3] };
+        centres.push((pi, c, nn));
+    }
+    let centre_pos = refine_centres(&centres, &polys, &cells_of_polys, g, occ, cfg, stats)?;
+    let mut triangles = Vec::new();
+    let mut ci_iter = centre_pos.into_iter();
+    for poly in &polys {
+        if poly.len() <= 4 {
+            for i in 1..poly.len() - 1 {
+                triangles.push([poly[0], poly[i], poly[i + 1]]);
+            }
+        } else {
+            positions.push(ci_iter.next().expect("one centre per long loop"));
+            let ci = (positions.len() - 1) as u32;
+            for i in 0..poly.len() {
+                triangles.push([ci, poly[i], poly[(i + 1) % poly.len()]]);
+            }
+        }
+    }
+    let mesh = TriMesh { positions, triangles };
+    Ok(remove_small_components(mesh, cfg.min_component_faces as usize, stats))
+}
+
+/// Removes components (by shared vertices) with fewer than `min_faces` faces; compacts vertices
+/// in first-use order (deterministic).
+pub fn remove_small_components(mesh: TriMesh, min_faces: usize, stats: &mut GrowStats) -> TriMesh {
+    let n = mesh.positions.len();
+    let mut parent: Vec<u32> = (0..n as u32).collect();
+    fn find(p: &mut [u32], mut x: u32) -> u32 {
+        while p[x as usize] != x {
+            p[x as usize] = p[p[x as usize] as usize];
+            x = p[x as usize];
+        }
+        x
+    }
+    for t in &mesh.triangles {
+        let a = find(&mut parent, t[0]);
+        for &v in &t[1..] {
+            let b = find(&mut parent, v);
+            if a != b {
+                parent[b as usize] = a;
+            }
+        }
+    }
+    let mut count: FxHashMap<u32, usize> = FxHashMap::default();
+    for t in &mesh.triangles {
+        *count.entry(find(&mut parent, t[0])).or_default() += 1;
+    }
+    let small: usize = count.values().filter(|&&c| c < min_faces).count();
+    stats.removed_components += small as u64;
+    let mut remap = vec![u32::MAX; n];
+    let mut out = TriMesh::default();
+    for t in &mesh.triangles {
+        if count[&find(&mut parent, t[0])] < min_faces {
+            stats.removed_faces += 1;
+            continue;
+        }
+        let nt = t.map(|v| {
+            if remap[v as usize] == u32::MAX {
+                remap[v as usize] = out.positions.len() as u32;
+                out.positions.push(mesh.positions[v as usize]);
+            }
+            remap[v as usize]
+        });
+        out.triangles.push(nt);
+    }
+    out
+}
+
+/// Grow, extract and clean in one call.
+pub fn reconstruct(
+    lattice: Lattice,
+    seeds: &[[f64; 3]],
+    occ: &mut dyn Occupancy,
+    cfg: &GrowConfig,
+) -> Result<(TriMesh, GrowStats), MeshError> {
+    let mut stats = GrowStats::default();
+    let g = grow(lattice, seeds, occ, cfg, &mut stats)?;
+    let mesh = extract(&g, occ, cfg, &mut stats)?;
+    Ok((mesh, stats))
+}
+
+/// Marching cubes over a dense, fully evaluated field of `dims` points (x fastest), with the
+/// same tables and edge keys; no refinement. Returns the number of triangles and vertices.
+/// Used to measure the raw cell rate.
+pub fn extract_dense_counts(values: &[f32], dims: [usize; 3]) -> (usize, usize) {
+    let table = cases();
+    let [nx, ny, nz] = dims;
+    let idx = |x: usize, y: usize, z: usize| x + nx * (y + ny * z);
+    let mut tris = 0usize;
+    let mut verts = 0usize;
+    let offs: [usize; 8] = std::array::from_fn(|k| {
+        let o = corner_offset(k as u8);
+        idx(o[0] as usize, o[1] as usize, o[2] as usize)
+    });
+    for z in 0..nz - 1 {
+        for y in 0..ny - 1 {
+            let row = idx(0, y, z);
+            for x in 0..nx - 1 {
+                let base = row + x;
+                let mut case = 0usize;
+                for (k, o) in offs.iter().enumerate() {
+                    case |= usize::from(values[base + o] < 0.0) << k;
+                }
+                if case == 0 || case == 255 {
+                    continue;
+                }
+                for lp in &table[case].loops {
+                    tris += if lp.len() <= 4 { lp.len() - 2 } else { lp.len() };
+                    // Edges owned by this cell: those leaving corner 0 (one per axis).
+                    verts += lp.iter().filter(|&&e| EDGE_CORNERS[e as usize].0 == 0).count();
+                }
+            }
+        }
+    }
+    (tris, verts)
+}

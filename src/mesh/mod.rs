@@ -1,0 +1,83 @@
+//! Meshing: the global lattice, region growing over an occupancy field, marching cubes with
+//! edge-keyed vertices, edge refinement, component cleanup, validation, mesh files.
+//!
+//! Sign rule everywhere: a field value `f ≥ 0` is outside, `f < 0` inside (PPSurf's logit
+//! difference `logit_out − logit_in`), so exact zeros are never ambiguous.
+
+pub mod analytic;
+pub mod grid;
+pub mod grow;
+pub mod meshio;
+pub mod tables;
+pub mod validate;
+
+use crate::error::MeshError;
+
+/// A triangle mesh in world coordinates.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct TriMesh {
+    /// Vertex positions.
+    pub positions: Vec<[f64; 3]>,
+    /// Triangles, counter-clockwise seen from outside.
+    pub triangles: Vec<[u32; 3]>,
+}
+
+/// A scalar field to mesh: `f ≥ 0` outside. Implementations evaluate whole batches, because each
+/// evaluation of the learned model is a network pass and batching is what makes it affordable.
+pub trait Occupancy {
+    /// Evaluates the field at `points` (world coordinates), appending one value per point to `out`
+    /// (cleared first).
+    fn eval_batch(&mut self, points: &[[f64; 3]], out: &mut Vec<f32>) -> Result<(), MeshError>;
+}
+
+/// The global lattice: point `(i, j, k)` sits at `origin + h · (i, j, k)`. Integer indices are
+/// `i64`, so every tile of a run shares one lattice and seams are exact.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Lattice {
+    /// World position of lattice point (0, 0, 0).
+    pub origin: [f64; 3],
+    /// Voxel size.
+    pub h: f64,
+}
+
+impl Lattice {
+    /// World position of a lattice point.
+    #[inline]
+    pub fn world(&self, p: [i64; 3]) -> [f64; 3] {
+        [self.origin[0] + self.h * p[0] as f64, self.origin[1] + self.h * p[1] as f64, self.origin[2] + self.h * p[2] as f64]
+    }
+
+    /// The cell containing a world point (cell `c` spans lattice points `c ..= c + 1`).
+    #[inline]
+    pub fn cell_of(&self, w: [f64; 3]) -> [i64; 3] {
+        [0, 1, 2].map(|a| ((w[a] - self.origin[a]) / self.h).floor() as i64)
+    }
+}
+
+impl TriMesh {
+    /// Writes the mesh as binary PLY (atomic).
+    pub fn write_ply(&self, path: &std::path::Path, opts: crate::io::ply_writer::PlyWriteOptions) -> Result<(), crate::error::WriteError> {
+        let mut w = crate::io::ply_writer::PlyMeshWriter::create(path, opts)?;
+        for p in &self.positions {
+            w.push_vertex(*p, None)?;
+        }
+        for t in &self.triangles {
+            w.push_face(*t)?;
+        }
+        w.finish()
+    }
+
+    /// Signed volume (positive for an outward-oriented closed mesh).
+    pub fn signed_volume(&self) -> f64 {
+        let mut v = 0.0;
+        let o = self.positions.first().copied().unwrap_or([0.0; 3]);
+        for t in &self.triangles {
+            let [a, b, c] = t.map(|i| {
+                let p = self.positions[i as usize];
+                [p[0] - o[0], p[1] - o[1], p[2] - o[2]]
+            });
+            v += a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0]) + a[2] * (b[0] * c[1] - b[1] * c[0]);
+        }
+        v / 6.0
+    }
+}

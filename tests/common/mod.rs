@@ -1,0 +1,156 @@
+//! Fixture generators shared by the integration tests: small LAS/LAZ/PLY/XYZ files the tests
+//! write themselves (no third-party data in the repository).
+#![allow(dead_code)]
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+/// One generated point.
+#[derive(Debug, Clone, Copy)]
+pub struct Pt {
+    pub xyz: [f64; 3],
+    pub intensity: u16,
+    pub class: u8,
+    pub withheld: bool,
+    pub rgb: [u16; 3],
+}
+
+/// Deterministic UTM-like points (coordinates around 5e5 / 5e6, millimetre grid).
+pub fn points(n: usize, seed: u64) -> Vec<Pt> {
+    let mut s = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+    let mut next = move || {
+        s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        (s >> 33) as u32
+    };
+    (0..n)
+        .map(|i| {
+            let mm = |v: u32, base: f64| base + (v % 100_000) as f64 * 0.001;
+            Pt {
+                xyz: [mm(next(), 500_000.0), mm(next(), 5_000_000.0), mm(next(), 100.0)],
+                intensity: (next() % 65536) as u16,
+                class: [2u8, 6, 7, 18, 1][i % 5],
+                withheld: i % 13 == 0,
+                rgb: [(next() % 65536) as u16, (next() % 65536) as u16, (next() % 65536) as u16],
+            }
+        })
+        .collect()
+}
+
+/// Writes a LAS/LAZ file (by extension) with the given version and point format.
+pub fn write_las(path: &Path, version: (u8, u8), format: u8, pts: &[Pt]) {
+    let mut b = las::Builder::from(version);
+    b.point_format = las::point::Format::new(format).unwrap();
+    if path.extension().is_some_and(|e| e == "laz") {
+        b.point_format.is_compressed = true;
+    }
+    b.transforms = las::Vector {
+        x: las::Transform { scale: 0.001, offset: 500_000.0 },
+        y: las::Transform { scale: 0.001, offset: 5_000_000.0 },
+        z: las::Transform { scale: 0.001, offset: 0.0 },
+    };
+    let header = b.into_header().unwrap();
+    let mut w = las::Writer::from_path(path, header).unwrap();
+    let fmt = las::point::Format::new(format).unwrap();
+    for p in pts {
+        let mut q = las::Point {
+            x: p.xyz[0],
+            y: p.xyz[1],
+            z: p.xyz[2],
+            intensity: p.intensity,
+            return_number: 1,
+            number_of_returns: 1,
+            ..Default::default()
+        };
+        q.classification = las::point::Classification::new(p.class).unwrap();
+        q.is_withheld = p.withheld;
+        if fmt.has_gps_time {
+            q.gps_time = Some(1.0);
+        }
+        if fmt.has_color {
+            q.color = Some(las::Color::new(p.rgb[0], p.rgb[1], p.rgb[2]));
+        }
+        if fmt.has_nir {
+            q.nir = Some(7);
+        }
+        if fmt.has_waveform {
+            q.waveform = Some(Default::default());
+        }
+        w.write_point(q).unwrap();
+    }
+    w.close().unwrap();
+}
+
+/// PLY encodings for fixtures.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Enc {
+    Ascii,
+    Le,
+    Be,
+}
+
+/// Writes a PLY point file: a leading `camera` element, vertices with xyz (double or float),
+/// normals, uchar colours and an int property to skip, then an empty face list element.
+pub fn write_ply(path: &Path, enc: Enc, double: bool, xyz: &[[f64; 3]]) {
+    let mut f = std::fs::File::create(path).unwrap();
+    let ty = if double { "double" } else { "float" };
+    let fmt = match enc {
+        Enc::Ascii => "ascii",
+        Enc::Le => "binary_little_endian",
+        Enc::Be => "binary_big_endian",
+    };
+    write!(
+        f,
+        "ply\nformat {fmt} 1.0\ncomment fixture\nelement camera 1\nproperty float view_px\nproperty int viewportx\n\
+         element vertex {}\nproperty {ty} x\nproperty {ty} y\nproperty {ty} z\nproperty float nx\nproperty float ny\nproperty float nz\n\
+         property uchar red\nproperty uchar green\nproperty uchar blue\nproperty int label\nelement face 0\nproperty list uchar int vertex_indices\nend_header\n",
+        xyz.len()
+    )
+    .unwrap();
+    let mut buf = Vec::new();
+    macro_rules! put {
+        ($v:expr) => {
+            match enc {
+                Enc::Le => buf.extend_from_slice(&$v.to_le_bytes()),
+                Enc::Be => buf.extend_from_slice(&$v.to_be_bytes()),
+                Enc::Ascii => unreachable!(),
+            }
+        };
+    }
+    if enc == Enc::Ascii {
+        writeln!(f, "0.5 640").unwrap();
+        for (i, p) in xyz.iter().enumerate() {
+            writeln!(f, "{:.17e} {:.17e} {:.17e} 0 0 1 {} {} {} {}", p[0], p[1], p[2], i % 256, 7, 9, i).unwrap();
+        }
+        return;
+    }
+    put!(0.5f32);
+    put!(640i32);
+    for (i, p) in xyz.iter().enumerate() {
+        for c in p {
+            if double {
+                put!(*c);
+            } else {
+                put!(*c as f32);
+            }
+        }
+        put!(0f32);
+        put!(0f32);
+        put!(1f32);
+        buf.push((i % 256) as u8);
+        buf.push(7);
+        buf.push(9);
+        put!(i as i32);
+    }
+    f.write_all(&buf).unwrap();
+}
+
+/// `../shared/data` if present, else None after printing a notice.
+pub fn shared_data(test: &str) -> Option<PathBuf> {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data");
+    if p.is_dir() {
+        Some(p)
+    } else {
+        eprintln!("NOTICE: {test}: ../shared/data is absent; skipping");
+        None
+    }
+}
