@@ -18,3 +18,5 @@ pub mod info;
 pub mod io;
 pub mod logging;
 pub mod mesh;
+#[cfg(feature = "model")]
+pub mod model;

@@ -5,7 +5,7 @@
 //! layout and decoded by the same function, so both formats filter and convert identically.
 
 use std::fs::File;
-use std::io::{BufReader, Seek, SeekFrom};
+use std::io::{BufReader, Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
 
 use rayon::prelude::*;
@@ -141,7 +141,7 @@ pub fn decode_records(bytes: &[u8], layout: RecordLayout, t: Transforms, opts: &
 }
 
 /// Reads header, VLRs and CRS facts common to LAS and LAZ.
-fn read_header(path: &Path, file: &mut File) -> Result<(las::Header, las::raw::Header, SourceInfo), ReadError> {
+fn read_header<R: Read + Seek>(path: &Path, file: &mut R) -> Result<(las::Header, las::raw::Header, SourceInfo), ReadError> {
     let bad = |e: las::Error| ReadError::bad(path, format!("invalid LAS header: {e}"));
     let raw = las::raw::Header::read_from(BufReader::new(&mut *file)).map_err(bad)?;
     file.seek(SeekFrom::Start(0)).map_err(|source| ReadError::Io { path: path.to_path_buf(), source })?;
@@ -193,6 +193,15 @@ fn read_header(path: &Path, file: &mut File) -> Result<(las::Header, las::raw::H
         attributes,
     };
     Ok((header, raw, info))
+}
+
+/// Parses a LAS header, its VLRs and the record layout from bytes (the fuzz entry point).
+pub fn parse_header_bytes(bytes: &[u8]) -> Result<SourceInfo, ReadError> {
+    let path = Path::new("<bytes>");
+    let mut cur = std::io::Cursor::new(bytes);
+    let (_, raw, info) = read_header(path, &mut cur)?;
+    RecordLayout::new(info.point_format.unwrap_or(0), raw.point_data_record_length as usize).map_err(|w| ReadError::bad(path, w))?;
+    Ok(info)
 }
 
 /// CRS as WKT and/or GeoTIFF keys, and the horizontal unit they declare.
