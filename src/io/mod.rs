@@ -7,6 +7,7 @@
 pub mod las;
 #[allow(unsafe_code)]
 pub mod mmap;
+pub mod npy;
 pub mod ply;
 pub mod ply_writer;
 pub mod xyz;

@@ -1,4 +1,6 @@
 //! The PPSurf model: network, neighbour searches, weights, inference.
 
+pub mod batch;
 pub mod knn;
 pub mod net;
+pub mod train;

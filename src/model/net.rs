@@ -169,7 +169,7 @@ impl FkaConv {
         let training = x.device().is_autodiff();
         let radius = if training {
             let batch_r = dist.clone().max_dim(2).mean().reshape([1]);
-            let r = self.norm_radius.value().mul_scalar(0.9) + batch_r.mul_scalar(0.1);
+            let r = self.norm_radius.value_sync().mul_scalar(0.9) + batch_r.mul_scalar(0.1);
             self.norm_radius.update(r.clone().detach());
             r.detach()
         } else {
