@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use ppsurf_stream::io::{self, PointBatch, ReadOptions};
 
-fn gen(dir: &Path, n: usize) {
+fn generate(dir: &Path, n: usize) {
     std::fs::create_dir_all(dir).unwrap();
     let mut b = las::Builder::from((1, 4));
     b.point_format = las::point::Format::new(6).unwrap();
@@ -23,7 +23,11 @@ fn gen(dir: &Path, n: usize) {
     let mut w_laz = las::Writer::from_path(dir.join("bench.laz"), bz.into_header().unwrap()).unwrap();
     let mut ply = std::io::BufWriter::new(std::fs::File::create(dir.join("bench.ply")).unwrap());
     use std::io::Write;
-    write!(ply, "ply\nformat binary_little_endian 1.0\nelement vertex {n}\nproperty float x\nproperty float y\nproperty float z\nend_header\n").unwrap();
+    write!(
+        ply,
+        "ply\nformat binary_little_endian 1.0\nelement vertex {n}\nproperty float x\nproperty float y\nproperty float z\nend_header\n"
+    )
+    .unwrap();
     let mut s = 12345u64;
     for i in 0..n {
         s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
@@ -84,7 +88,7 @@ fn read(path: &Path, reps: usize) {
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     match args.get(1).map(String::as_str) {
-        Some("gen") => gen(Path::new(&args[2]), args[3].parse().unwrap()),
+        Some("gen") => generate(Path::new(&args[2]), args[3].parse().unwrap()),
         Some("read") => read(Path::new(&args[2]), args.get(3).map_or(5, |r| r.parse().unwrap())),
         _ => eprintln!("usage: bench_io gen DIR N | read FILE [REPS]"),
     }

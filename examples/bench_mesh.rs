@@ -44,7 +44,8 @@ fn main() {
             let errs: Vec<f64> = m.positions.iter().map(|&p| sphere.sdf(p).abs() / lat.h).collect();
             let max = errs.iter().copied().fold(0.0, f64::max);
             let mean = errs.iter().sum::<f64>() / errs.len() as f64;
-            let ratio = if refine == 0 && prev > 0.0 { format!(", growth x{:.2}", st.lattice_evaluations as f64 / prev) } else { String::new() };
+            let ratio =
+                if refine == 0 && prev > 0.0 { format!(", growth x{:.2}", st.lattice_evaluations as f64 / prev) } else { String::new() };
             if refine == 0 {
                 prev = st.lattice_evaluations as f64;
             }

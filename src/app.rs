@@ -50,6 +50,7 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
                 None => Ok(ExitCode::Ok),
             }
         }
+        Some(Command::Model(crate::cli::ModelCommand::Info(args))) => model_info(args),
         Some(Command::Validate(args)) => {
             if cli.global.dump_config {
                 return dump(&cfg);
@@ -81,4 +82,42 @@ fn run_main(cli: &Cli, args: &RunArgs, mut cfg: Config) -> Result<ExitCode> {
          no mesh was written"
             .into(),
     )))
+}
+
+#[cfg(feature = "model")]
+fn model_info(args: &crate::cli::ModelInfoArgs) -> Result<ExitCode> {
+    use crate::model::net::{NetConfig, PpsurfNet, mflop_per_query};
+    let device = burn::tensor::Device::flex();
+    let (name, cfg, note) = match (&args.weights, &args.profile) {
+        (Some(w), _) => {
+            let (h, _, _) = crate::model::weights::read_header(w)?;
+            (h.profile.clone(), h.net.clone(), h.note.clone())
+        }
+        (None, p) => {
+            let name = p.clone().unwrap_or_else(|| "cpu".into());
+            let cfg = NetConfig::by_name(&name).ok_or_else(|| usage("--profile", format!("unknown profile {name:?} (paper, cpu)")))?;
+            (name, cfg, String::new())
+        }
+    };
+    let counts = PpsurfNet::new(&cfg, &device).param_counts();
+    let mflop = mflop_per_query(&cfg);
+    if args.json {
+        let v = serde_json::json!({
+            "profile": name, "parameters": counts.total, "parameters_per_branch": counts,
+            "mflop_per_query": mflop, "config": cfg, "note": note,
+        });
+        println!("{v}");
+    } else {
+        println!(
+            "profile {name}: {} parameters (encoder {}, decoder {}, local {}, head {}); {mflop:.2} MFLOP per query",
+            counts.total, counts.encoder, counts.decoder, counts.local, counts.head
+        );
+        println!("{}", serde_json::to_string_pretty(&cfg).unwrap_or_default());
+    }
+    Ok(ExitCode::Ok)
+}
+
+#[cfg(not(feature = "model"))]
+fn model_info(_args: &crate::cli::ModelInfoArgs) -> Result<ExitCode> {
+    Err(Error::Config(ConfigError::Unsupported("this build has no model (feature `model` off)".into())))
 }

@@ -62,6 +62,30 @@ pub enum Command {
     Info(InfoArgs),
     /// Check a mesh: closed, manifold, oriented, no degenerate/duplicate faces, no self-intersections.
     Validate(ValidateArgs),
+    /// The network: sizes, parameters, cost.
+    #[command(subcommand)]
+    Model(ModelCommand),
+}
+
+/// `model` subcommands.
+#[derive(Debug, Subcommand)]
+pub enum ModelCommand {
+    /// Parameters per branch and in total, MFLOP per query, sizes.
+    Info(ModelInfoArgs),
+}
+
+/// `model info` arguments.
+#[derive(Debug, Args)]
+pub struct ModelInfoArgs {
+    /// A built-in profile (paper, cpu).
+    #[arg(long, value_name = "NAME", conflicts_with = "weights")]
+    pub profile: Option<String>,
+    /// A weights file (its own profile and sizes).
+    #[arg(long, value_name = "FILE")]
+    pub weights: Option<PathBuf>,
+    /// JSON on stdout.
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// Options that select and filter input records.

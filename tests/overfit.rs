@@ -53,7 +53,11 @@ fn run(branches: Branches, steps: usize) -> f32 {
     // Even queries train, odd queries test; both halves hold uniform and near-surface points.
     let split = |odd: usize| -> Sample {
         let idx: Vec<usize> = (0..queries.len()).filter(|i| i % 2 == odd).collect();
-        Sample { points: points.clone(), queries: idx.iter().map(|&i| queries[i]).collect(), labels: idx.iter().map(|&i| labels[i]).collect() }
+        Sample {
+            points: points.clone(),
+            queries: idx.iter().map(|&i| queries[i]).collect(),
+            labels: idx.iter().map(|&i| labels[i]).collect(),
+        }
     };
     let (train, test) = (split(0), split(1));
     let cfg = NetConfig { subsample: 2000, ..NetConfig::cpu() };
@@ -67,7 +71,10 @@ fn run(branches: Branches, steps: usize) -> f32 {
     }
     t.calibrate_batch_norm(std::slice::from_ref(&train), 30);
     let acc = t.evaluate(std::slice::from_ref(&test), &[999]);
-    eprintln!("overfit {branches:?}: {steps} steps in {:.1} s, last train {last:?}, held-out accuracy {acc:.3}", start.elapsed().as_secs_f64());
+    eprintln!(
+        "overfit {branches:?}: {steps} steps in {:.1} s, last train {last:?}, held-out accuracy {acc:.3}",
+        start.elapsed().as_secs_f64()
+    );
     acc
 }
 

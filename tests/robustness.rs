@@ -11,13 +11,26 @@ use ppsurf_stream::io::{self, ReadOptions};
 fn sources(dir: &Path) -> Vec<PathBuf> {
     let mut v = Vec::new();
     if let Some(data) = common::shared_data("corrupted_variants_never_panic") {
-        for f in ["scans/simple.las", "scans/test1_4.las", "scans/simple1_3.las", "scans/simple.laz", "scans/autzen_trim.laz", "scans/b9_training.ply", "scans/face000.ply", "scans/kitten.xyz"] {
+        for f in [
+            "scans/simple.las",
+            "scans/test1_4.las",
+            "scans/simple1_3.las",
+            "scans/simple.laz",
+            "scans/autzen_trim.laz",
+            "scans/b9_training.ply",
+            "scans/face000.ply",
+            "scans/kitten.xyz",
+        ] {
             v.push(data.join(f));
         }
         // An ascii PLY, made small from the real one.
         let text = std::fs::read_to_string(data.join("scans/building.ply")).unwrap();
         let body: Vec<&str> = text.lines().skip_while(|l| *l != "end_header").skip(1).take(3000).collect();
-        let head: String = text.lines().take_while(|l| *l != "end_header").map(|l| if l.starts_with("element vertex") { "element vertex 3000".to_string() } else { l.to_string() } + "\n").collect();
+        let head: String = text
+            .lines()
+            .take_while(|l| *l != "end_header")
+            .map(|l| if l.starts_with("element vertex") { "element vertex 3000".to_string() } else { l.to_string() } + "\n")
+            .collect();
         let p = dir.join("building_small.ply");
         std::fs::write(&p, head + "end_header\n" + &body.join("\n") + "\n").unwrap();
         v.push(p);

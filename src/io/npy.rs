@@ -13,8 +13,13 @@ pub fn read_npy_f32(path: &Path) -> Result<(Vec<f32>, Vec<usize>), ReadError> {
     if bytes.len() < 10 || &bytes[..6] != b"\x93NUMPY" {
         return Err(ReadError::bad(path, "missing .npy magic"));
     }
-    let (hlen, start) = if bytes[6] == 1 { (u16::from_le_bytes([bytes[8], bytes[9]]) as usize, 10) } else { (u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize, 12) };
-    let header = std::str::from_utf8(bytes.get(start..start + hlen).ok_or_else(|| ReadError::bad(path, "truncated .npy header"))?).map_err(|_| ReadError::bad(path, "non-text .npy header"))?;
+    let (hlen, start) = if bytes[6] == 1 {
+        (u16::from_le_bytes([bytes[8], bytes[9]]) as usize, 10)
+    } else {
+        (u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize, 12)
+    };
+    let header = std::str::from_utf8(bytes.get(start..start + hlen).ok_or_else(|| ReadError::bad(path, "truncated .npy header"))?)
+        .map_err(|_| ReadError::bad(path, "non-text .npy header"))?;
     if header.contains("'fortran_order': True") {
         return Err(ReadError::bad(path, "fortran-order arrays are not supported"));
     }
@@ -25,8 +30,17 @@ pub fn read_npy_f32(path: &Path) -> Result<(Vec<f32>, Vec<usize>), ReadError> {
     } else {
         return Err(ReadError::bad(path, format!("unsupported dtype in {header:?} (need <f4 or <f8)")));
     };
-    let shape_txt = header.split("'shape':").nth(1).and_then(|s| s.split('(').nth(1)).and_then(|s| s.split(')').next()).ok_or_else(|| ReadError::bad(path, "no shape in .npy header"))?;
-    let shape: Vec<usize> = shape_txt.split(',').filter(|t| !t.trim().is_empty()).map(|t| t.trim().parse().map_err(|_| ReadError::bad(path, format!("bad shape {shape_txt:?}")))).collect::<Result<_, _>>()?;
+    let shape_txt = header
+        .split("'shape':")
+        .nth(1)
+        .and_then(|s| s.split('(').nth(1))
+        .and_then(|s| s.split(')').next())
+        .ok_or_else(|| ReadError::bad(path, "no shape in .npy header"))?;
+    let shape: Vec<usize> = shape_txt
+        .split(',')
+        .filter(|t| !t.trim().is_empty())
+        .map(|t| t.trim().parse().map_err(|_| ReadError::bad(path, format!("bad shape {shape_txt:?}"))))
+        .collect::<Result<_, _>>()?;
     let n: usize = shape.iter().product();
     let data = &bytes[start + hlen..];
     if data.len() < n * descr {

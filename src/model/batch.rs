@@ -4,8 +4,9 @@
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use rayon::prelude::*;
 
-use super::knn::{Knn, Rng, grid_subsample};
-use super::net::{EncoderInput, NetConfig, Neigh};
+pub use super::knn::Knn;
+use super::knn::{Rng, grid_subsample};
+use super::net::{EncoderInput, Neigh, NetConfig};
 
 /// One shape (or tile) with its queries, in the model frame.
 #[derive(Debug, Clone, Default)]
@@ -158,12 +159,15 @@ pub fn encoder_batch(preps: &[&EncoderPrep], device: &Device) -> EncoderInput {
         let pts = f3(&all, [b, sizes[l], 3], device);
         let (nl_cur, nl_prev) = (sizes[l], if l > 0 { sizes[l - 1] } else { 0 });
         let k = preps[0].same[l].len() / nl_cur;
-        let idx: Vec<i64> = preps.iter().enumerate().flat_map(|(bi, p)| p.same[l].iter().map(move |&i| (bi * nl_cur) as i64 + i as i64)).collect();
+        let idx: Vec<i64> =
+            preps.iter().enumerate().flat_map(|(bi, p)| p.same[l].iter().map(move |&i| (bi * nl_cur) as i64 + i as i64)).collect();
         same.push(Neigh { support: pts.clone(), idx: ints(idx, device), k });
         if l > 0 {
-            let idx: Vec<i64> = preps.iter().enumerate().flat_map(|(bi, p)| p.down[l - 1].iter().map(move |&i| (bi * nl_prev) as i64 + i as i64)).collect();
+            let idx: Vec<i64> =
+                preps.iter().enumerate().flat_map(|(bi, p)| p.down[l - 1].iter().map(move |&i| (bi * nl_prev) as i64 + i as i64)).collect();
             down.push(Neigh { support: pts.clone(), idx: ints(idx, device), k });
-            let idx: Vec<i64> = preps.iter().enumerate().flat_map(|(bi, p)| p.up[l - 1].iter().map(move |&i| (bi * nl_cur) as i64 + i as i64)).collect();
+            let idx: Vec<i64> =
+                preps.iter().enumerate().flat_map(|(bi, p)| p.up[l - 1].iter().map(move |&i| (bi * nl_cur) as i64 + i as i64)).collect();
             up.push(ints(idx, device));
         }
         points.push(pts);
@@ -173,7 +177,8 @@ pub fn encoder_batch(preps: &[&EncoderPrep], device: &Device) -> EncoderInput {
 
 /// Query tensors of a batch: decoder rows (global into `[B · N0]`), offsets, patches.
 pub fn query_batch(queries: &[&QueryPrep], n0: usize, cfg: &NetConfig, device: &Device) -> (Tensor<1, Int>, Tensor<3>, Tensor<3>) {
-    let idx: Vec<i64> = queries.iter().enumerate().flat_map(|(bi, q)| q.dec_idx.iter().map(move |&i| (bi * n0) as i64 + i as i64)).collect();
+    let idx: Vec<i64> =
+        queries.iter().enumerate().flat_map(|(bi, q)| q.dec_idx.iter().map(move |&i| (bi * n0) as i64 + i as i64)).collect();
     let nq: usize = queries.iter().map(|q| q.dec_idx.len() / cfg.k_decoder).sum();
     let off: Vec<[f32; 3]> = queries.iter().flat_map(|q| q.dec_off.iter().copied()).collect();
     let pat: Vec<[f32; 3]> = queries.iter().flat_map(|q| q.patches.iter().copied()).collect();

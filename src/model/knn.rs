@@ -16,11 +16,8 @@ impl Knn {
     pub fn new(points: &[[f32; 3]]) -> Knn {
         // An empty slice cannot build a tree; callers never search an empty cloud, but keep a
         // one-point dummy so construction itself never fails.
-        let tree = if points.is_empty() {
-            ImmutableKdTree::new_from_slice(&[[0.0f32; 3]])
-        } else {
-            ImmutableKdTree::new_from_slice(points)
-        };
+        let tree =
+            if points.is_empty() { ImmutableKdTree::new_from_slice(&[[0.0f32; 3]]) } else { ImmutableKdTree::new_from_slice(points) };
         Knn { tree: tree.expect("k-d tree construction from finite points"), len: points.len() }
     }
 
@@ -51,7 +48,11 @@ pub fn knn_brute(points: &[[f32; 3]], queries: &[[f32; 3]], k: usize) -> Vec<Vec
     queries
         .iter()
         .map(|q| {
-            let mut d: Vec<(f32, u32)> = points.iter().enumerate().map(|(i, p)| ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2), i as u32)).collect();
+            let mut d: Vec<(f32, u32)> = points
+                .iter()
+                .enumerate()
+                .map(|(i, p)| ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2), i as u32))
+                .collect();
             d.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
             d.truncate(k);
             d

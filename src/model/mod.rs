@@ -4,3 +4,4 @@ pub mod batch;
 pub mod knn;
 pub mod net;
 pub mod train;
+pub mod weights;

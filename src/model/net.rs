@@ -44,12 +44,38 @@ pub struct NetConfig {
 impl NetConfig {
     /// The published sizes.
     pub fn paper() -> NetConfig {
-        NetConfig { hidden: 64, levels: 5, latent: 256, k_conv: 16, kernel_size: 16, k_decoder: 64, heads: 64, k_patch: 50, local_width: 64, dropout: 0.3, subsample: 10_000, level_ratio: 0.25 }
+        NetConfig {
+            hidden: 64,
+            levels: 5,
+            latent: 256,
+            k_conv: 16,
+            kernel_size: 16,
+            k_decoder: 64,
+            heads: 64,
+            k_patch: 50,
+            local_width: 64,
+            dropout: 0.3,
+            subsample: 10_000,
+            level_ratio: 0.25,
+        }
     }
 
     /// The CPU profile: narrower and with fewer neighbours, chosen by measured throughput.
     pub fn cpu() -> NetConfig {
-        NetConfig { hidden: 16, levels: 4, latent: 64, k_conv: 16, kernel_size: 16, k_decoder: 32, heads: 16, k_patch: 32, local_width: 16, dropout: 0.3, subsample: 4_000, level_ratio: 0.25 }
+        NetConfig {
+            hidden: 16,
+            levels: 4,
+            latent: 64,
+            k_conv: 16,
+            kernel_size: 16,
+            k_decoder: 32,
+            heads: 16,
+            k_patch: 32,
+            local_width: 16,
+            dropout: 0.3,
+            subsample: 4_000,
+            level_ratio: 0.25,
+        }
     }
 
     /// A profile by name.
@@ -512,7 +538,12 @@ pub struct ParamCounts {
 impl PpsurfNet {
     /// A freshly initialised network.
     pub fn new(cfg: &NetConfig, device: &Device) -> Self {
-        PpsurfNet { encoder: Encoder::new(cfg, device), decoder: Decoder::new(cfg, device), local: LocalNet::new(cfg, device), head: Head::new(cfg, device) }
+        PpsurfNet {
+            encoder: Encoder::new(cfg, device),
+            decoder: Decoder::new(cfg, device),
+            local: LocalNet::new(cfg, device),
+            head: Head::new(cfg, device),
+        }
     }
 
     /// Trainable parameters per branch, counted from the modules.
@@ -551,4 +582,19 @@ pub fn trainable<M: Module>(m: &M) -> usize {
     let mut c = Counter { path: Vec::new(), count: 0 };
     m.visit(&mut c);
     c.count
+}
+
+/// Floating-point operations (multiply-adds count 2) of one occupancy query on the inference
+/// path (decoder with the precomputed first layer, local branch, head), in MFLOP. The encoder
+/// runs once per point, not per query, and is reported separately.
+pub fn mflop_per_query(cfg: &NetConfig) -> f64 {
+    let (l, h, w) = (cfg.latent as f64, cfg.heads as f64, cfg.local_width as f64);
+    let (kd, p) = (cfg.k_decoder as f64, cfg.k_patch as f64);
+    let dec_per_nb = 2.0 * 3.0 * l + 2.0 * 2.0 * l * l + 2.0 * l * h + 2.0 * l;
+    let dec = kd * dec_per_nb + 2.0 * 2.0 * l * l;
+    let local_per_pt =
+        2.0 * (3.0 * w + w * w + (w * w + 2.0 * w * w + 8.0 * w * w) + w * w + 2.0 * w * w + 2.0 * w * l + l + l * l) + 2.0 * w * w;
+    let local = p * local_per_pt + 2.0 * (8.0 * w * w + 2.0 * w * w + w * w * w);
+    let head = 2.0 * (2.0 * l * l + 2.0 * l);
+    (dec + local + head) / 1e6
 }

@@ -28,7 +28,14 @@ pub fn forward_batch(model: &PpsurfNet, cfg: &NetConfig, samples: &[Sample], see
 }
 
 /// [`forward_batch`] with a choice of branches.
-pub fn forward_batch_with(model: &PpsurfNet, cfg: &NetConfig, samples: &[Sample], seeds: &[u64], device: &Device, branches: Branches) -> Tensor<2> {
+pub fn forward_batch_with(
+    model: &PpsurfNet,
+    cfg: &NetConfig,
+    samples: &[Sample],
+    seeds: &[u64],
+    device: &Device,
+    branches: Branches,
+) -> Tensor<2> {
     let preps: Vec<_> = samples.par_iter().zip(seeds.par_iter()).map(|(s, &seed)| prepare_training(s, cfg, seed)).collect();
     let encs: Vec<_> = preps.iter().map(|p| &p.0).collect();
     let qs: Vec<_> = preps.iter().map(|p| &p.1).collect();
