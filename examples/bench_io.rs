@@ -34,7 +34,15 @@ fn generate(dir: &Path, n: usize) {
         let x = (i % 4472) as f64 * 0.05 + ((s >> 40) % 1000) as f64 * 1e-5;
         let y = (i / 4472) as f64 * 0.05;
         let z = ((s >> 20) % 100_000) as f64 * 1e-4;
-        let p = las::Point { x: 500_000.0 + x, y: 5_000_000.0 + y, z, return_number: 1, number_of_returns: 1, ..Default::default() };
+        let p = las::Point {
+            x: 500_000.0 + x,
+            y: 5_000_000.0 + y,
+            z,
+            return_number: 1,
+            number_of_returns: 1,
+            gps_time: Some(0.0),
+            ..Default::default()
+        };
         w_las.write_point(p.clone()).unwrap();
         w_laz.write_point(p).unwrap();
         for c in [x as f32, y as f32, z as f32] {

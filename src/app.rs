@@ -51,6 +51,30 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
             }
         }
         Some(Command::Model(crate::cli::ModelCommand::Info(args))) => model_info(args),
+        Some(Command::Recon(args)) => {
+            let mut cfg = cfg;
+            args.input_args.apply(&mut cfg).map_err(|m| usage("--classes", m))?;
+            if let Some(r) = args.resolution {
+                cfg.mesh.resolution = r;
+            }
+            if let Some(w) = &args.weights {
+                cfg.model.weights = w.display().to_string();
+            }
+            if args.allow_open {
+                cfg.mesh.allow_open = true;
+            }
+            cfg.validate()?;
+            if cli.global.dump_config {
+                return dump(&cfg);
+            }
+            recon(&args.input, &args.output, &cfg)
+        }
+        Some(Command::Train(args)) => {
+            if cli.global.dump_config {
+                return dump(&cfg);
+            }
+            train(&cfg, args.max_steps)
+        }
         Some(Command::Validate(args)) => {
             if cli.global.dump_config {
                 return dump(&cfg);
@@ -119,5 +143,26 @@ fn model_info(args: &crate::cli::ModelInfoArgs) -> Result<ExitCode> {
 
 #[cfg(not(feature = "model"))]
 fn model_info(_args: &crate::cli::ModelInfoArgs) -> Result<ExitCode> {
+    Err(Error::Config(ConfigError::Unsupported("this build has no model (feature `model` off)".into())))
+}
+
+#[cfg(feature = "model")]
+fn train(cfg: &Config, max_steps: Option<u64>) -> Result<ExitCode> {
+    crate::model::trainloop::run(&cfg.train, max_steps)?;
+    Ok(ExitCode::Ok)
+}
+
+#[cfg(not(feature = "model"))]
+fn train(_cfg: &Config, _max_steps: Option<u64>) -> Result<ExitCode> {
+    Err(Error::Config(ConfigError::Unsupported("this build has no model (feature `model` off)".into())))
+}
+
+#[cfg(feature = "model")]
+fn recon(input: &std::path::Path, output: &std::path::Path, cfg: &Config) -> Result<ExitCode> {
+    crate::recon::run(input, output, cfg)
+}
+
+#[cfg(not(feature = "model"))]
+fn recon(_i: &std::path::Path, _o: &std::path::Path, _cfg: &Config) -> Result<ExitCode> {
     Err(Error::Config(ConfigError::Unsupported("this build has no model (feature `model` off)".into())))
 }

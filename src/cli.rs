@@ -8,7 +8,7 @@ use crate::config::{Config, parse_bytes};
 
 /// Streaming PPSurf reconstruction of huge raw scans into one watertight mesh.
 #[derive(Debug, Parser)]
-#[command(name = "ppsurf-stream", version, about, args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
+#[command(name = "ppsurf-stream", version, about, subcommand_negates_reqs = true)]
 pub struct Cli {
     /// Subcommand; without one, the main job (`run`).
     #[command(subcommand)]
@@ -65,6 +65,41 @@ pub enum Command {
     /// The network: sizes, parameters, cost.
     #[command(subcommand)]
     Model(ModelCommand),
+    /// Train the network on generated data (settings in [train] of the config); resumes.
+    Train(TrainArgs),
+    /// Single-object reconstruction (no tiling), normalised as the reference does.
+    Recon(ReconArgs),
+}
+
+/// `recon` arguments.
+#[derive(Debug, Args)]
+pub struct ReconArgs {
+    /// Input point file.
+    #[arg(value_name = "INPUT")]
+    pub input: PathBuf,
+    /// Output mesh (binary PLY, input coordinates).
+    #[arg(short, long, value_name = "OUTPUT")]
+    pub output: PathBuf,
+    /// Lattice cells along the largest side.
+    #[arg(long, value_name = "N")]
+    pub resolution: Option<u32>,
+    /// Weights file (default: the shipped model).
+    #[arg(long, value_name = "FILE")]
+    pub weights: Option<PathBuf>,
+    /// Write the mesh even if it fails validation (exit 0 with a warning).
+    #[arg(long)]
+    pub allow_open: bool,
+    /// Input filtering.
+    #[command(flatten)]
+    pub input_args: InputArgs,
+}
+
+/// `train` arguments (the rest comes from `[train]` in the config).
+#[derive(Debug, Args)]
+pub struct TrainArgs {
+    /// Stop after this many steps in this invocation (checkpointed; rerun to continue).
+    #[arg(long, value_name = "N")]
+    pub max_steps: Option<u64>,
 }
 
 /// `model` subcommands.

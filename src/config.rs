@@ -60,7 +60,7 @@ pub struct MeshConfig {
 
 impl Default for MeshConfig {
     fn default() -> Self {
-        MeshConfig { resolution: 256, refine_iterations: 3, min_component_faces: 7, allow_open: false, batch_queries: 16384 }
+        MeshConfig { resolution: 256, refine_iterations: 2, min_component_faces: 7, allow_open: false, batch_queries: 16384 }
     }
 }
 
@@ -94,6 +94,73 @@ impl Default for OutputConfig {
     }
 }
 
+/// The model at inference.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ModelConfig {
+    /// Weights file; empty = the shipped `models/default.ppsw`.
+    pub weights: String,
+    /// Test-time augmentation: every point is encoded in at least this many random subsamples.
+    pub tta_rounds: u32,
+    /// Seed of the subsampling.
+    pub seed: u64,
+}
+
+impl Default for ModelConfig {
+    fn default() -> Self {
+        ModelConfig { weights: String::new(), tta_rounds: 10, seed: 42 }
+    }
+}
+
+/// Training (`ppsurf-stream train`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Network profile (`cpu` or `paper`).
+    pub profile: String,
+    /// Planned optimiser steps (the learning rate drops ×0.1 at 50 % and 83 %).
+    pub steps: u64,
+    /// Generated shapes per step.
+    pub batch_shapes: usize,
+    /// Labelled queries per shape (half uniform, half near the surface).
+    pub queries_per_shape: usize,
+    /// Initial AdamW learning rate.
+    pub learning_rate: f64,
+    /// Run seed: sample i of the run is generated from hash(seed, i).
+    pub seed: u64,
+    /// Checkpoint directory (model, optimiser state, progress); a rerun resumes from it.
+    pub checkpoint_dir: String,
+    /// Seconds between checkpoints.
+    pub checkpoint_every_secs: u64,
+    /// Steps between validations on the abc_minimal train split (0 = never).
+    pub validate_every_steps: u64,
+    /// abc_minimal directory for validation ("" = ../shared/data/abc_minimal when present).
+    pub validation_dir: String,
+    /// Where the final weights are written.
+    pub output: String,
+    /// Most scans per generated object (the fewest is 5).
+    pub scans_max: usize,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            profile: "cpu".into(),
+            steps: 20_000,
+            batch_shapes: 4,
+            queries_per_shape: 1000,
+            learning_rate: 1e-3,
+            seed: 42,
+            checkpoint_dir: "train.work".into(),
+            checkpoint_every_secs: 300,
+            validate_every_steps: 500,
+            validation_dir: String::new(),
+            output: "models/default.ppsw".into(),
+            scans_max: 30,
+        }
+    }
+}
+
 /// The whole configuration.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 #[serde(default, deny_unknown_fields)]
@@ -108,6 +175,10 @@ pub struct Config {
     pub pipeline: PipelineConfig,
     /// `[output]`
     pub output: OutputConfig,
+    /// `[model]`
+    pub model: ModelConfig,
+    /// `[train]`
+    pub train: TrainConfig,
 }
 
 impl Config {

@@ -20,3 +20,7 @@ pub mod logging;
 pub mod mesh;
 #[cfg(feature = "model")]
 pub mod model;
+#[cfg(feature = "model")]
+pub mod recon;
+#[cfg(feature = "model")]
+pub mod synth;

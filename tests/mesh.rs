@@ -63,7 +63,7 @@ fn torus() -> Shape {
 
 #[test]
 fn sphere_and_torus_are_closed_with_right_genus_and_accuracy() {
-    for res in [16, 32, 64] {
+    for res in [16, 32, 64, 128] {
         let h = 1.2 / res as f64;
         for (shape, inside, genus) in [(sphere(), [0.01, 0.02, 0.03], 0), (torus(), [0.3, 0.01, 0.0], 1)] {
             let (m0, _) = mesh_shape(&shape, inside, res, 0);

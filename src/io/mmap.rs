@@ -37,8 +37,9 @@ impl Window {
         // file covers the whole window. A concurrent truncation by another process is the
         // documented residual risk of this module (see the module docs).
         #[allow(unsafe_code)]
-        let map = unsafe { MmapOptions::new().offset(aligned).len(lead + len).map(file)? };
-        // Advice is a hint only; failure to apply it is harmless.
+        let map = unsafe { MmapOptions::new().offset(aligned).len(lead + len).populate().map(file)? };
+        // MAP_POPULATE faults the window in with one call (page faults dominated the decode
+        // time otherwise); the advice is a hint only, failure to apply it is harmless.
         let _ = map.advise(Advice::Sequential);
         Ok(Some(Window { map: Some(map), lead, len }))
     }

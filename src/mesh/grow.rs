@@ -328,6 +328,63 @@ fn refine_centres(
     Ok(out)
 }
 
+/// Triangles of one polygon given its centre (when it has one).
+fn poly_tris(poly: &[u32], centre: Option<[f64; 3]>, pos: &[[f64; 3]]) -> Vec<[[f64; 3]; 3]> {
+    let p = |i: u32| pos[i as usize];
+    match centre {
+        None => (1..poly.len() - 1).map(|i| [p(poly[0]), p(poly[i]), p(poly[i + 1])]).collect(),
+        Some(c) => (0..poly.len()).map(|i| [c, p(poly[i]), p(poly[(i + 1) % poly.len()])]).collect(),
+    }
+}
+
+fn accept_centres(
+    centres: &[(usize, [f64; 3], [f64; 3])],
+    moved: Vec<[f64; 3]>,
+    polys: &[Vec<u32>],
+    cells: &[[i64; 3]],
+    pos: &[[f64; 3]],
+) -> Vec<[f64; 3]> {
+    let mut out: Vec<[f64; 3]> = centres.iter().map(|c| c.1).collect();
+    let centre_of: FxHashMap<usize, usize> = centres.iter().enumerate().map(|(k, c)| (c.0, k)).collect();
+    // Polygons of one cell are consecutive (cells are visited in order).
+    let mut start = 0;
+    while start < polys.len() {
+        let mut end = start + 1;
+        while end < polys.len() && cells[end] == cells[start] {
+            end += 1;
+        }
+        for pi in start..end {
+            let Some(&k) = centre_of.get(&pi) else { continue };
+            if moved[k] == out[k] {
+                continue;
+            }
+            let fan = poly_tris(&polys[pi], Some(moved[k]), pos);
+            let mut ok = true;
+            // The fan against itself (non-neighbouring triangles) and against the cell's others.
+            for a in 0..fan.len() {
+                for b in a + 2..fan.len() {
+                    if (a == 0 && b == fan.len() - 1) || !ok {
+                        continue;
+                    }
+                    ok &= !super::validate::triangles_cross(&fan[a], &fan[b]);
+                }
+            }
+            for pj in start..end {
+                if pj == pi || !ok {
+                    continue;
+                }
+                let other = poly_tris(&polys[pj], centre_of.get(&pj).map(|&kj| out[kj]), pos);
+                ok &= !fan.iter().any(|t| other.iter().any(|o| super::validate::triangles_cross(t, o)));
+            }
+            if ok {
+                out[k] = moved[k];
+            }
+        }
+        start = end;
+    }
+    out
+}
+
 /// Marching cubes over the grown cells, refinement, and removal of small components.
 pub fn extract(g: &GrownField, occ: &mut dyn Occupancy, cfg: &GrowConfig, stats: &mut GrowStats) -> Result<TriMesh, MeshError> {
     let table = cases();
@@ -398,7 +455,13 @@ pub fn extract(g: &GrownField, occ: &mut dyn Occupancy, cfg: &GrowConfig, stats:
         let nn = if len > 0.0 { nn.map(|v| v / len) } else { [0.0; 3] };
         centres.push((pi, c, nn));
     }
-    let centre_pos = refine_centres(&centres, &polys, &cells_of_polys, g, occ, cfg, stats)?;
+    let cells_of_polys = &cells_of_polys;
+    let moved = refine_centres(&centres, &polys, cells_of_polys, g, occ, cfg, stats)?;
+    // A centre moved onto the surface must not make its fan cross the other triangles of its
+    // cell (with a learned, noisy field the bracket can land on another sheet): only such moves
+    // are kept; the rest stay at the loop centroid. Triangles of different cells meet only on
+    // shared faces, so checking within the cell suffices.
+    let centre_pos = accept_centres(&centres, moved, &polys, cells_of_polys, &positions);
     let mut triangles = Vec::new();
     let mut ci_iter = centre_pos.into_iter();
     for poly in &polys {

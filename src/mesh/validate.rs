@@ -479,6 +479,24 @@ fn segment_hits(p: V3, q: V3, a: V3, b: V3, c: V3, tol: f64) -> bool {
     (s1 > tol && s2 > tol && s3 > tol) || (s1 < -tol && s2 < -tol && s3 < -tol)
 }
 
+/// Whether two triangles (as positions) properly cross: an edge of one through the other's
+/// interior. Contacts at shared vertices or edges do not count.
+pub fn triangles_cross(pf: &[V3; 3], pg: &[V3; 3]) -> bool {
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for p in pf.iter().chain(pg) {
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    let size = (0..3).map(|a| hi[a] - lo[a]).fold(0.0, f64::max);
+    let tol = 1e-9 * size * size * size;
+    (0..3).any(|k| {
+        segment_hits(pf[k], pf[(k + 1) % 3], pg[0], pg[1], pg[2], tol) || segment_hits(pg[k], pg[(k + 1) % 3], pf[0], pf[1], pf[2], tol)
+    })
+}
+
 fn faces_intersect(mesh: &TriMesh, f: u32, g: u32) -> bool {
     let tf = mesh.triangles[f as usize];
     let tg = mesh.triangles[g as usize];

@@ -1,7 +1,9 @@
 //! The PPSurf model: network, neighbour searches, weights, inference.
 
 pub mod batch;
+pub mod engine;
 pub mod knn;
 pub mod net;
 pub mod train;
+pub mod trainloop;
 pub mod weights;

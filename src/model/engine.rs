@@ -1,0 +1,128 @@
+//! Inference for one prepared point set (an object or a tile): test-time-augmented latents,
+//! then batched occupancy of query points (values `logit_out − logit_in`, ≥ 0 outside).
+//!
+//! Exact savings (DESIGN.md §4): the decoder's first layer is linear in `cat(z_j, x − p_j)`, so
+//! `W_z·z_j + b` is stored per point once; the averaged attention weights sum to one, so
+//! `fc_value` is applied once per query to the weighted sum (inside `Decoder::forward_from_first`).
+
+use burn::module::Module;
+use burn::tensor::{Device, Int, Tensor, TensorData};
+
+use super::batch::{Knn, decoder_neighbours, encoder_batch, patches, prepare_encoder};
+use super::knn::Rng;
+use super::net::{NetConfig, PpsurfNet};
+
+/// Inference state of one point set in the model frame.
+pub struct Engine {
+    model: PpsurfNet,
+    cfg: NetConfig,
+    points: Vec<[f32; 3]>,
+    tree: Knn,
+    /// `W_z·z_j + b` per point, `[N, L]`.
+    projected: Tensor<2>,
+    device: Device,
+    /// Queries evaluated so far.
+    pub evaluations: u64,
+}
+
+impl Engine {
+    /// Encodes `points` with test-time augmentation: every point is in ≥ `rounds` random
+    /// subsamples; latents are averaged per point.
+    pub fn new(model: &PpsurfNet, cfg: &NetConfig, points: Vec<[f32; 3]>, rounds: usize, seed: u64) -> Engine {
+        let device = Device::flex();
+        let model = model.valid().to_device(&device);
+        let n = points.len();
+        let l = cfg.latent;
+        let mut sum = vec![0f32; n * l];
+        let mut count = vec![0u32; n];
+        let mut rng = Rng(seed);
+        for r in 0..rounds.max(1) as u32 {
+            loop {
+                let mut pool: Vec<u32> = (0..n as u32).filter(|&i| count[i as usize] == r).collect();
+                if pool.is_empty() {
+                    break;
+                }
+                rng.shuffle(&mut pool);
+                pool.truncate(cfg.subsample);
+                while pool.len() < cfg.subsample {
+                    pool.push(rng.below(n) as u32);
+                }
+                // Encoder levels keep the subsample's order at level 0, so row k is pool[k].
+                let sub: Vec<[f32; 3]> = pool.iter().map(|&i| points[i as usize]).collect();
+                let prep = prepare_encoder(sub, cfg, &mut rng);
+                let lat = model.encoder.forward(&encoder_batch(&[&prep], &device));
+                let v: Vec<f32> = lat.into_data().try_to_vec::<f32>().unwrap_or_default();
+                let mut seen = rustc_hash::FxHashSet::default();
+                for (k, &i) in pool.iter().enumerate() {
+                    // A point drawn twice as padding counts once per pass.
+                    if !seen.insert(i) {
+                        continue;
+                    }
+                    let i = i as usize;
+                    for c in 0..l {
+                        sum[i * l + c] += v[k * l + c];
+                    }
+                    count[i] += 1;
+                }
+            }
+        }
+        for i in 0..n {
+            let c = count[i].max(1) as f32;
+            for v in &mut sum[i * l..(i + 1) * l] {
+                *v /= c;
+            }
+        }
+        let latents = Tensor::<2>::from_data(TensorData::new(sum, [n, l]), &device);
+        let w = model.decoder.fc1.weight.val(); // [L + 3, L]
+        let wz = w.slice([0..l, 0..l]);
+        let mut projected = latents.matmul(wz);
+        if let Some(b) = &model.decoder.fc1.bias {
+            projected = projected + b.val().reshape([1, l]);
+        }
+        let tree = Knn::new(&points);
+        Engine { model, cfg: cfg.clone(), points, tree, projected, device, evaluations: 0 }
+    }
+
+    /// Field values at `queries` (model frame): `logit_out − logit_in`, appended to `out` after
+    /// clearing it. Memory is bounded by `batch` queries at a time.
+    pub fn occupancy(&mut self, queries: &[[f32; 3]], out: &mut Vec<f32>, batch: usize) {
+        out.clear();
+        let (kd, kp, l) = (self.cfg.k_decoder, self.cfg.k_patch, self.cfg.latent);
+        let w_off = self.model.decoder.fc1.weight.val().slice([l..l + 3, 0..l]); // [3, L]
+        let mut idx = Vec::new();
+        let mut off = Vec::new();
+        let mut pat = Vec::new();
+        for chunk in queries.chunks(batch.max(1)) {
+            let q = chunk.len();
+            decoder_neighbours(&self.tree, &self.points, chunk, kd, &mut idx, &mut off);
+            patches(&self.tree, &self.points, chunk, kp, &mut pat);
+            let idx_t =
+                Tensor::<1, Int>::from_data(TensorData::new(idx.iter().map(|&i| i as i64).collect::<Vec<_>>(), [q * kd]), &self.device);
+            let off_t = Tensor::<2>::from_data(
+                TensorData::new(off.iter().flat_map(|p| p.iter().copied()).collect::<Vec<_>>(), [q * kd, 3]),
+                &self.device,
+            );
+            let first = (self.projected.clone().select(0, idx_t) + off_t.matmul(w_off.clone())).reshape([q, kd, l]);
+            let global = self.model.decoder.forward_from_first(first);
+            let pat_t = Tensor::<3>::from_data(
+                TensorData::new(pat.iter().flat_map(|p| p.iter().copied()).collect::<Vec<_>>(), [q, kp, 3]),
+                &self.device,
+            );
+            let local = self.model.local.forward(pat_t);
+            let logits = self.model.merge(global, local);
+            let v: Vec<f32> = logits.into_data().try_to_vec::<f32>().unwrap_or_default();
+            out.extend(v.chunks(2).map(|c| c[0] - c[1]));
+            self.evaluations += q as u64;
+        }
+    }
+
+    /// Number of points.
+    pub fn len(&self) -> usize {
+        self.points.len()
+    }
+
+    /// Whether empty.
+    pub fn is_empty(&self) -> bool {
+        self.points.is_empty()
+    }
+}

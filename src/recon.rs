@@ -1,0 +1,124 @@
+//! `recon`: one object, no tiling, normalised as the reference does (bounding-box centre,
+//! largest side × 1.05), region growing on a lattice of `resolution` cells per side, output in
+//! input coordinates. This is the path compared with the paper's tables.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use crate::config::Config;
+use crate::error::{Error, ExitCode, MeshError, ModelError, Result};
+use crate::io::{self, ReadOptions, ply_writer::PlyWriteOptions};
+use crate::mesh::grow::{GrowConfig, reconstruct};
+use crate::mesh::{Lattice, Occupancy, validate::validate};
+use crate::model::engine::Engine;
+use crate::model::weights;
+
+/// The shipped model's path: `models/default.ppsw` next to the executable's crate, or beside
+/// the executable.
+pub fn default_weights() -> Option<PathBuf> {
+    let mut c = vec![Path::new(env!("CARGO_MANIFEST_DIR")).join("models/default.ppsw")];
+    if let Ok(exe) = std::env::current_exe() {
+        if let Some(d) = exe.parent() {
+            c.push(d.join("models/default.ppsw"));
+        }
+    }
+    c.into_iter().find(|p| p.exists())
+}
+
+/// The weights a config selects.
+pub fn weights_path(cfg: &Config) -> Result<PathBuf> {
+    if !cfg.model.weights.is_empty() {
+        return Ok(PathBuf::from(&cfg.model.weights));
+    }
+    default_weights().ok_or_else(|| {
+        Error::Model(ModelError::Other("no shipped model (models/default.ppsw) in this build yet; pass --weights FILE".into()))
+    })
+}
+
+struct EngineField<'a> {
+    engine: &'a mut Engine,
+    batch: usize,
+    buf: Vec<[f32; 3]>,
+}
+
+impl Occupancy for EngineField<'_> {
+    fn eval_batch(&mut self, points: &[[f64; 3]], out: &mut Vec<f32>) -> std::result::Result<(), MeshError> {
+        self.buf.clear();
+        self.buf.extend(points.iter().map(|p| p.map(|c| c as f32)));
+        self.engine.occupancy(&self.buf, out, self.batch);
+        Ok(())
+    }
+}
+
+/// Runs `recon`.
+pub fn run(input: &Path, output: &Path, cfg: &Config) -> Result<ExitCode> {
+    let t0 = Instant::now();
+    let opts = ReadOptions {
+        classes_dropped: cfg.input.classes_dropped.clone(),
+        allow_truncated: cfg.input.allow_truncated,
+        keep_all_records: false,
+    };
+    let (_, batch, stats) = io::read_all(input, &opts)?;
+    if batch.len() < 10 {
+        return Err(io::read_all(input, &opts).err().map(Error::from).unwrap_or_else(|| {
+            Error::Read(crate::error::ReadError::BadData {
+                path: input.to_path_buf(),
+                what: format!("only {} usable points (need at least 10)", batch.len()),
+            })
+        }));
+    }
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for p in &batch.positions {
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    let centre = [0, 1, 2].map(|a| 0.5 * (lo[a] + hi[a]));
+    let scale = (0..3).map(|a| hi[a] - lo[a]).fold(0.0, f64::max).max(1e-12) * 1.05;
+    let model_pts: Vec<[f32; 3]> = batch.positions.iter().map(|p| [0, 1, 2].map(|a| ((p[a] - centre[a]) / scale) as f32)).collect();
+    let wpath = weights_path(cfg)?;
+    let (model, header) = weights::load(&wpath, None, &burn::tensor::Device::flex())?;
+    tracing::info!(points = model_pts.len(), dropped = stats.dropped_class + stats.dropped_withheld + stats.dropped_nonfinite, weights = %wpath.display(), profile = %header.profile, "encoding");
+    let mut engine = Engine::new(&model, &header.net, model_pts.clone(), cfg.model.tta_rounds as usize, cfg.model.seed);
+    let t_enc = t0.elapsed().as_secs_f64();
+    let res = cfg.mesh.resolution as i64;
+    let h = 1.0 / res as f64;
+    let lattice = Lattice { origin: [-0.5; 3], h };
+    let gcfg = GrowConfig {
+        refine_iterations: cfg.mesh.refine_iterations,
+        min_component_faces: cfg.mesh.min_component_faces,
+        batch_queries: cfg.mesh.batch_queries as usize,
+        max_evaluations: 50_000_000,
+        domain: Some(([0; 3], [res; 3])),
+    };
+    let seeds: Vec<[f64; 3]> = model_pts.iter().map(|p| p.map(f64::from)).collect();
+    let mut field = EngineField { engine: &mut engine, batch: cfg.mesh.batch_queries as usize, buf: Vec::new() };
+    let (mut mesh, gs) = reconstruct(lattice, &seeds, &mut field, &gcfg)?;
+    for p in &mut mesh.positions {
+        *p = [0, 1, 2].map(|a| p[a] * scale + centre[a]);
+    }
+    let report = validate(&mesh);
+    tracing::info!(
+        lattice_evaluations = gs.lattice_evaluations,
+        refine_evaluations = gs.refine_evaluations,
+        faces = mesh.triangles.len(),
+        encode_secs = t_enc,
+        total_secs = t0.elapsed().as_secs_f64(),
+        "meshed"
+    );
+    if !report.is_valid() {
+        if !cfg.mesh.allow_open {
+            return Err(MeshError::Invalid { summary: report.failures() }.into());
+        }
+        tracing::warn!("mesh fails validation, written anyway (--allow-open): {}", report.failures());
+    }
+    let opts = PlyWriteOptions {
+        double_coordinates: cfg.output.double_coordinates,
+        offset: if cfg.output.double_coordinates { [0.0; 3] } else { centre },
+        ..Default::default()
+    };
+    mesh.write_ply(output, opts)?;
+    Ok(ExitCode::Ok)
+}

@@ -1,0 +1,112 @@
+//! Training data generated with exact ground truth: procedural solids, a virtual scanner and
+//! training samples (normalised cloud, labelled queries).
+
+pub mod scanner;
+pub mod shapes;
+
+use crate::model::batch::Sample;
+use crate::model::knn::{Rng, mix_seed};
+use scanner::{ScanConfig, scan};
+use shapes::{Solid, random_rotation, random_shape};
+
+/// Near-surface query band (reference §2: (1 + 5) / 256).
+pub const NEAR_BAND: f64 = 0.0234;
+
+/// A generated training sample and the solid it came from (normalised frame).
+pub struct Generated {
+    /// The sample (cloud, queries, labels).
+    pub sample: Sample,
+    /// Points in the cloud before subsampling.
+    pub num_points: usize,
+}
+
+/// Normalised solid: `sdf(p) = inner.sdf(p · scale + centre) / scale`.
+struct Normalised<'a> {
+    inner: &'a Solid,
+    centre: [f64; 3],
+    scale: f64,
+}
+
+impl Normalised<'_> {
+    fn sdf(&self, p: [f64; 3]) -> f64 {
+        self.inner.sdf([p[0] * self.scale + self.centre[0], p[1] * self.scale + self.centre[1], p[2] * self.scale + self.centre[2]])
+            / self.scale
+    }
+}
+
+/// The sample for `index` of a run with `seed` (depends on nothing else).
+pub fn generate(seed: u64, index: u64, scan_cfg: &ScanConfig, num_queries: usize) -> Generated {
+    let mut rng = Rng(mix_seed(seed, index));
+    let mut solid = random_shape(&mut rng);
+    let (mut noisy, mut clean) = scan(&solid, 0.9, scan_cfg, &mut rng);
+    if clean.len() < 200 {
+        // A shape that the scans barely saw (tiny or thin): use a sphere instead.
+        solid = Solid::Sphere { r: 0.3 };
+        let s = scan(&solid, 0.9, scan_cfg, &mut rng);
+        noisy = s.0;
+        clean = s.1;
+    }
+    // Normalise by the clean hits' bounding box: centre, largest side = 1 (as the P2S data).
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for p in &clean {
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    let centre = [0, 1, 2].map(|a| 0.5 * (lo[a] + hi[a]));
+    let scale = (0..3).map(|a| hi[a] - lo[a]).fold(1e-9, f64::max);
+    let ns = Normalised { inner: &solid, centre, scale };
+    let to_model = |p: &[f64; 3]| [0, 1, 2].map(|a| ((p[a] - centre[a]) / scale) as f32);
+    let points: Vec<[f32; 3]> = noisy.iter().map(to_model).collect();
+    // Queries: half uniform in the cube, half within ±NEAR_BAND of the surface.
+    let mut queries = Vec::with_capacity(num_queries);
+    let half = num_queries / 2;
+    for _ in 0..half {
+        queries.push([rng.f64() - 0.5, rng.f64() - 0.5, rng.f64() - 0.5]);
+    }
+    let clean_m: Vec<[f64; 3]> = clean.iter().map(|p| [0, 1, 2].map(|a| (p[a] - centre[a]) / scale)).collect();
+    let mut tries = 0;
+    while queries.len() < num_queries && tries < 50 * num_queries {
+        tries += 1;
+        // Surface samples: random clean hits jittered, projected back onto the surface.
+        let base = clean_m[rng.below(clean_m.len())];
+        let mut p = [0, 1, 2].map(|a| base[a] + (rng.f64() - 0.5) * 0.05);
+        for _ in 0..4 {
+            let d = ns.sdf(p);
+            let n = normal(&ns, p);
+            p = [p[0] - d * n[0], p[1] - d * n[1], p[2] - d * n[2]];
+        }
+        if ns.sdf(p).abs() > 1e-4 {
+            continue;
+        }
+        let n = normal(&ns, p);
+        let off = (2.0 * rng.f64() - 1.0) * NEAR_BAND;
+        queries.push([p[0] + off * n[0], p[1] + off * n[1], p[2] + off * n[2]]);
+    }
+    while queries.len() < num_queries {
+        queries.push([rng.f64() - 0.5, rng.f64() - 0.5, rng.f64() - 0.5]);
+    }
+    let labels = queries.iter().map(|&q| u8::from(ns.sdf(q) < 0.0)).collect();
+    // One random rotation for cloud, queries (and so patches) alike.
+    let rot = random_rotation(&mut rng);
+    let rotf = |p: [f64; 3]| shapes::mul(&rot, p);
+    let points: Vec<[f32; 3]> = points.iter().map(|p| rotf(p.map(f64::from)).map(|c| c as f32)).collect();
+    let queries: Vec<[f32; 3]> = queries.iter().map(|&q| rotf(q).map(|c| c as f32)).collect();
+    let num_points = points.len();
+    Generated { sample: Sample { points, queries, labels }, num_points }
+}
+
+fn normal(s: &Normalised<'_>, p: [f64; 3]) -> [f64; 3] {
+    let e = 1e-5;
+    let g: [f64; 3] = std::array::from_fn(|a| {
+        let mut q1 = p;
+        let mut q0 = p;
+        q1[a] += e;
+        q0[a] -= e;
+        s.sdf(q1) - s.sdf(q0)
+    });
+    let l = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt().max(1e-300);
+    g.map(|v| v / l)
+}
