@@ -205,3 +205,12 @@ fn pipeline_toml_documents_exactly_the_defaults() {
         assert!(line.contains('#'), "setting without a comment: {line}");
     }
 }
+
+// See: the las_header fuzz target found an EVLR length of ~1 TB that made the las crate try
+// to allocate it (an abort, not a panic). Such files must be rejected as bad data.
+#[test]
+fn regression_fuzz_las_huge_evlr() {
+    let bytes = include_bytes!("fixtures/regression_fuzz_las_huge_evlr.bin");
+    let e = ppsurf_stream::io::las::parse_header_bytes(bytes).unwrap_err();
+    assert_eq!(e.exit_code(), ExitCode::DataErr, "{e}");
+}

@@ -143,8 +143,12 @@ pub fn decode_records(bytes: &[u8], layout: RecordLayout, t: Transforms, opts: &
 /// Reads header, VLRs and CRS facts common to LAS and LAZ.
 fn read_header<R: Read + Seek>(path: &Path, file: &mut R) -> Result<(las::Header, las::raw::Header, SourceInfo), ReadError> {
     let bad = |e: las::Error| ReadError::bad(path, format!("invalid LAS header: {e}"));
+    let io = |source| ReadError::Io { path: path.to_path_buf(), source };
+    let file_len = file.seek(SeekFrom::End(0)).map_err(io)?;
+    file.seek(SeekFrom::Start(0)).map_err(io)?;
     let raw = las::raw::Header::read_from(BufReader::new(&mut *file)).map_err(bad)?;
-    file.seek(SeekFrom::Start(0)).map_err(|source| ReadError::Io { path: path.to_path_buf(), source })?;
+    check_record_sizes(path, file, &raw, file_len)?;
+    file.seek(SeekFrom::Start(0)).map_err(io)?;
     let header = las::Header::new(BufReader::new(&mut *file)).map_err(bad)?;
     for (axis, s) in ["x", "y", "z"].iter().zip([raw.x_scale_factor, raw.y_scale_factor, raw.z_scale_factor]) {
         if !(s.is_finite() && s > 0.0) {
@@ -193,6 +197,44 @@ fn read_header<R: Read + Seek>(path: &Path, file: &mut R) -> Result<(las::Header
         attributes,
     };
     Ok((header, raw, info))
+}
+
+/// Checks every VLR and EVLR fits in the file before the `las` crate reads them: a corrupt
+/// length field would otherwise make it allocate up to 2⁶⁴ bytes, which aborts the process
+/// (found by the fuzzer).
+fn check_record_sizes<R: Read + Seek>(path: &Path, file: &mut R, raw: &las::raw::Header, file_len: u64) -> Result<(), ReadError> {
+    let io = |source| ReadError::Io { path: path.to_path_buf(), source };
+    let mut pos = u64::from(raw.header_size);
+    for i in 0..raw.number_of_variable_length_records {
+        let mut h = [0u8; 54];
+        if pos + 54 > file_len {
+            return Err(ReadError::bad(path, format!("VLR {i} header at byte {pos} is past the end of the file ({file_len} bytes)")));
+        }
+        file.seek(SeekFrom::Start(pos)).map_err(io)?;
+        file.read_exact(&mut h).map_err(io)?;
+        let len = u64::from(u16::from_le_bytes([h[52], h[53]]));
+        pos += 54 + len;
+        if pos > file_len {
+            return Err(ReadError::bad(path, format!("VLR {i} ({len} bytes) runs past the end of the file ({file_len} bytes)")));
+        }
+    }
+    if let Some(e) = raw.evlr {
+        let mut pos = e.start_of_first_evlr;
+        for i in 0..e.number_of_evlrs {
+            let mut h = [0u8; 60];
+            if pos.checked_add(60).is_none_or(|end| end > file_len) {
+                return Err(ReadError::bad(path, format!("EVLR {i} header at byte {pos} is past the end of the file ({file_len} bytes)")));
+            }
+            file.seek(SeekFrom::Start(pos)).map_err(io)?;
+            file.read_exact(&mut h).map_err(io)?;
+            let len = u64::from_le_bytes(h[52..60].try_into().unwrap_or([0xff; 8]));
+            match pos.checked_add(60).and_then(|p| p.checked_add(len)) {
+                Some(end) if end <= file_len => pos = end,
+                _ => return Err(ReadError::bad(path, format!("EVLR {i} ({len} bytes) runs past the end of the file ({file_len} bytes)"))),
+            }
+        }
+    }
+    Ok(())
 }
 
 /// Parses a LAS header, its VLRs and the record layout from bytes (the fuzz entry point).

@@ -83,6 +83,19 @@ impl NetConfig {
         match name {
             "paper" => Some(NetConfig::paper()),
             "cpu" => Some(NetConfig::cpu()),
+            // For tests of the training machinery only.
+            "tiny" => Some(NetConfig {
+                hidden: 8,
+                levels: 3,
+                latent: 16,
+                k_conv: 8,
+                k_decoder: 8,
+                heads: 4,
+                k_patch: 12,
+                local_width: 8,
+                subsample: 500,
+                ..NetConfig::cpu()
+            }),
             _ => None,
         }
     }

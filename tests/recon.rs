@@ -1,0 +1,64 @@
+//! `recon` end to end with a weights file the test writes (untrained tiny network): the run
+//! either writes a mesh that passes the validator (exit 0) or refuses with exit 70 and writes
+//! nothing; a missing weights file is a clear error.
+
+use std::process::Command;
+
+use burn::tensor::Device;
+use ppsurf_stream::model::net::{NetConfig, PpsurfNet};
+use ppsurf_stream::model::weights::{WeightsHeader, save};
+
+#[test]
+fn recon_writes_only_validated_meshes() {
+    let dir = tempfile::tempdir().unwrap();
+    let w = dir.path().join("tiny.ppsw");
+    let cfg = NetConfig::by_name("tiny").unwrap();
+    save(
+        &w,
+        &PpsurfNet::new(&cfg, &Device::flex()),
+        WeightsHeader { format_version: 0, profile: "tiny".into(), net: cfg, parameters: 0, note: String::new() },
+    )
+    .unwrap();
+    let pts = dir.path().join("s.xyz");
+    let mut text = String::new();
+    for i in 0..3000 {
+        let z = 1.0 - 2.0 * (i as f64 + 0.5) / 3000.0;
+        let r = (1.0 - z * z).sqrt();
+        let phi = i as f64 * 2.399_963;
+        text += &format!("{} {} {}\n", 100.0 + r * phi.cos(), 200.0 + r * phi.sin(), 5.0 + z);
+    }
+    std::fs::write(&pts, text).unwrap();
+    let out = dir.path().join("m.ply");
+    let o = Command::new(env!("CARGO_BIN_EXE_ppsurf-stream"))
+        .arg("recon")
+        .arg(&pts)
+        .arg("-o")
+        .arg(&out)
+        .arg("--weights")
+        .arg(&w)
+        .args(["--resolution", "24"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    match o.status.code() {
+        Some(0) => {
+            let m = ppsurf_stream::mesh::meshio::read_mesh(&out).unwrap();
+            let r = ppsurf_stream::mesh::validate::validate(&m);
+            assert!(r.is_valid(), "{}", r.failures());
+            // Output is in input coordinates.
+            assert!(m.positions.iter().all(|p| (p[0] - 100.0).abs() < 1.2 && (p[2] - 5.0).abs() < 1.2));
+        }
+        Some(70) => assert!(!out.exists(), "an invalid mesh was written: {err}"),
+        c => panic!("unexpected exit {c:?}: {err}"),
+    }
+    let o = Command::new(env!("CARGO_BIN_EXE_ppsurf-stream"))
+        .arg("recon")
+        .arg(&pts)
+        .arg("-o")
+        .arg(&out)
+        .arg("--weights")
+        .arg(dir.path().join("none.ppsw"))
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(65), "{}", String::from_utf8_lossy(&o.stderr));
+}
