@@ -17,10 +17,8 @@ use crate::model::weights;
 /// the executable.
 pub fn default_weights() -> Option<PathBuf> {
     let mut c = vec![Path::new(env!("CARGO_MANIFEST_DIR")).join("models/default.ppsw")];
-    if let Ok(exe) = std::env::current_exe() {
-        if let Some(d) = exe.parent() {
-            c.push(d.join("models/default.ppsw"));
-        }
+    if let Some(d) = std::env::current_exe().ok().as_deref().and_then(Path::parent) {
+        c.push(d.join("models/default.ppsw"));
     }
     c.into_iter().find(|p| p.exists())
 }

@@ -10,7 +10,10 @@ use ppsurf_stream::model::knn::Rng;
 use ppsurf_stream::model::net::NetConfig;
 use ppsurf_stream::model::train::{Branches, Trainer};
 
-fn abc_shape() -> Option<(Vec<[f32; 3]>, Vec<[f32; 3]>, Vec<u8>)> {
+/// Cloud, queries, labels.
+type Shape = (Vec<[f32; 3]>, Vec<[f32; 3]>, Vec<u8>);
+
+fn abc_shape() -> Option<Shape> {
     let data = common::shared_data("small_profile_overfits_one_shape")?;
     let name = "00010009_d97409455fa543b3a224250f_trimesh_000";
     let d = data.join("abc_minimal");
@@ -22,7 +25,7 @@ fn abc_shape() -> Option<(Vec<[f32; 3]>, Vec<[f32; 3]>, Vec<u8>)> {
     Some((points, queries, dist.iter().map(|&d| u8::from(d > 0.0)).collect()))
 }
 
-fn sphere_shape() -> (Vec<[f32; 3]>, Vec<[f32; 3]>, Vec<u8>) {
+fn sphere_shape() -> Shape {
     let mut rng = Rng(7);
     let mut points = Vec::new();
     while points.len() < 20_000 {

@@ -128,14 +128,12 @@ fn corrupted_variants_never_panic() {
                 let opts = ReadOptions { allow_truncated: allow, keep_all_records: true, ..Default::default() };
                 let r = std::panic::catch_unwind(|| io::read_all(&p, &opts).map(|(_, b, _)| b));
                 let r = r.unwrap_or_else(|_| panic!("{} [{what}] allow_truncated={allow}: panicked", src.display()));
-                if let Ok(b) = r {
-                    if truncation {
-                        // A truncated file yields a prefix of the intact points (text formats may
-                        // lose precision on the last, cut line, so compare all but the last).
-                        assert!(b.len() <= intact.len(), "{} [{what}]: {} > {}", src.display(), b.len(), intact.len());
-                        let k = b.len().saturating_sub(1);
-                        assert_eq!(&b.positions[..k], &intact.positions[..k], "{} [{what}]: not a prefix", src.display());
-                    }
+                if let (Ok(b), true) = (r, truncation) {
+                    // A truncated file yields a prefix of the intact points (text formats may
+                    // lose precision on the last, cut line, so compare all but the last).
+                    assert!(b.len() <= intact.len(), "{} [{what}]: {} > {}", src.display(), b.len(), intact.len());
+                    let k = b.len().saturating_sub(1);
+                    assert_eq!(&b.positions[..k], &intact.positions[..k], "{} [{what}]: not a prefix", src.display());
                 }
                 total += 1;
             }

@@ -4,6 +4,10 @@
 use ppsurf_stream::synth::scanner::ScanConfig;
 use ppsurf_stream::synth::{NEAR_BAND, generate};
 
+/// Near-surface queries lie within the band of the surface: their labels flip under a small
+/// move along some axis far more often than uniform ones.
+const _: () = assert!(NEAR_BAND > 0.02 && NEAR_BAND < 0.025);
+
 #[test]
 fn samples_are_deterministic_and_labelled() {
     let cfg = ScanConfig { scans: (3, 5), ..ScanConfig::default() };
@@ -21,5 +25,4 @@ fn samples_are_deterministic_and_labelled() {
     }
     let c = generate(8, 0, &cfg, 500);
     assert_ne!(c.sample.points, generate(7, 0, &cfg, 500).sample.points);
-    assert!(NEAR_BAND > 0.02 && NEAR_BAND < 0.025);
 }

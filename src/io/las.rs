@@ -212,7 +212,7 @@ fn check_record_sizes<R: Read + Seek>(path: &Path, file: &mut R, raw: &las::raw:
         }
         file.seek(SeekFrom::Start(pos)).map_err(io)?;
         file.read_exact(&mut h).map_err(io)?;
-        let len = u64::from(u16::from_le_bytes([h[52], h[53]]));
+        let len = u64::from(u16::from_le_bytes([h[20], h[21]]));
         pos += 54 + len;
         if pos > file_len {
             return Err(ReadError::bad(path, format!("VLR {i} ({len} bytes) runs past the end of the file ({file_len} bytes)")));
@@ -227,7 +227,7 @@ fn check_record_sizes<R: Read + Seek>(path: &Path, file: &mut R, raw: &las::raw:
             }
             file.seek(SeekFrom::Start(pos)).map_err(io)?;
             file.read_exact(&mut h).map_err(io)?;
-            let len = u64::from_le_bytes(h[52..60].try_into().unwrap_or([0xff; 8]));
+            let len = u64::from_le_bytes(h[20..28].try_into().unwrap_or([0xff; 8]));
             match pos.checked_add(60).and_then(|p| p.checked_add(len)) {
                 Some(end) if end <= file_len => pos = end,
                 _ => return Err(ReadError::bad(path, format!("EVLR {i} ({len} bytes) runs past the end of the file ({file_len} bytes)"))),

@@ -33,7 +33,7 @@ impl Knn {
         out.par_chunks_mut(k).zip(queries.par_iter()).for_each(|(row, q)| {
             let res = self.tree.query(q).nearest_n::<SquaredEuclidean<f32>>(NonZero::new(kk).expect("k > 0")).execute();
             for (j, r) in res.iter().enumerate() {
-                row[j] = r.item as u32;
+                row[j] = r.item;
             }
             let last = row[kk - 1];
             for v in row.iter_mut().skip(kk) {

@@ -81,8 +81,11 @@ pub fn save(path: &Path, model: &PpsurfNet, mut header: WeightsHeader) -> Result
     })
 }
 
-/// Reads only the header.
-pub fn read_header(path: &Path) -> Result<(WeightsHeader, Vec<(String, Vec<usize>)>, usize), ModelError> {
+/// Tensor names and shapes, in module order.
+pub type ShapeTable = Vec<(String, Vec<usize>)>;
+
+/// Reads only the header: what the file says, its shape table, and where the record starts.
+pub fn read_header(path: &Path) -> Result<(WeightsHeader, ShapeTable, usize), ModelError> {
     let bytes = std::fs::read(path).map_err(|e| rd(path, e.to_string()))?;
     if bytes.len() < 12 || &bytes[..8] != MAGIC {
         return Err(rd(path, "not a ppsurf-stream weights file (bad magic)"));
