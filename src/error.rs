@@ -269,6 +269,8 @@ impl Error {
         match self {
             Error::Read(e) => e.exit_code(),
             Error::Write(e) => e.exit_code(),
+            // A capability this build does not have yet is not the user's mistake.
+            Error::Config(ConfigError::Unsupported(_)) => ExitCode::Software,
             Error::Config(_) => ExitCode::Usage,
             Error::Mesh(MeshError::Read { .. }) => ExitCode::DataErr,
             Error::Mesh(_) => ExitCode::Software,

@@ -169,7 +169,8 @@ fn run_is_not_faked() {
     std::fs::write(&p, "1 2 3\n").unwrap();
     let out_path = dir.path().join("out.ply");
     let out = bin().arg(&p).arg("-o").arg(&out_path).output().unwrap();
-    assert_ne!(out.status.code(), Some(0));
+    assert_eq!(out.status.code(), Some(70));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("not implemented"));
     assert!(!out_path.exists());
 }
 
