@@ -69,6 +69,7 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
             }
             recon(&args.input, &args.output, &cfg)
         }
+        Some(Command::Eval(args)) => eval(args),
         Some(Command::Train(args)) => {
             if cli.global.dump_config {
                 return dump(&cfg);
@@ -164,5 +165,26 @@ fn recon(input: &std::path::Path, output: &std::path::Path, cfg: &Config) -> Res
 
 #[cfg(not(feature = "model"))]
 fn recon(_i: &std::path::Path, _o: &std::path::Path, _cfg: &Config) -> Result<ExitCode> {
+    Err(Error::Config(ConfigError::Unsupported("this build has no model (feature `model` off)".into())))
+}
+
+#[cfg(feature = "model")]
+fn eval(args: &crate::cli::EvalArgs) -> Result<ExitCode> {
+    let rec = crate::mesh::meshio::read_mesh(&args.rec)?;
+    let gt = crate::mesh::meshio::read_mesh(&args.gt)?;
+    let m = crate::eval::evaluate(&rec, &gt, args.samples);
+    if args.json {
+        println!("{}", serde_json::to_string(&m).unwrap_or_default());
+    } else {
+        println!(
+            "chamfer x100 {:.4}  IoU {:.4}  F1 {:.4}  normal error {:.4} rad  closed {}  manifold {}  components {}  genus {:?}",
+            m.chamfer_x100, m.iou, m.f1, m.normal_error, m.closed, m.manifold, m.components, m.genus
+        );
+    }
+    Ok(ExitCode::Ok)
+}
+
+#[cfg(not(feature = "model"))]
+fn eval(_args: &crate::cli::EvalArgs) -> Result<ExitCode> {
     Err(Error::Config(ConfigError::Unsupported("this build has no model (feature `model` off)".into())))
 }

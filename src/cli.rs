@@ -69,6 +69,25 @@ pub enum Command {
     Train(TrainArgs),
     /// Single-object reconstruction (no tiling), normalised as the reference does.
     Recon(ReconArgs),
+    /// The paper's metrics of a reconstruction against a ground-truth mesh.
+    Eval(EvalArgs),
+}
+
+/// `eval` arguments.
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    /// Reconstructed mesh.
+    #[arg(value_name = "REC")]
+    pub rec: PathBuf,
+    /// Ground-truth mesh.
+    #[arg(value_name = "GT")]
+    pub gt: PathBuf,
+    /// Samples per mesh and volume points (100,000 in the paper).
+    #[arg(long, default_value_t = 100_000)]
+    pub samples: usize,
+    /// JSON on stdout.
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// `recon` arguments.

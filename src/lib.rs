@@ -14,6 +14,8 @@ pub mod app;
 pub mod cli;
 pub mod config;
 pub mod error;
+#[cfg(feature = "model")]
+pub mod eval;
 pub mod info;
 pub mod io;
 pub mod logging;

@@ -563,3 +563,61 @@ pub fn run_cli(path: &Path, json: bool) -> Result<ExitCode, Error> {
     }
     if r.is_valid() { Ok(ExitCode::Ok) } else { Err(MeshError::Invalid { summary: r.failures() }.into()) }
 }
+
+/// Robust inside test against a closed mesh: the majority of ray-parity votes along three
+/// skewed directions, accelerated by the BVH.
+pub struct InsideTester<'a> {
+    mesh: &'a TriMesh,
+    bvh: Bvh,
+}
+
+impl<'a> InsideTester<'a> {
+    /// Builds the hierarchy.
+    pub fn new(mesh: &'a TriMesh) -> Self {
+        let boxes: Vec<(V3, V3)> = (0..mesh.triangles.len() as u32).map(|f| tri_box(mesh, f)).collect();
+        InsideTester { mesh, bvh: Bvh::build(mesh, &boxes) }
+    }
+
+    fn parity(&self, o: V3, d: V3, stack: &mut Vec<u32>) -> bool {
+        let mut hits = 0u32;
+        stack.clear();
+        if self.bvh.nodes.is_empty() {
+            return false;
+        }
+        stack.push(0);
+        let inv = d.map(|c| 1.0 / c);
+        while let Some(i) = stack.pop() {
+            let n = &self.bvh.nodes[i as usize];
+            // Slab test for t ≥ 0.
+            let mut t0 = 0.0f64;
+            let mut t1 = f64::INFINITY;
+            for a in 0..3 {
+                let (ta, tb) = ((n.lo[a] - o[a]) * inv[a], (n.hi[a] - o[a]) * inv[a]);
+                t0 = t0.max(ta.min(tb));
+                t1 = t1.min(ta.max(tb));
+            }
+            if t0 > t1 {
+                continue;
+            }
+            if n.leaf {
+                for &f in &self.bvh.order[n.a as usize..(n.a + n.b) as usize] {
+                    let [a, b, c] = self.mesh.triangles[f as usize].map(|v| self.mesh.positions[v as usize]);
+                    if ray_hits(o, d, a, b, c) {
+                        hits += 1;
+                    }
+                }
+            } else {
+                stack.push(n.a);
+                stack.push(n.b);
+            }
+        }
+        hits % 2 == 1
+    }
+
+    /// Whether `p` is inside (2 of 3 ray votes).
+    pub fn inside(&self, p: V3) -> bool {
+        let mut stack = Vec::new();
+        let dirs = [[1.0, 0.000_123_7, 0.000_071_3], [0.000_091_1, 1.0, 0.000_057_9], [0.000_063_1, 0.000_113_3, 1.0]];
+        dirs.iter().filter(|&&d| self.parity(p, d, &mut stack)).count() >= 2
+    }
+}
