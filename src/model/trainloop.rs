@@ -81,18 +81,23 @@ pub fn load_validation(dir: &Path) -> Result<Vec<Sample>, Error> {
 
 struct Paths {
     progress: PathBuf,
-    model: PathBuf,
-    optim: PathBuf,
     log: PathBuf,
 }
 
 fn paths(dir: &Path) -> Paths {
-    Paths {
-        progress: dir.join("progress.json"),
-        model: dir.join("model.ppsw"),
-        optim: dir.join("optim.bpk.zst"),
-        log: dir.join("log.jsonl"),
+    Paths { progress: dir.join("progress.json"), log: dir.join("log.jsonl") }
+}
+
+/// Weights and optimiser files of the checkpoint at `step`. They carry the step in their names
+/// and `progress.json`, written last and atomically, names the step: a kill in the middle of a
+/// checkpoint leaves the previous one intact. (`model.ppsw` / `optim.bpk.zst` without a step
+/// are read for checkpoints made before this layout.)
+fn step_files(dir: &Path, step: u64) -> (PathBuf, PathBuf) {
+    let (m, o) = (dir.join(format!("model-{step:07}.ppsw")), dir.join(format!("optim-{step:07}.bpk.zst")));
+    if !m.exists() && dir.join("model.ppsw").exists() && !o.exists() {
+        return (dir.join("model.ppsw"), dir.join("optim.bpk.zst"));
     }
+    (m, o)
 }
 
 fn atomic_write(path: &Path, bytes: &[u8]) -> Result<(), Error> {
@@ -109,6 +114,7 @@ fn atomic_write(path: &Path, bytes: &[u8]) -> Result<(), Error> {
 
 fn checkpoint(t: &Trainer, cfg: &TrainConfig, dir: &Path, step: u64, secs: f64) -> Result<(), Error> {
     let p = paths(dir);
+    let (model_path, optim_path) = (dir.join(format!("model-{step:07}.ppsw")), dir.join(format!("optim-{step:07}.bpk.zst")));
     // Merge pending running-statistics updates into the shared state first, so the saved
     // record equals what the next step would read.
     let _ = t.model.valid();
@@ -119,11 +125,22 @@ fn checkpoint(t: &Trainer, cfg: &TrainConfig, dir: &Path, step: u64, secs: f64) 
         parameters: 0,
         note: format!("checkpoint at step {step}"),
     };
-    weights::save(&p.model, &t.model, header)?;
-    let optim = t.optim.into_bytes().map_err(|e| io_err(&p.optim, e))?;
-    atomic_write(&p.optim, &zstd::encode_all(&optim[..], 3).map_err(|e| io_err(&p.optim, e))?)?;
+    weights::save(&model_path, &t.model, header)?;
+    let optim = t.optim.into_bytes().map_err(|e| io_err(&optim_path, e))?;
+    atomic_write(&optim_path, &zstd::encode_all(&optim[..], 3).map_err(|e| io_err(&optim_path, e))?)?;
     let prog = Progress { step, train_secs: secs, config: cfg.clone() };
-    atomic_write(&p.progress, serde_json::to_string_pretty(&prog).unwrap_or_default().as_bytes())
+    atomic_write(&p.progress, serde_json::to_string_pretty(&prog).unwrap_or_default().as_bytes())?;
+    // Older checkpoints are now superseded.
+    let keep = [model_path.file_name().map(|n| n.to_os_string()), optim_path.file_name().map(|n| n.to_os_string())];
+    for e in std::fs::read_dir(dir).map_err(|e| io_err(dir, e))?.flatten() {
+        let name = e.file_name();
+        let s = name.to_string_lossy();
+        let stale = (s.starts_with("model") && s.ends_with(".ppsw")) || (s.starts_with("optim") && s.ends_with(".bpk.zst"));
+        if stale && !keep.iter().any(|k| k.as_deref() == Some(name.as_os_str())) {
+            let _ = std::fs::remove_file(e.path());
+        }
+    }
+    Ok(())
 }
 
 /// Runs (or resumes) training; returns the final log line.
@@ -150,10 +167,12 @@ pub fn run(cfg: &TrainConfig, max_steps_this_run: Option<u64>) -> Result<Option<
             }
             .into());
         }
-        let (model, _) = weights::load(&p.model, Some(&net), &trainer.device)?;
+        let (model_path, optim_path) = step_files(&dir, prog.step);
+        let (model, _) = weights::load(&model_path, Some(&net), &trainer.device)?;
         trainer.model = model;
-        let raw = zstd::decode_all(&std::fs::read(&p.optim).map_err(|e| io_err(&p.optim, e))?[..]).map_err(|e| io_err(&p.optim, e))?;
-        trainer.optim = super::train::adamw().from_bytes(Bytes::from_bytes_vec(raw)).map_err(|e| io_err(&p.optim, e))?;
+        let raw =
+            zstd::decode_all(&std::fs::read(&optim_path).map_err(|e| io_err(&optim_path, e))?[..]).map_err(|e| io_err(&optim_path, e))?;
+        trainer.optim = super::train::adamw().from_bytes(Bytes::from_bytes_vec(raw)).map_err(|e| io_err(&optim_path, e))?;
         start = prog.step;
         secs0 = prog.train_secs;
         tracing::info!(step = start, "resumed from checkpoint {}", dir.display());
