@@ -48,6 +48,27 @@ fn empty_missing_directory_and_wrong_magic() {
 }
 
 #[test]
+fn unreadable_paths_fifo_and_not_a_directory() {
+    let dir = tempfile::tempdir().unwrap();
+    let f = dir.path().join("plain.las");
+    std::fs::write(&f, b"LASF").unwrap();
+    // A path through a regular file cannot be opened (ENOTDIR), even as root.
+    let (code, _, err) = info(&f.join("inner.las"), &[]);
+    assert_eq!(code, 66, "{err}");
+    assert!(err.contains("inner.las"), "{err}");
+    // A FIFO would block a reader forever: refused up front.
+    let fifo = dir.path().join("pipe.las");
+    let made = Command::new("mkfifo").arg(&fifo).status().map(|s| s.success()).unwrap_or(false);
+    if made {
+        let (code, _, err) = info(&fifo, &[]);
+        assert_eq!(code, 66, "{err}");
+        assert!(err.contains("not a regular file"), "{err}");
+    } else {
+        eprintln!("NOTICE: mkfifo unavailable; FIFO case skipped");
+    }
+}
+
+#[test]
 fn las_header_count_mismatch_and_truncation() {
     let dir = tempfile::tempdir().unwrap();
     let pts = points(1000, 5);
