@@ -70,6 +70,7 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
             recon(&args.input, &args.output, &cfg)
         }
         Some(Command::Eval(args)) => eval(args),
+        Some(Command::Scan(args)) => scan(args),
         Some(Command::Train(args)) => {
             if cli.global.dump_config {
                 return dump(&cfg);
@@ -186,5 +187,29 @@ fn eval(args: &crate::cli::EvalArgs) -> Result<ExitCode> {
 
 #[cfg(not(feature = "model"))]
 fn eval(_args: &crate::cli::EvalArgs) -> Result<ExitCode> {
+    Err(Error::Config(ConfigError::Unsupported("this build has no model (feature `model` off)".into())))
+}
+
+#[cfg(feature = "model")]
+fn scan(args: &crate::cli::ScanArgs) -> Result<ExitCode> {
+    use crate::io::ply_writer::{PlyMeshWriter, PlyWriteOptions};
+    let cfg = crate::synth::variant(&args.variant)
+        .ok_or_else(|| usage("--variant", format!("unknown variant {:?} (none, med, high, sparse, dense)", args.variant)))?;
+    let mesh = crate::mesh::meshio::read_mesh(&args.mesh)?;
+    let (pts, norm) = crate::synth::scan_mesh(&mesh, &cfg, args.seed);
+    let mut w = PlyMeshWriter::create(&args.output, PlyWriteOptions { double_coordinates: true, ..Default::default() })?;
+    for p in &pts {
+        w.push_vertex(*p, None)?;
+    }
+    w.finish()?;
+    if let Some(m) = &args.normalized_mesh {
+        norm.write_ply(m, PlyWriteOptions { double_coordinates: true, ..Default::default() })?;
+    }
+    tracing::info!(points = pts.len(), variant = %args.variant, "scanned {}", args.mesh.display());
+    Ok(ExitCode::Ok)
+}
+
+#[cfg(not(feature = "model"))]
+fn scan(_args: &crate::cli::ScanArgs) -> Result<ExitCode> {
     Err(Error::Config(ConfigError::Unsupported("this build has no model (feature `model` off)".into())))
 }

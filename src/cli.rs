@@ -71,6 +71,28 @@ pub enum Command {
     Recon(ReconArgs),
     /// The paper's metrics of a reconstruction against a ground-truth mesh.
     Eval(EvalArgs),
+    /// Virtual time-of-flight scan of a mesh (normalised to the unit cube first).
+    Scan(ScanArgs),
+}
+
+/// `scan` arguments.
+#[derive(Debug, Args)]
+pub struct ScanArgs {
+    /// Mesh to scan (PLY, OBJ, OFF).
+    #[arg(value_name = "MESH")]
+    pub mesh: PathBuf,
+    /// Output points (binary PLY, normalised frame).
+    #[arg(short, long, value_name = "POINTS")]
+    pub output: PathBuf,
+    /// Noise/density variant of the paper: none, med, high, sparse, dense.
+    #[arg(long, default_value = "med")]
+    pub variant: String,
+    /// Seed of the scanner poses and noise.
+    #[arg(long, default_value_t = 42)]
+    pub seed: u64,
+    /// Also write the normalised mesh (the ground truth in the points' frame).
+    #[arg(long, value_name = "FILE")]
+    pub normalized_mesh: Option<PathBuf>,
 }
 
 /// `eval` arguments.

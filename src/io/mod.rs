@@ -257,7 +257,10 @@ pub(crate) fn open_file(path: &Path) -> Result<std::fs::File, ReadError> {
     }
     if !meta.is_file() {
         // A FIFO or socket would block `open` or `read` forever; a device is not a scan.
-        return Err(ReadError::Open { path: path.to_path_buf(), source: std::io::Error::other("not a regular file (FIFO, socket or device)") });
+        return Err(ReadError::Open {
+            path: path.to_path_buf(),
+            source: std::io::Error::other("not a regular file (FIFO, socket or device)"),
+        });
     }
     std::fs::File::open(path).map_err(|source| ReadError::Open { path: path.to_path_buf(), source })
 }

@@ -318,6 +318,28 @@ fn inside_component(mesh: &TriMesh, faces: &[u32], p: V3) -> bool {
     hits % 2 == 1
 }
 
+fn ray_t(o: V3, d: V3, a: V3, b: V3, c: V3) -> Option<f64> {
+    let e1 = sub(b, a);
+    let e2 = sub(c, a);
+    let pv = cross(d, e2);
+    let det = dot(e1, pv);
+    if det.abs() < 1e-300 {
+        return None;
+    }
+    let tv = sub(o, a);
+    let u = dot(tv, pv) / det;
+    if !(0.0..=1.0).contains(&u) {
+        return None;
+    }
+    let qv = cross(tv, e1);
+    let v = dot(d, qv) / det;
+    if v < 0.0 || u + v > 1.0 {
+        return None;
+    }
+    let t = dot(e2, qv) / det;
+    (t > 0.0).then_some(t)
+}
+
 fn ray_hits(o: V3, d: V3, a: V3, b: V3, c: V3) -> bool {
     let e1 = sub(b, a);
     let e2 = sub(c, a);
@@ -612,6 +634,41 @@ impl<'a> InsideTester<'a> {
             }
         }
         hits % 2 == 1
+    }
+
+    /// Distance along the unit ray `o + t·d` to the first triangle hit, if any.
+    pub fn first_hit(&self, o: V3, d: V3) -> Option<f64> {
+        if self.bvh.nodes.is_empty() {
+            return None;
+        }
+        let inv = d.map(|c| 1.0 / c);
+        let mut best = f64::INFINITY;
+        let mut stack = vec![0u32];
+        while let Some(i) = stack.pop() {
+            let n = &self.bvh.nodes[i as usize];
+            let mut t0 = 0.0f64;
+            let mut t1 = best;
+            for a in 0..3 {
+                let (ta, tb) = ((n.lo[a] - o[a]) * inv[a], (n.hi[a] - o[a]) * inv[a]);
+                t0 = t0.max(ta.min(tb));
+                t1 = t1.min(ta.max(tb));
+            }
+            if t0 > t1 {
+                continue;
+            }
+            if n.leaf {
+                for &f in &self.bvh.order[n.a as usize..(n.a + n.b) as usize] {
+                    let [a, b, c] = self.mesh.triangles[f as usize].map(|v| self.mesh.positions[v as usize]);
+                    if let Some(t) = ray_t(o, d, a, b, c) {
+                        best = best.min(t);
+                    }
+                }
+            } else {
+                stack.push(n.a);
+                stack.push(n.b);
+            }
+        }
+        best.is_finite().then_some(best)
     }
 
     /// Whether `p` is inside (2 of 3 ray votes).

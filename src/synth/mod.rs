@@ -110,3 +110,39 @@ fn normal(s: &Normalised<'_>, p: [f64; 3]) -> [f64; 3] {
     let l = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt().max(1e-300);
     g.map(|v| v / l)
 }
+
+/// The paper's scan variants (noise σ in units of the normalised object, scans per object).
+pub fn variant(name: &str) -> Option<ScanConfig> {
+    let base = ScanConfig::default();
+    Some(match name {
+        "none" => ScanConfig { noise: (0.0, 0.0), ..base },
+        "med" => ScanConfig { noise: (0.01, 0.01), ..base },
+        "high" => ScanConfig { noise: (0.05, 0.05), ..base },
+        "sparse" => ScanConfig { noise: (0.01, 0.01), scans: (5, 5), ..base },
+        "dense" => ScanConfig { noise: (0.01, 0.01), scans: (30, 30), ..base },
+        _ => return None,
+    })
+}
+
+/// Normalises a mesh to the unit cube (bounding-box centre at 0, largest side 1) and scans it.
+/// Returns the noisy points and the normalised mesh (both in the normalised frame).
+pub fn scan_mesh(mesh: &crate::mesh::TriMesh, cfg: &ScanConfig, seed: u64) -> (Vec<[f64; 3]>, crate::mesh::TriMesh) {
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for p in &mesh.positions {
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    let c = [0, 1, 2].map(|a| 0.5 * (lo[a] + hi[a]));
+    let s = (0..3).map(|a| hi[a] - lo[a]).fold(1e-12, f64::max);
+    let norm = crate::mesh::TriMesh {
+        positions: mesh.positions.iter().map(|p| [0, 1, 2].map(|a| (p[a] - c[a]) / s)).collect(),
+        triangles: mesh.triangles.clone(),
+    };
+    let caster = crate::mesh::validate::InsideTester::new(&norm);
+    let mut rng = Rng(seed);
+    let (noisy, _) = scanner::scan_with(|o, d| caster.first_hit(o, d), cfg, &mut rng);
+    (noisy, norm)
+}

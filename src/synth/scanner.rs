@@ -64,6 +64,16 @@ pub fn trace(s: &Solid, o: [f64; 3], d: [f64; 3], bound: f64, max_t: f64) -> Opt
 /// Scans the solid (assumed within the ball of radius `bound` around the origin). Returns noisy
 /// hits and their noise-free positions.
 pub fn scan(s: &Solid, bound: f64, cfg: &ScanConfig, rng: &mut Rng) -> (Vec<[f64; 3]>, Vec<[f64; 3]>) {
+    scan_with(|o, d| trace(s, o, d, bound, 10.0), cfg, rng)
+}
+
+/// The scanner over any ray caster `hit(origin, unit direction) -> distance` (an object near the
+/// origin, about unit size).
+pub fn scan_with(
+    hit: impl Fn([f64; 3], [f64; 3]) -> Option<f64> + Sync,
+    cfg: &ScanConfig,
+    rng: &mut Rng,
+) -> (Vec<[f64; 3]>, Vec<[f64; 3]>) {
     let n_scans = cfg.scans.0 + rng.below(cfg.scans.1 - cfg.scans.0 + 1);
     let sigma = cfg.noise.0 + (cfg.noise.1 - cfg.noise.0) * rng.f64();
     let mut noisy = Vec::new();
@@ -84,7 +94,7 @@ pub fn scan(s: &Solid, bound: f64, cfg: &ScanConfig, rng: &mut Rng) -> (Vec<[f64
             for i in 0..cfg.width {
                 let u = (2.0 * (i as f64 + 0.5) / cfg.width as f64 - 1.0) * tx;
                 let d = norm([fwd[0] + u * right[0] + v * up[0], fwd[1] + u * right[1] + v * up[1], fwd[2] + u * right[2] + v * up[2]]);
-                if let Some(t) = trace(s, eye, d, bound, 10.0) {
+                if let Some(t) = hit(eye, d).filter(|&t| t <= 10.0) {
                     let tn = t + sigma * rng.normal();
                     clean.push([eye[0] + t * d[0], eye[1] + t * d[1], eye[2] + t * d[2]]);
                     noisy.push([eye[0] + tn * d[0], eye[1] + tn * d[1], eye[2] + tn * d[2]]);
