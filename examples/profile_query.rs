@@ -24,7 +24,10 @@ fn main() {
         patches(&tree, &pts, &qs, cfg.k_patch, &mut pat);
         let t_knn = t.elapsed().as_secs_f64();
         let t = Instant::now();
-        let p = Tensor::<3>::from_data(TensorData::new(pat.iter().flat_map(|v| v.iter().copied()).collect::<Vec<_>>(), [5000, cfg.k_patch, 3]), &d);
+        let p = Tensor::<3>::from_data(
+            TensorData::new(pat.iter().flat_map(|v| v.iter().copied()).collect::<Vec<_>>(), [5000, cfg.k_patch, 3]),
+            &d,
+        );
         let local = net.local.forward(p);
         let _ = local.to_data();
         let t_local = t.elapsed().as_secs_f64();
@@ -36,6 +39,9 @@ fn main() {
         let t = Instant::now();
         let _ = net.merge(global, local).into_data();
         let t_head = t.elapsed().as_secs_f64();
-        println!("5000 queries: kNN+patches {:.3} s, local {:.3} s, decoder (from first layer) {:.3} s, head {:.3} s", t_knn, t_local, t_dec, t_head);
+        println!(
+            "5000 queries: kNN+patches {:.3} s, local {:.3} s, decoder (from first layer) {:.3} s, head {:.3} s",
+            t_knn, t_local, t_dec, t_head
+        );
     }
 }

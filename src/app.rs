@@ -71,6 +71,7 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
         }
         Some(Command::Eval(args)) => eval(args),
         Some(Command::Scan(args)) => scan(args),
+        Some(Command::Synth(args)) => synth(args),
         Some(Command::Train(args)) => {
             if cli.global.dump_config {
                 return dump(&cfg);
@@ -211,5 +212,34 @@ fn scan(args: &crate::cli::ScanArgs) -> Result<ExitCode> {
 
 #[cfg(not(feature = "model"))]
 fn scan(_args: &crate::cli::ScanArgs) -> Result<ExitCode> {
+    Err(Error::Config(ConfigError::Unsupported("this build has no model (feature `model` off)".into())))
+}
+
+#[cfg(feature = "model")]
+fn synth(args: &crate::cli::SynthArgs) -> Result<ExitCode> {
+    use crate::io::ply_writer::{PlyMeshWriter, PlyWriteOptions};
+    let mk = |e: std::io::Error| Error::Write(crate::error::WriteError::Create { path: args.output.clone(), source: e });
+    std::fs::create_dir_all(&args.output).map_err(mk)?;
+    let scan = crate::synth::scanner::ScanConfig::default();
+    for i in args.start..args.start + args.count {
+        let g = crate::synth::generate(args.seed, i, &scan, args.queries);
+        let pts = args.output.join(format!("sample_{i:06}.ply"));
+        let mut w = PlyMeshWriter::create(&pts, PlyWriteOptions { double_coordinates: false, ..Default::default() })?;
+        for p in &g.sample.points {
+            w.push_vertex(p.map(f64::from), None)?;
+        }
+        w.finish()?;
+        // Queries as text: x y z label (1 = inside).
+        let text: String =
+            g.sample.queries.iter().zip(&g.sample.labels).map(|(q, l)| format!("{} {} {} {l}\n", q[0], q[1], q[2])).collect();
+        let qp = args.output.join(format!("sample_{i:06}_queries.txt"));
+        std::fs::write(&qp, text).map_err(|e| Error::Write(crate::error::WriteError::Io { path: qp.clone(), source: e }))?;
+        tracing::info!(index = i, points = g.num_points, "wrote {}", pts.display());
+    }
+    Ok(ExitCode::Ok)
+}
+
+#[cfg(not(feature = "model"))]
+fn synth(_args: &crate::cli::SynthArgs) -> Result<ExitCode> {
     Err(Error::Config(ConfigError::Unsupported("this build has no model (feature `model` off)".into())))
 }

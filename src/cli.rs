@@ -73,6 +73,28 @@ pub enum Command {
     Eval(EvalArgs),
     /// Virtual time-of-flight scan of a mesh (normalised to the unit cube first).
     Scan(ScanArgs),
+    /// Write generated training samples for inspection (points PLY + labelled queries).
+    Synth(SynthArgs),
+}
+
+/// `synth` arguments.
+#[derive(Debug, Args)]
+pub struct SynthArgs {
+    /// Output directory.
+    #[arg(short, long, value_name = "DIR")]
+    pub output: PathBuf,
+    /// Number of samples.
+    #[arg(long, default_value_t = 4)]
+    pub count: u64,
+    /// First sample index.
+    #[arg(long, default_value_t = 0)]
+    pub start: u64,
+    /// Run seed (as `[train] seed`).
+    #[arg(long, default_value_t = 42)]
+    pub seed: u64,
+    /// Queries per sample.
+    #[arg(long, default_value_t = 2000)]
+    pub queries: usize,
 }
 
 /// `scan` arguments.

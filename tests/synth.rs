@@ -26,3 +26,24 @@ fn samples_are_deterministic_and_labelled() {
     let c = generate(8, 0, &cfg, 500);
     assert_ne!(c.sample.points, generate(7, 0, &cfg, 500).sample.points);
 }
+
+#[test]
+fn synth_command_writes_the_same_bytes_twice() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = |out: &std::path::Path| {
+        let st = std::process::Command::new(env!("CARGO_BIN_EXE_ppsurf-stream"))
+            .args(["synth", "--count", "2", "--queries", "100", "-q", "-o"])
+            .arg(out)
+            .status()
+            .unwrap();
+        assert!(st.success());
+    };
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    run(&a);
+    run(&b);
+    for name in ["sample_000000.ply", "sample_000001.ply", "sample_000001_queries.txt"] {
+        assert_eq!(std::fs::read(a.join(name)).unwrap(), std::fs::read(b.join(name)).unwrap(), "{name}");
+    }
+    let q = std::fs::read_to_string(a.join("sample_000000_queries.txt")).unwrap();
+    assert_eq!(q.lines().count(), 100);
+}
