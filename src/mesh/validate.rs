@@ -341,24 +341,7 @@ fn ray_t(o: V3, d: V3, a: V3, b: V3, c: V3) -> Option<f64> {
 }
 
 fn ray_hits(o: V3, d: V3, a: V3, b: V3, c: V3) -> bool {
-    let e1 = sub(b, a);
-    let e2 = sub(c, a);
-    let pv = cross(d, e2);
-    let det = dot(e1, pv);
-    if det.abs() < 1e-300 {
-        return false;
-    }
-    let tv = sub(o, a);
-    let u = dot(tv, pv) / det;
-    if !(0.0..=1.0).contains(&u) {
-        return false;
-    }
-    let qv = cross(tv, e1);
-    let v = dot(d, qv) / det;
-    if v < 0.0 || u + v > 1.0 {
-        return false;
-    }
-    dot(e2, qv) / det > 0.0
+    ray_t(o, d, a, b, c).is_some()
 }
 
 /// Each shell's signed volume sign must match its nesting parity (cavities are negative).
