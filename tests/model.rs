@@ -23,18 +23,8 @@ mod model_io {
     use ppsurf_stream::model::weights;
 
     fn tiny() -> NetConfig {
-        NetConfig {
-            hidden: 8,
-            levels: 3,
-            latent: 16,
-            k_conv: 8,
-            k_decoder: 8,
-            heads: 4,
-            k_patch: 12,
-            local_width: 8,
-            subsample: 300,
-            ..NetConfig::cpu()
-        }
+        // The shared test profile, with a subsample equal to the test clouds' 300 points.
+        NetConfig { subsample: 300, ..NetConfig::by_name("tiny").unwrap() }
     }
 
     fn cloud(n: usize, seed: u64) -> Vec<[f32; 3]> {
