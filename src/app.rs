@@ -104,11 +104,36 @@ fn run_main(cli: &Cli, args: &RunArgs, mut cfg: Config) -> Result<ExitCode> {
         // Fail early and clearly on inputs that cannot be read.
         crate::io::detect_format(input)?;
     }
-    Err(Error::Config(ConfigError::Unsupported(
-        "the tiled reconstruction pipeline (`run`) is not implemented yet in this build; \
-         no mesh was written"
-            .into(),
-    )))
+    let output = args.output.as_deref().ok_or_else(|| usage("--output", "an output mesh is required".into()))?;
+    let (field, max_neighbours): (Box<dyn crate::pipeline::field::TileField>, usize) = match cfg.model.stand_in.as_str() {
+        "balls" => (Box::new(crate::pipeline::field::Balls { radius_voxels: 1.5 }), 32),
+        _ => learned_field(&cfg)?,
+    };
+    let ri = crate::pipeline::RunInputs { inputs: &args.inputs, output, field: field.as_ref(), max_neighbours };
+    let s = crate::pipeline::run(&ri, &cfg)?;
+    tracing::info!(
+        output = %output.display(),
+        vertices = s.vertices,
+        faces = s.faces,
+        tiles = s.tiles,
+        secs = s.secs,
+        points_per_sec = (s.read.points_delivered as f64 / s.secs).round(),
+        "done"
+    );
+    Ok(ExitCode::Ok)
+}
+
+#[cfg(feature = "model")]
+fn learned_field(cfg: &Config) -> Result<(Box<dyn crate::pipeline::field::TileField>, usize)> {
+    let w = crate::recon::weights_path(cfg)?;
+    let f = crate::pipeline::field::Learned::load(&w, cfg.model.tta_rounds as usize, cfg.model.seed, cfg.mesh.batch_queries as usize)?;
+    let k = f.max_neighbours();
+    Ok((Box::new(f), k))
+}
+
+#[cfg(not(feature = "model"))]
+fn learned_field(_cfg: &Config) -> Result<(Box<dyn crate::pipeline::field::TileField>, usize)> {
+    Err(Error::Config(ConfigError::Unsupported("this build has no network (feature `model`); use model.stand_in".into())))
 }
 
 #[cfg(feature = "model")]

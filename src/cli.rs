@@ -218,6 +218,18 @@ pub struct RunArgs {
     /// Write float coordinates minus an offset instead of doubles.
     #[arg(long)]
     pub float_with_offset: bool,
+    /// Work directory (spill, tile files, summary; default OUTPUT.work).
+    #[arg(long, value_name = "DIR")]
+    pub work_dir: Option<PathBuf>,
+    /// Weights file (default: the shipped model).
+    #[arg(long, value_name = "FILE")]
+    pub weights: Option<PathBuf>,
+    /// Write the mesh even if it fails validation (exit 0 with a warning).
+    #[arg(long)]
+    pub allow_open: bool,
+    /// Testing: an analytic stand-in instead of the network ("balls").
+    #[arg(long, value_name = "NAME", hide = true)]
+    pub stand_in: Option<String>,
     /// Input filtering.
     #[command(flatten)]
     pub input: InputArgs,
@@ -292,6 +304,18 @@ impl RunArgs {
         }
         if self.float_with_offset {
             cfg.output.double_coordinates = false;
+        }
+        if let Some(d) = &self.work_dir {
+            cfg.pipeline.work_dir = d.to_string_lossy().into_owned();
+        }
+        if let Some(w) = &self.weights {
+            cfg.model.weights = w.to_string_lossy().into_owned();
+        }
+        if self.allow_open {
+            cfg.mesh.allow_open = true;
+        }
+        if let Some(s) = &self.stand_in {
+            cfg.model.stand_in = s.clone();
         }
         self.input.apply(cfg)
     }

@@ -34,11 +34,27 @@ pub struct TilingConfig {
     pub tile_size: f64,
     /// Lattice voxel size; 0 = derived from the median point spacing.
     pub voxel_size: f64,
+    /// Derived voxel size = this × the median point spacing; tiles are thinned to a spacing of
+    /// voxel / this, the density the model was trained at.
+    pub voxel_spacing_ratio: f64,
+    /// Growth stops this many voxels from the nearest input point (farther lattice points are
+    /// outside, unevaluated).
+    pub max_distance_voxels: f64,
+    /// Minimum halo as a fraction of the tile edge (the halo also covers growth and the
+    /// network's neighbourhoods).
+    pub halo_fraction: f64,
+    /// Voxels beyond its core that a tile evaluates only to steer its growth across the seam
+    /// (the stored value of every lattice point is its owner's; 0 = owners only, the stitch
+    /// repairs what growth could not reach).
+    pub margin_voxels: u32,
+    /// Growth starts from the cells holding points dilated by this many cells (makes growth
+    /// local to each tile; 0 = the cells holding points only).
+    pub seed_dilation_cells: u32,
 }
 
 impl Default for TilingConfig {
     fn default() -> Self {
-        TilingConfig { tile_size: 1.0, voxel_size: 0.0 }
+        TilingConfig { tile_size: 1.0, voxel_size: 0.0, voxel_spacing_ratio: 4.0, max_distance_voxels: 6.0, halo_fraction: 0.1, margin_voxels: 2, seed_dilation_cells: 1 }
     }
 }
 
@@ -72,11 +88,17 @@ pub struct PipelineConfig {
     pub threads: u32,
     /// Hard budget on peak resident memory.
     pub memory_budget_bytes: u64,
+    /// Work directory (spill, tile files, manifest, summary); empty = `OUTPUT.work`.
+    pub work_dir: String,
+    /// Repair waves at the stitch before missing lattice points are capped as outside.
+    pub max_repair_waves: u64,
+    /// Delete the work directory after a successful run.
+    pub remove_work_dir: bool,
 }
 
 impl Default for PipelineConfig {
     fn default() -> Self {
-        PipelineConfig { threads: 0, memory_budget_bytes: 2 << 30 }
+        PipelineConfig { threads: 0, memory_budget_bytes: 2 << 30, work_dir: String::new(), max_repair_waves: 4, remove_work_dir: false }
     }
 }
 
@@ -104,11 +126,14 @@ pub struct ModelConfig {
     pub tta_rounds: u32,
     /// Seed of the subsampling.
     pub seed: u64,
+    /// Replace the network by an analytic stand-in (testing): "" = the network, "balls" = the
+    /// distance to the union of balls of radius 1.5 h around each tile's points.
+    pub stand_in: String,
 }
 
 impl Default for ModelConfig {
     fn default() -> Self {
-        ModelConfig { weights: String::new(), tta_rounds: 10, seed: 42 }
+        ModelConfig { weights: String::new(), tta_rounds: 10, seed: 42, stand_in: String::new() }
     }
 }
 
@@ -219,6 +244,24 @@ impl Config {
         }
         if self.mesh.batch_queries == 0 {
             return inv("mesh.batch_queries", "0".into(), "must be positive");
+        }
+        if !(self.tiling.voxel_spacing_ratio.is_finite() && self.tiling.voxel_spacing_ratio >= 0.5) {
+            return inv("tiling.voxel_spacing_ratio", self.tiling.voxel_spacing_ratio.to_string(), "must be at least 0.5");
+        }
+        if !(self.tiling.max_distance_voxels.is_finite() && self.tiling.max_distance_voxels >= 1.0) {
+            return inv("tiling.max_distance_voxels", self.tiling.max_distance_voxels.to_string(), "must be at least 1");
+        }
+        if !(self.tiling.halo_fraction.is_finite() && (0.0..=1.0).contains(&self.tiling.halo_fraction)) {
+            return inv("tiling.halo_fraction", self.tiling.halo_fraction.to_string(), "must be in 0..=1");
+        }
+        if self.tiling.margin_voxels > 64 {
+            return inv("tiling.margin_voxels", self.tiling.margin_voxels.to_string(), "must be at most 64");
+        }
+        if self.tiling.seed_dilation_cells > 8 {
+            return inv("tiling.seed_dilation_cells", self.tiling.seed_dilation_cells.to_string(), "must be at most 8");
+        }
+        if !["", "balls"].contains(&self.model.stand_in.as_str()) {
+            return inv("model.stand_in", self.model.stand_in.clone(), "must be \"\" (the network) or \"balls\"");
         }
         if self.pipeline.memory_budget_bytes < 64 << 20 {
             return inv("pipeline.memory_budget_bytes", self.pipeline.memory_budget_bytes.to_string(), "too small to run (minimum 64 MiB)");

@@ -20,6 +20,7 @@ pub mod info;
 pub mod io;
 pub mod logging;
 pub mod mesh;
+pub mod pipeline;
 #[cfg(feature = "model")]
 pub mod model;
 #[cfg(feature = "model")]

@@ -306,3 +306,22 @@ fn append(all: &mut PointBatch, chunk: &PointBatch) {
         all.normals.extend_from_slice(&chunk.normals);
     }
 }
+
+/// Writes `bytes` to `path` atomically: a temporary file in the same directory (named after the
+/// target and this process), fsync, rename. A reader never sees a partial file; a failure
+/// removes the temporary file and leaves any previous `path` untouched.
+pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<(), crate::error::WriteError> {
+    use std::io::Write;
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "out".into());
+    let tmp = path.with_file_name(format!(".{name}.{}.tmp", std::process::id()));
+    let r = (|| -> std::io::Result<()> {
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_all()?;
+        std::fs::rename(&tmp, path)
+    })();
+    r.map_err(|source| {
+        let _ = std::fs::remove_file(&tmp);
+        crate::error::WriteError::Io { path: path.to_path_buf(), source }
+    })
+}

@@ -68,22 +68,18 @@ fn add(a: [i64; 3], b: [i64; 3]) -> [i64; 3] {
     [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
 }
 
-/// Evaluates points in batches and stores them.
-fn evaluate(
+/// Evaluates lattice points in sorted batches through `occ` and stores them.
+fn evaluate_with(
     points: &mut Vec<[i64; 3]>,
-    lattice: &Lattice,
-    occ: &mut dyn Occupancy,
+    eval: &mut LatticeEval<'_>,
     field: &mut SparseField,
     batch: usize,
 ) -> Result<u64, MeshError> {
     points.sort_unstable();
     points.dedup();
-    let mut world = Vec::with_capacity(batch.min(points.len()));
     let mut vals = Vec::new();
     for chunk in points.chunks(batch.max(1)) {
-        world.clear();
-        world.extend(chunk.iter().map(|&p| lattice.world(p)));
-        occ.eval_batch(&world, &mut vals)?;
+        eval(chunk, &mut vals)?;
         if vals.len() != chunk.len() {
             return Err(MeshError::Occupancy(format!("returned {} values for {} points", vals.len(), chunk.len())));
         }
@@ -92,6 +88,19 @@ fn evaluate(
         }
     }
     Ok(points.len() as u64)
+}
+
+/// Evaluates a batch of lattice points (values appended to the cleared output).
+pub type LatticeEval<'a> = dyn FnMut(&[[i64; 3]], &mut Vec<f32>) -> Result<(), MeshError> + 'a;
+
+/// Which lattice points a growth may evaluate and which cells it may grow. The unrestricted
+/// growth of one object allows everything; a tile evaluates only the points it owns and grows
+/// only the cells that touch them (DESIGN.md §2).
+pub struct GrowRules<'a> {
+    /// Unknown points that may be evaluated now.
+    pub may_eval: &'a dyn Fn([i64; 3]) -> bool,
+    /// Cells that may be grown.
+    pub may_grow: &'a dyn Fn([i64; 3]) -> bool,
 }
 
 /// The grown field: values plus the set of complete cells.
@@ -107,6 +116,11 @@ pub struct GrownField {
 }
 
 impl GrownField {
+    /// An empty field.
+    pub fn new(lattice: Lattice, domain: Option<([i64; 3], [i64; 3])>) -> GrownField {
+        GrownField { lattice, field: SparseField::default(), cells: CellSet::default(), domain }
+    }
+
     /// Value at a lattice point (outside the domain: [`OUTSIDE`]).
     pub fn value(&self, p: [i64; 3]) -> Option<f32> {
         if !in_domain(&self.domain, p) {
@@ -116,22 +130,18 @@ impl GrownField {
     }
 }
 
-/// Grows from the cells containing `seeds` (world points) until the closure invariant holds.
-pub fn grow(
-    lattice: Lattice,
-    seeds: &[[f64; 3]],
-    occ: &mut dyn Occupancy,
+/// Grows `g` from the cells of `wave` (already inserted in `g.cells`) until no known sign
+/// change leads to a new cell: each wave evaluates the allowed unknown corners of its cells in
+/// one sorted batch, then every edge whose two ends are known and differ in sign adds the four
+/// cells around it. Edges with an unknown end are left for whoever owns that end.
+pub fn grow_core(
+    g: &mut GrownField,
+    mut wave: Vec<[i64; 3]>,
+    eval: &mut LatticeEval<'_>,
+    rules: &GrowRules<'_>,
     cfg: &GrowConfig,
     stats: &mut GrowStats,
-) -> Result<GrownField, MeshError> {
-    let mut g = GrownField { lattice, field: SparseField::default(), cells: CellSet::default(), domain: cfg.domain };
-    let mut wave: Vec<[i64; 3]> = Vec::new();
-    for s in seeds {
-        let c = lattice.cell_of(*s);
-        if g.cells.insert(c) {
-            wave.push(c);
-        }
-    }
+) -> Result<(), MeshError> {
     let mut pending = Vec::new();
     while !wave.is_empty() {
         stats.waves += 1;
@@ -140,7 +150,7 @@ pub fn grow(
         for &c in &wave {
             for k in 0..8u8 {
                 let p = add(c, corner_offset(k));
-                if in_domain(&g.domain, p) && g.field.get(p).is_none() {
+                if in_domain(&g.domain, p) && g.field.get(p).is_none() && (rules.may_eval)(p) {
                     pending.push(p);
                 }
             }
@@ -148,13 +158,14 @@ pub fn grow(
         if stats.lattice_evaluations + pending.len() as u64 > cfg.max_evaluations {
             return Err(MeshError::EvaluationCap { cap: cfg.max_evaluations });
         }
-        stats.lattice_evaluations += evaluate(&mut pending, &lattice, occ, &mut g.field, cfg.batch_queries)?;
+        stats.lattice_evaluations += evaluate_with(&mut pending, eval, &mut g.field, cfg.batch_queries)?;
         let mut next = Vec::new();
         for &c in &wave {
-            let v: [bool; 8] = std::array::from_fn(|k| g.value(add(c, corner_offset(k as u8))).is_some_and(|f| f < 0.0));
+            let v: [Option<bool>; 8] = std::array::from_fn(|k| g.value(add(c, corner_offset(k as u8))).map(|f| f < 0.0));
             for (e, &(a, b)) in EDGE_CORNERS.iter().enumerate() {
-                if v[a as usize] == v[b as usize] {
-                    continue;
+                match (v[a as usize], v[b as usize]) {
+                    (Some(x), Some(y)) if x != y => {}
+                    _ => continue,
                 }
                 // The four cells around this edge: vary the two axes other than the edge's.
                 let lo = add(c, corner_offset(a));
@@ -165,7 +176,7 @@ pub fn grow(
                         let mut n = lo;
                         n[u] += du;
                         n[w] += dw;
-                        if g.cells.insert(n) {
+                        if (rules.may_grow)(n) && g.cells.insert(n) {
                             next.push(n);
                         }
                     }
@@ -175,19 +186,54 @@ pub fn grow(
         wave = next;
     }
     stats.cells = g.cells.len() as u64;
+    Ok(())
+}
+
+/// Grows from the cells containing `seeds` (world points) until the closure invariant holds.
+pub fn grow(
+    lattice: Lattice,
+    seeds: &[[f64; 3]],
+    occ: &mut dyn Occupancy,
+    cfg: &GrowConfig,
+    stats: &mut GrowStats,
+) -> Result<GrownField, MeshError> {
+    let mut g = GrownField::new(lattice, cfg.domain);
+    let mut wave: Vec<[i64; 3]> = Vec::new();
+    for s in seeds {
+        let c = lattice.cell_of(*s);
+        if g.cells.insert(c) {
+            wave.push(c);
+        }
+    }
+    let mut world = Vec::new();
+    let mut eval = |pts: &[[i64; 3]], out: &mut Vec<f32>| {
+        world.clear();
+        world.extend(pts.iter().map(|&p| lattice.world(p)));
+        occ.eval_batch(&world, out)
+    };
+    let rules = GrowRules { may_eval: &|_| true, may_grow: &|_| true };
+    grow_core(&mut g, wave, &mut eval, &rules, cfg, stats)?;
     Ok(g)
 }
 
 /// One edge vertex to refine: the bracket along its lattice edge.
-#[derive(Clone, Copy)]
-struct EdgeVertex {
-    a: [f64; 3],
-    b: [f64; 3],
-    fa: f32,
-    fb: f32,
+#[derive(Debug, Clone, Copy)]
+pub struct EdgeVertex {
+    /// World position of the edge's lower end.
+    pub a: [f64; 3],
+    /// World position of the upper end.
+    pub b: [f64; 3],
+    /// Field at `a`.
+    pub fa: f32,
+    /// Field at `b`.
+    pub fb: f32,
 }
 
-fn lerp(a: [f64; 3], b: [f64; 3], t: f64) -> [f64; 3] {
+/// A lattice edge: its lower end and its axis (0 = x).
+pub type EdgeKey = ([i64; 3], u8);
+
+/// The point at parameter `t` from `a` to `b`.
+pub fn lerp(a: [f64; 3], b: [f64; 3], t: f64) -> [f64; 3] {
     [a[0] + (b[0] - a[0]) * t, a[1] + (b[1] - a[1]) * t, a[2] + (b[2] - a[2]) * t]
 }
 
@@ -205,7 +251,8 @@ fn falsi(t0: f64, f0: f64, t1: f64, f1: f64) -> f64 {
 }
 
 /// Refines edge vertices with Illinois regula falsi on the field; returns parameters `t`.
-fn refine(
+/// Each vertex's result depends only on its own bracket and the field, not on the batch.
+pub fn refine(
     verts: &[EdgeVertex],
     iterations: u32,
     occ: &mut dyn Occupancy,
@@ -385,14 +432,23 @@ fn accept_centres(
     out
 }
 
-/// Marching cubes over the grown cells, refinement, and removal of small components.
-pub fn extract(g: &GrownField, occ: &mut dyn Occupancy, cfg: &GrowConfig, stats: &mut GrowStats) -> Result<TriMesh, MeshError> {
+/// The marching-cubes polygons of a grown field before vertex placement.
+pub struct Polygons {
+    /// One vertex per cut lattice edge, in first-use order.
+    pub verts: Vec<EdgeVertex>,
+    /// The lattice edge of each vertex.
+    pub keys: Vec<EdgeKey>,
+    /// Outward-oriented loops of vertex ids.
+    pub polys: Vec<Vec<u32>>,
+    /// The cell of each loop.
+    pub cells: Vec<[i64; 3]>,
+}
+
+/// Marching cubes over the grown cells (sorted order, so the result is deterministic).
+pub fn polygonise(g: &GrownField) -> Result<Polygons, MeshError> {
     let table = cases();
-    let mut edge_ids: FxHashMap<([i64; 3], u8), u32> = FxHashMap::default();
-    let mut verts: Vec<EdgeVertex> = Vec::new();
-    // Polygons as vertex-id loops; ids ≥ verts.len() are never used here (centroids come later).
-    let mut polys: Vec<Vec<u32>> = Vec::new();
-    let mut cells_of_polys: Vec<[i64; 3]> = Vec::new();
+    let mut edge_ids: FxHashMap<EdgeKey, u32> = FxHashMap::default();
+    let mut out = Polygons { verts: Vec::new(), keys: Vec::new(), polys: Vec::new(), cells: Vec::new() };
     for c in g.cells.sorted() {
         let mut f = [0f32; 8];
         let mut case = 0usize;
@@ -417,17 +473,39 @@ pub fn extract(g: &GrownField, occ: &mut dyn Occupancy, cfg: &GrowConfig, stats:
                 let key = (lo, edge_axis(e as usize) as u8);
                 let id = *edge_ids.entry(key).or_insert_with(|| {
                     let hi = add(c, corner_offset(b));
-                    verts.push(EdgeVertex { a: g.lattice.world(lo), b: g.lattice.world(hi), fa: f[a as usize], fb: f[b as usize] });
-                    (verts.len() - 1) as u32
+                    out.verts.push(EdgeVertex { a: g.lattice.world(lo), b: g.lattice.world(hi), fa: f[a as usize], fb: f[b as usize] });
+                    out.keys.push(key);
+                    (out.verts.len() - 1) as u32
                 });
                 ids.push(id);
             }
-            polys.push(ids);
-            cells_of_polys.push(c);
+            out.polys.push(ids);
+            out.cells.push(c);
         }
     }
-    let ts = refine(&verts, cfg.refine_iterations, occ, cfg.batch_queries, stats)?;
-    let mut positions: Vec<[f64; 3]> = verts.iter().zip(&ts).map(|(v, &t)| lerp(v.a, v.b, t)).collect();
+    Ok(out)
+}
+
+/// Marching cubes over the grown cells, refinement, and removal of small components.
+pub fn extract(g: &GrownField, occ: &mut dyn Occupancy, cfg: &GrowConfig, stats: &mut GrowStats) -> Result<TriMesh, MeshError> {
+    let p = polygonise(g)?;
+    let ts = refine(&p.verts, cfg.refine_iterations, occ, cfg.batch_queries, stats)?;
+    assemble(g, p, &ts, Some(occ), cfg, stats)
+}
+
+/// Places the vertices at their edge parameters `ts`, adds loop centres (moved onto the surface
+/// with `centre_field` when given, else left at the loop centroid), triangulates and removes
+/// small components.
+pub fn assemble(
+    g: &GrownField,
+    p: Polygons,
+    ts: &[f64],
+    centre_field: Option<&mut dyn Occupancy>,
+    cfg: &GrowConfig,
+    stats: &mut GrowStats,
+) -> Result<TriMesh, MeshError> {
+    let Polygons { verts, polys, cells: cells_of_polys, .. } = p;
+    let mut positions: Vec<[f64; 3]> = verts.iter().zip(ts).map(|(v, &t)| lerp(v.a, v.b, t)).collect();
     // Loops of more than 4 vertices get a centre vertex: fans from a loop vertex could put a
     // triangle into a cube face, a fan around an interior point cannot.
     let mut centres: Vec<(usize, [f64; 3], [f64; 3])> = Vec::new(); // (poly, centroid, unit normal)
@@ -456,12 +534,17 @@ pub fn extract(g: &GrownField, occ: &mut dyn Occupancy, cfg: &GrowConfig, stats:
         centres.push((pi, c, nn));
     }
     let cells_of_polys = &cells_of_polys;
-    let moved = refine_centres(&centres, &polys, cells_of_polys, g, occ, cfg, stats)?;
-    // A centre moved onto the surface must not make its fan cross the other triangles of its
-    // cell (with a learned, noisy field the bracket can land on another sheet): only such moves
-    // are kept; the rest stay at the loop centroid. Triangles of different cells meet only on
-    // shared faces, so checking within the cell suffices.
-    let centre_pos = accept_centres(&centres, moved, &polys, cells_of_polys, &positions);
+    let centre_pos = match centre_field {
+        Some(occ) => {
+            let moved = refine_centres(&centres, &polys, cells_of_polys, g, occ, cfg, stats)?;
+            // A centre moved onto the surface must not make its fan cross the other triangles
+            // of its cell (with a learned, noisy field the bracket can land on another sheet):
+            // only such moves are kept; the rest stay at the loop centroid. Triangles of
+            // different cells meet only on shared faces, so checking within the cell suffices.
+            accept_centres(&centres, moved, &polys, cells_of_polys, &positions)
+        }
+        None => centres.iter().map(|c| c.1).collect(),
+    };
     let mut triangles = Vec::new();
     let mut ci_iter = centre_pos.into_iter();
     for poly in &polys {

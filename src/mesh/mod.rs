@@ -32,7 +32,7 @@ pub trait Occupancy {
 
 /// The global lattice: point `(i, j, k)` sits at `origin + h · (i, j, k)`. Integer indices are
 /// `i64`, so every tile of a run shares one lattice and seams are exact.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Lattice {
     /// World position of lattice point (0, 0, 0).
     pub origin: [f64; 3],

@@ -101,15 +101,7 @@ fn step_files(dir: &Path, step: u64) -> (PathBuf, PathBuf) {
 }
 
 fn atomic_write(path: &Path, bytes: &[u8]) -> Result<(), Error> {
-    let tmp = path.with_extension("tmp");
-    let r = (|| -> std::io::Result<()> {
-        use std::io::Write;
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
-    })();
-    r.map_err(|e| io_err(path, e))
+    Ok(crate::io::atomic_write(path, bytes)?)
 }
 
 fn checkpoint(t: &Trainer, cfg: &TrainConfig, dir: &Path, step: u64, secs: f64) -> Result<(), Error> {

@@ -1,0 +1,222 @@
+//! Tile fields: what turns a tile's points into an occupancy function over world points. The
+//! learned PPSurf engine in the tile's model frame, or a point-driven stand-in (distance to the
+//! union of balls around the tile's points) that makes every stage testable without weights.
+//! Both are wrapped in the distance cap: lattice points farther than `max_distance` from every
+//! tile point are outside without evaluation (growth stops there; DESIGN.md §2).
+
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+
+use super::plan::{Plan, TileId};
+use crate::error::{Error, MeshError};
+use crate::mesh::Occupancy;
+use crate::mesh::grow::OUTSIDE;
+
+/// Builds the occupancy function of one tile.
+pub trait TileField: Sync {
+    /// The field of tile `tile` seeing `points` (world, sorted, thinned).
+    fn build<'a>(&'a self, plan: &Plan, tile: TileId, points: &[[f64; 3]]) -> Result<Box<dyn Occupancy + 'a>, Error>;
+    /// A name for the manifest (changes invalidate finished tiles).
+    fn describe(&self) -> String;
+}
+
+/// Nearest-point distances over a tile's points.
+pub struct Nearest {
+    tree: Option<ImmutableKdTree<f64, 3>>,
+}
+
+impl Nearest {
+    /// Builds the tree (an empty cloud gives infinite distances).
+    pub fn new(points: &[[f64; 3]]) -> Nearest {
+        Nearest { tree: if points.is_empty() { None } else { ImmutableKdTree::new_from_slice(points).ok() } }
+    }
+
+    /// Distance to the nearest point.
+    #[inline]
+    pub fn distance(&self, q: [f64; 3]) -> f64 {
+        match &self.tree {
+            None => f64::INFINITY,
+            Some(t) => t.query(&q).nearest_one::<SquaredEuclidean<f64>>().execute().distance.sqrt(),
+        }
+    }
+}
+
+/// Wraps a field: points farther than `max_distance` from the tile's points are outside.
+pub struct Capped<'a> {
+    inner: Box<dyn Occupancy + 'a>,
+    near: Nearest,
+    max_distance: f64,
+    /// Points answered by the cap.
+    pub capped: u64,
+    idx: Vec<usize>,
+    sub: Vec<[f64; 3]>,
+    vals: Vec<f32>,
+}
+
+impl<'a> Capped<'a> {
+    /// The capped field.
+    pub fn new(inner: Box<dyn Occupancy + 'a>, points: &[[f64; 3]], max_distance: f64) -> Capped<'a> {
+        Capped { inner, near: Nearest::new(points), max_distance, capped: 0, idx: Vec::new(), sub: Vec::new(), vals: Vec::new() }
+    }
+}
+
+impl Occupancy for Capped<'_> {
+    fn eval_batch(&mut self, points: &[[f64; 3]], out: &mut Vec<f32>) -> Result<(), MeshError> {
+        out.clear();
+        out.resize(points.len(), OUTSIDE);
+        self.idx.clear();
+        self.sub.clear();
+        for (i, p) in points.iter().enumerate() {
+            if self.near.distance(*p) <= self.max_distance {
+                self.idx.push(i);
+                self.sub.push(*p);
+            }
+        }
+        self.capped += (points.len() - self.idx.len()) as u64;
+        if !self.sub.is_empty() {
+            self.inner.eval_batch(&self.sub, &mut self.vals)?;
+            if self.vals.len() != self.sub.len() {
+                return Err(MeshError::Occupancy(format!("returned {} values for {} points", self.vals.len(), self.sub.len())));
+            }
+            for (k, &i) in self.idx.iter().enumerate() {
+                out[i] = self.vals[k];
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The stand-in: `f(x) = min_p |x − p| − r` over the tile's points (a union of balls). It
+/// depends on the tile's own points, so it exposes any halo or ownership mistake.
+pub struct Balls {
+    /// Ball radius in voxels.
+    pub radius_voxels: f64,
+}
+
+struct BallsField {
+    near: Nearest,
+    r: f64,
+}
+
+impl Occupancy for BallsField {
+    fn eval_batch(&mut self, points: &[[f64; 3]], out: &mut Vec<f32>) -> Result<(), MeshError> {
+        out.clear();
+        out.extend(points.iter().map(|p| (self.near.distance(*p) - self.r) as f32));
+        Ok(())
+    }
+}
+
+impl TileField for Balls {
+    fn build<'a>(&'a self, plan: &Plan, _tile: TileId, points: &[[f64; 3]]) -> Result<Box<dyn Occupancy + 'a>, Error> {
+        Ok(Box::new(BallsField { near: Nearest::new(points), r: self.radius_voxels * plan.h() }))
+    }
+
+    fn describe(&self) -> String {
+        format!("balls(r={} h)", self.radius_voxels)
+    }
+}
+
+/// The learned model: one engine per tile in the tile's model frame
+/// `(world − tile centre) / model_unit` (one scale for the whole run).
+#[cfg(feature = "model")]
+pub struct Learned {
+    model: crate::model::net::PpsurfNet,
+    net: crate::model::net::NetConfig,
+    tta_rounds: usize,
+    seed: u64,
+    batch: usize,
+    /// Content hash of the weights file (manifest).
+    pub weights_hash: String,
+}
+
+#[cfg(feature = "model")]
+impl Learned {
+    /// Loads weights.
+    pub fn load(path: &std::path::Path, tta_rounds: usize, seed: u64, batch: usize) -> Result<Learned, Error> {
+        let (model, header) = crate::model::weights::load(path, None, &burn::tensor::Device::flex())?;
+        let bytes = std::fs::read(path).map_err(|e| crate::error::ModelError::Other(format!("cannot read {}: {e}", path.display())))?;
+        Ok(Learned { model, net: header.net, tta_rounds, seed, batch, weights_hash: format!("{:016x}", super::fnv64(&bytes)) })
+    }
+
+    /// The network's largest neighbourhood (points).
+    pub fn max_neighbours(&self) -> usize {
+        self.net.k_decoder.max(self.net.k_patch)
+    }
+}
+
+#[cfg(feature = "model")]
+struct LearnedField {
+    engine: crate::model::engine::Engine,
+    centre: [f64; 3],
+    unit: f64,
+    batch: usize,
+    buf: Vec<[f32; 3]>,
+}
+
+#[cfg(feature = "model")]
+impl Occupancy for LearnedField {
+    fn eval_batch(&mut self, points: &[[f64; 3]], out: &mut Vec<f32>) -> Result<(), MeshError> {
+        self.buf.clear();
+        let (c, u) = (self.centre, self.unit);
+        self.buf.extend(points.iter().map(|p| to_model(*p, c, u)));
+        self.engine.occupancy(&self.buf, out, self.batch);
+        Ok(())
+    }
+}
+
+/// World → tile model frame: the one place where world `f64` becomes tile-local `f32`.
+#[inline]
+pub fn to_model(p: [f64; 3], centre: [f64; 3], unit: f64) -> [f32; 3] {
+    [0, 1, 2].map(|a| ((p[a] - centre[a]) / unit) as f32)
+}
+
+#[cfg(feature = "model")]
+impl TileField for Learned {
+    fn build<'a>(&'a self, plan: &Plan, tile: TileId, points: &[[f64; 3]]) -> Result<Box<dyn Occupancy + 'a>, Error> {
+        let centre = plan.centre(tile);
+        let unit = plan.model_unit;
+        let pts: Vec<[f32; 3]> = points.iter().map(|p| to_model(*p, centre, unit)).collect();
+        let seed = crate::model::knn::mix_seed(self.seed, tile_hash(tile));
+        let engine = crate::model::engine::Engine::new(&self.model, &self.net, pts, self.tta_rounds, seed);
+        Ok(Box::new(LearnedField { engine, centre, unit, batch: self.batch, buf: Vec::new() }))
+    }
+
+    fn describe(&self) -> String {
+        format!("ppsurf(weights={}, tta={}, seed={})", self.weights_hash, self.tta_rounds, self.seed)
+    }
+}
+
+/// A stable 64-bit id of a tile (seeds its encoder subsampling).
+pub fn tile_hash(t: TileId) -> u64 {
+    let mut h = 0xcbf2_9ce4_8422_2325u64;
+    for v in t {
+        for b in v.to_le_bytes() {
+            h ^= b as u64;
+            h = h.wrapping_mul(0x100_0000_01b3);
+        }
+    }
+    h
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cap_answers_far_points_without_the_inner_field() {
+        struct Count(u64);
+        impl Occupancy for Count {
+            fn eval_batch(&mut self, p: &[[f64; 3]], out: &mut Vec<f32>) -> Result<(), MeshError> {
+                self.0 += p.len() as u64;
+                out.clear();
+                out.resize(p.len(), -1.0);
+                Ok(())
+            }
+        }
+        let pts = [[0.0; 3]];
+        let mut c = Capped::new(Box::new(Count(0)), &pts, 1.0);
+        let mut out = Vec::new();
+        c.eval_batch(&[[0.5, 0.0, 0.0], [2.0, 0.0, 0.0], [0.0, 0.9, 0.0]], &mut out).unwrap();
+        assert_eq!(out, vec![-1.0, OUTSIDE, -1.0]);
+        assert_eq!(c.capped, 1);
+    }
+}

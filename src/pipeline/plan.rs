@@ -1,0 +1,231 @@
+//! The plan of a run: the global lattice (voxel `h`), the tile grid snapped to it, halos, the
+//! model frame and the thinning spacing. Everything here depends on the data (bounds, spacing)
+//! and the configuration only, never on the tile size for the lattice, so every tiling of one
+//! input samples exactly the same lattice points.
+
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use serde::{Deserialize, Serialize};
+
+use crate::mesh::Lattice;
+
+/// A tile: its position in the tile grid.
+pub type TileId = [i64; 3];
+
+/// Median spacing of the training clouds in the model frame (unit-cube objects), measured with
+/// `cargo run --release --example train_spacing` over 64 generated samples (BENCHMARKS.md).
+/// Tiles are scaled so that their operating spacing lands here: the network is not
+/// scale-invariant.
+pub const TRAIN_MEDIAN_SPACING: f64 = 0.0063;
+
+/// Everything the tiles, the stitch and the manifest agree on.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Plan {
+    /// The global lattice.
+    pub lattice: Lattice,
+    /// Median nearest-neighbour spacing of the input (measured on sample cells).
+    pub spacing: f64,
+    /// Lattice points per tile edge.
+    pub tile_cells: i64,
+    /// Lattice index where the tile grid starts (per axis): the data's low corner minus the
+    /// growth reach, so a tile as large as the data holds all of its surface.
+    pub grid_start: [i64; 3],
+    /// Lattice points beyond its core that a tile evaluates only to steer its growth (values
+    /// kept by the owner alone).
+    pub margin_cells: i64,
+    /// Seed cells: those holding points, dilated by this many cells.
+    pub seed_dilation_cells: i64,
+    /// Halo width around each tile core (world units).
+    pub halo: f64,
+    /// World length of one model-frame unit (`R · h`).
+    pub model_unit: f64,
+    /// Tiles are thinned to this minimum spacing (world units; 0 = no thinning).
+    pub thin_spacing: f64,
+    /// Lattice points farther than this from every input point are outside, unevaluated.
+    pub max_distance: f64,
+    /// Data bounds of the kept points.
+    pub bounds: ([f64; 3], [f64; 3]),
+    /// Tiles whose core holds input points, sorted.
+    pub tiles: Vec<TileId>,
+    /// Core points per tile (same order), before thinning.
+    pub tile_points: Vec<u64>,
+}
+
+/// Inputs of the plan that come from the configuration.
+#[derive(Debug, Clone, Copy)]
+pub struct PlanParams {
+    /// Requested tile edge.
+    pub tile_size: f64,
+    /// Requested voxel size (0 = from the spacing).
+    pub voxel_size: f64,
+    /// `h` = this × the median spacing when derived.
+    pub voxel_spacing_ratio: f64,
+    /// Growth stops this many voxels from the nearest input point.
+    pub max_distance_voxels: f64,
+    /// Extra halo beyond what growth and neighbourhoods need (fraction of the tile edge).
+    pub halo_fraction: f64,
+    /// Steering margin in voxels (0 = owners only; the stitch repairs the rest).
+    pub margin_voxels: u32,
+    /// Seed dilation in cells.
+    pub seed_dilation_cells: u32,
+    /// Largest neighbourhood of the network (points).
+    pub max_neighbours: usize,
+}
+
+impl Plan {
+    /// Derives the lattice, tile size and halo from the data bounds and spacing.
+    pub fn new(bounds: ([f64; 3], [f64; 3]), spacing: f64, p: &PlanParams) -> Plan {
+        let spacing = if spacing.is_finite() && spacing > 0.0 { spacing } else { 1e-3 };
+        let h = if p.voxel_size > 0.0 { p.voxel_size } else { p.voxel_spacing_ratio * spacing };
+        // The origin depends only on the bounds and h: one lattice for every tiling.
+        let origin = bounds.0.map(|v| origin_of(v, h));
+        let tile_cells = ((p.tile_size / h).round() as i64).max(1);
+        let thin_spacing = h / p.voxel_spacing_ratio;
+        // Neighbourhood radius at the operating density: k points on a surface within a disc
+        // of radius sqrt(k / π) spacings, with slack for uneven sampling.
+        let knn_radius = 1.5 * thin_spacing.max(spacing) * (p.max_neighbours as f64 / std::f64::consts::PI).sqrt();
+        let margin = p.margin_voxels as f64;
+        let growth = (margin + p.max_distance_voxels + p.seed_dilation_cells as f64 + 3.0) * h;
+        let reach = (p.max_distance_voxels.ceil() as i64) + 2;
+        let grid_start = bounds.0.map(|v| ((v - origin_of(v, h)) / h).floor() as i64 - reach);
+        let halo = (growth + knn_radius).max(p.halo_fraction * tile_cells as f64 * h);
+        Plan {
+            lattice: Lattice { origin, h },
+            spacing,
+            tile_cells,
+            grid_start,
+            margin_cells: p.margin_voxels as i64,
+            seed_dilation_cells: p.seed_dilation_cells as i64,
+            halo,
+            model_unit: h / (p.voxel_spacing_ratio * TRAIN_MEDIAN_SPACING),
+            thin_spacing,
+            max_distance: p.max_distance_voxels * h,
+            bounds,
+            tiles: Vec::new(),
+            tile_points: Vec::new(),
+        }
+    }
+
+    /// Voxel size.
+    pub fn h(&self) -> f64 {
+        self.lattice.h
+    }
+
+    /// The tile that owns a lattice point.
+    #[inline]
+    pub fn owner(&self, p: [i64; 3]) -> TileId {
+        [0, 1, 2].map(|a| (p[a] - self.grid_start[a]).div_euclid(self.tile_cells))
+    }
+
+    /// The tile whose core holds a world point (owner of its cell's lower corner).
+    #[inline]
+    pub fn tile_of(&self, w: [f64; 3]) -> TileId {
+        self.owner(self.lattice.cell_of(w))
+    }
+
+    /// Inclusive range of lattice points a tile owns.
+    pub fn core(&self, t: TileId) -> ([i64; 3], [i64; 3]) {
+        let lo = [0, 1, 2].map(|a| t[a] * self.tile_cells + self.grid_start[a]);
+        (lo, lo.map(|v| v + self.tile_cells - 1))
+    }
+
+    /// World box of a tile's core (lattice points `lo ..= hi + 1`, so cells tile space).
+    pub fn core_box(&self, t: TileId) -> ([f64; 3], [f64; 3]) {
+        let (lo, hi) = self.core(t);
+        (self.lattice.world(lo), self.lattice.world(hi.map(|v| v + 1)))
+    }
+
+    /// World box of a tile's core plus halo: the points a tile sees.
+    pub fn gather_box(&self, t: TileId) -> ([f64; 3], [f64; 3]) {
+        let (lo, hi) = self.core_box(t);
+        (lo.map(|v| v - self.halo), hi.map(|v| v + self.halo))
+    }
+
+    /// Centre of a tile's core: the origin of its model frame.
+    pub fn centre(&self, t: TileId) -> [f64; 3] {
+        let (lo, hi) = self.core_box(t);
+        [0, 1, 2].map(|a| 0.5 * (lo[a] + hi[a]))
+    }
+
+    /// The snapped tile edge.
+    pub fn tile_size(&self) -> f64 {
+        self.tile_cells as f64 * self.lattice.h
+    }
+}
+
+/// The lattice origin for a low bound: a multiple of `h`, one voxel below.
+fn origin_of(v: f64, h: f64) -> f64 {
+    ((v / h).floor() - 1.0) * h
+}
+
+/// Median nearest-neighbour distance among `points`, ignoring exact duplicates. `NaN` when
+/// fewer than two distinct points.
+pub fn median_spacing(points: &[[f64; 3]]) -> f64 {
+    if points.len() < 2 {
+        return f64::NAN;
+    }
+    let Ok(tree) = ImmutableKdTree::<f64, 3>::new_from_slice(points) else { return f64::NAN };
+    let k = std::num::NonZero::new(4.min(points.len())).expect("k > 0");
+    let mut d: Vec<f64> = points
+        .iter()
+        .filter_map(|p| {
+            let res = tree.query(p).nearest_n::<SquaredEuclidean<f64>>(k).execute();
+            res.iter().map(|r| r.distance).find(|&d| d > 0.0).map(f64::sqrt)
+        })
+        .collect();
+    if d.is_empty() {
+        return f64::NAN;
+    }
+    let m = d.len() / 2;
+    d.select_nth_unstable_by(m, f64::total_cmp);
+    d[m]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn params(tile: f64) -> PlanParams {
+        PlanParams {
+            tile_size: tile,
+            voxel_size: 0.0,
+            voxel_spacing_ratio: 4.0,
+            max_distance_voxels: 6.0,
+            halo_fraction: 0.05,
+            margin_voxels: 2,
+            seed_dilation_cells: 1,
+            max_neighbours: 32,
+        }
+    }
+
+    #[test]
+    fn lattice_does_not_depend_on_tile_size() {
+        let b = ([10.3, -2.0, 5.0], [20.0, 3.0, 9.0]);
+        let a = Plan::new(b, 0.01, &params(0.5));
+        let c = Plan::new(b, 0.01, &params(2.0));
+        assert_eq!(a.lattice, c.lattice);
+        assert_eq!(a.tile_cells, 13); // 0.5 / 0.04 = 12.5 rounds to 13
+        assert_eq!(c.tile_cells, 50);
+    }
+
+    #[test]
+    fn owner_partitions_lattice_points() {
+        let p = Plan::new(([0.0; 3], [1.0; 3]), 0.01, &params(0.2));
+        for x in -20..20 {
+            let t = p.owner([x, 0, 0]);
+            let (lo, hi) = p.core(t);
+            assert!(lo[0] <= x && x <= hi[0]);
+        }
+    }
+
+    #[test]
+    fn spacing_of_a_grid() {
+        let mut pts = Vec::new();
+        for i in 0..20 {
+            for j in 0..20 {
+                pts.push([i as f64 * 0.1, j as f64 * 0.1, 0.0]);
+                pts.push([i as f64 * 0.1, j as f64 * 0.1, 0.0]); // duplicates are ignored
+            }
+        }
+        assert!((median_spacing(&pts) - 0.1).abs() < 1e-12);
+    }
+}

@@ -1,0 +1,323 @@
+//! The bin stage's spill: every kept input point, decoded once, grouped into fine cells and
+//! appended as zstd-compressed chunks to one file in the work directory, with an in-memory
+//! chunk index. Tiles gather their core + halo points from it by positioned reads (no memory
+//! map, so no file pages count against the budget).
+//!
+//! Chunk layout (little endian, then zstd): `n: u32`, `flags: u32` (bit 0: colour), `n × 3 f64`
+//! positions, then `n × 3 u16` colours when flagged.
+
+use std::fs::File;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use rustc_hash::FxHashMap;
+
+use crate::error::WriteError;
+
+/// Fine-cell key.
+pub type CellKey = [i64; 3];
+
+/// One chunk in the spill file.
+#[derive(Debug, Clone, Copy)]
+struct Chunk {
+    offset: u64,
+    len: u32,
+    points: u32,
+}
+
+/// Points of one fine cell waiting to be flushed.
+#[derive(Default)]
+struct Pending {
+    pos: Vec<[f64; 3]>,
+    rgb: Vec<[u16; 3]>,
+}
+
+/// Points gathered for one tile.
+#[derive(Debug, Default, Clone)]
+pub struct Gathered {
+    /// World positions.
+    pub positions: Vec<[f64; 3]>,
+    /// Colours (empty when the input has none).
+    pub rgb: Vec<[u16; 3]>,
+}
+
+/// Appends points into fine cells; memory is bounded by `buffer_bytes`.
+pub struct SpillWriter {
+    path: PathBuf,
+    file: std::io::BufWriter<File>,
+    offset: u64,
+    cell: f64,
+    pending: FxHashMap<CellKey, Pending>,
+    pending_bytes: usize,
+    buffer_bytes: usize,
+    chunk_points: usize,
+    index: FxHashMap<CellKey, Vec<Chunk>>,
+    has_rgb: bool,
+    points: u64,
+    lo: [f64; 3],
+    hi: [f64; 3],
+}
+
+fn io_err(path: &Path, source: std::io::Error) -> WriteError {
+    WriteError::Io { path: path.to_path_buf(), source }
+}
+
+impl SpillWriter {
+    /// Creates (truncates) the spill file. `cell` is the fine-cell edge (world units).
+    pub fn create(path: &Path, cell: f64, buffer_bytes: usize, has_rgb: bool) -> Result<SpillWriter, WriteError> {
+        let file = File::create(path).map_err(|e| WriteError::Create { path: path.to_path_buf(), source: e })?;
+        Ok(SpillWriter {
+            path: path.to_path_buf(),
+            file: std::io::BufWriter::with_capacity(1 << 20, file),
+            offset: 0,
+            cell,
+            pending: FxHashMap::default(),
+            pending_bytes: 0,
+            buffer_bytes: buffer_bytes.max(1 << 16),
+            chunk_points: 16_384,
+            index: FxHashMap::default(),
+            has_rgb,
+            points: 0,
+            lo: [f64::INFINITY; 3],
+            hi: [f64::NEG_INFINITY; 3],
+        })
+    }
+
+    fn point_bytes(&self) -> usize {
+        24 + if self.has_rgb { 6 } else { 0 }
+    }
+
+    /// Adds points (colours either empty or one per point).
+    pub fn push(&mut self, positions: &[[f64; 3]], rgb: &[[u16; 3]]) -> Result<(), WriteError> {
+        let pb = self.point_bytes();
+        for (i, p) in positions.iter().enumerate() {
+            for a in 0..3 {
+                self.lo[a] = self.lo[a].min(p[a]);
+                self.hi[a] = self.hi[a].max(p[a]);
+            }
+            let key = p.map(|v| (v / self.cell).floor() as i64);
+            let e = self.pending.entry(key).or_default();
+            e.pos.push(*p);
+            if self.has_rgb {
+                e.rgb.push(rgb.get(i).copied().unwrap_or([0; 3]));
+            }
+            self.pending_bytes += pb;
+            if e.pos.len() >= self.chunk_points {
+                self.flush_cell(key)?;
+            }
+        }
+        self.points += positions.len() as u64;
+        if self.pending_bytes > self.buffer_bytes {
+            // Flush the fullest cells until half the buffer is free: few, large chunks.
+            let mut sizes: Vec<(usize, CellKey)> = self.pending.iter().map(|(k, v)| (v.pos.len(), *k)).collect();
+            sizes.sort_unstable_by(|a, b| b.cmp(a));
+            for (_, k) in sizes {
+                if self.pending_bytes <= self.buffer_bytes / 2 {
+                    break;
+                }
+                self.flush_cell(k)?;
+            }
+        }
+        Ok(())
+    }
+
+    fn flush_cell(&mut self, key: CellKey) -> Result<(), WriteError> {
+        let Some(p) = self.pending.remove(&key) else { return Ok(()) };
+        if p.pos.is_empty() {
+            return Ok(());
+        }
+        let mut raw = Vec::with_capacity(8 + p.pos.len() * self.point_bytes());
+        raw.extend_from_slice(&(p.pos.len() as u32).to_le_bytes());
+        raw.extend_from_slice(&u32::from(self.has_rgb).to_le_bytes());
+        for q in &p.pos {
+            for c in q {
+                raw.extend_from_slice(&c.to_le_bytes());
+            }
+        }
+        for c in &p.rgb {
+            for v in c {
+                raw.extend_from_slice(&v.to_le_bytes());
+            }
+        }
+        let comp = zstd::bulk::compress(&raw, 1).map_err(|e| io_err(&self.path, e))?;
+        self.file.write_all(&comp).map_err(|e| io_err(&self.path, e))?;
+        self.index.entry(key).or_default().push(Chunk { offset: self.offset, len: comp.len() as u32, points: p.pos.len() as u32 });
+        self.offset += comp.len() as u64;
+        self.pending_bytes -= p.pos.len() * self.point_bytes();
+        Ok(())
+    }
+
+    /// Flushes everything and returns the reader.
+    pub fn finish(mut self) -> Result<Spill, WriteError> {
+        let mut keys: Vec<CellKey> = self.pending.keys().copied().collect();
+        keys.sort_unstable();
+        for k in keys {
+            self.flush_cell(k)?;
+        }
+        self.file.flush().map_err(|e| io_err(&self.path, e))?;
+        let file = self.file.into_inner().map_err(|e| io_err(&self.path, e.into_error()))?;
+        drop(file);
+        let file = File::open(&self.path).map_err(|e| io_err(&self.path, e))?;
+        Ok(Spill {
+            path: self.path,
+            file,
+            cell: self.cell,
+            index: self.index,
+            has_rgb: self.has_rgb,
+            points: self.points,
+            bounds: (self.lo, self.hi),
+        })
+    }
+}
+
+/// The finished spill.
+pub struct Spill {
+    path: PathBuf,
+    file: File,
+    cell: f64,
+    index: FxHashMap<CellKey, Vec<Chunk>>,
+    /// Whether points carry colour.
+    pub has_rgb: bool,
+    /// Points stored.
+    pub points: u64,
+    /// Bounds of the stored points.
+    pub bounds: ([f64; 3], [f64; 3]),
+}
+
+impl Spill {
+    /// Non-empty fine cells, sorted.
+    pub fn cells(&self) -> Vec<CellKey> {
+        let mut k: Vec<CellKey> = self.index.keys().copied().collect();
+        k.sort_unstable();
+        k
+    }
+
+    /// Bytes on disk.
+    pub fn bytes(&self) -> u64 {
+        self.index.values().flatten().map(|c| c.len as u64).sum()
+    }
+
+    /// Points of one fine cell, appended to `out` (chunks in file order).
+    pub fn read_cell(&self, key: CellKey, out: &mut Gathered) -> std::io::Result<()> {
+        use std::os::unix::fs::FileExt;
+        let Some(chunks) = self.index.get(&key) else { return Ok(()) };
+        let mut comp = Vec::new();
+        for c in chunks {
+            comp.resize(c.len as usize, 0);
+            self.file.read_exact_at(&mut comp, c.offset)?;
+            let raw = zstd::bulk::decompress(&comp, 8 + c.points as usize * 30)?;
+            let bad = || std::io::Error::new(std::io::ErrorKind::InvalidData, format!("corrupt spill chunk at {}", c.offset));
+            if raw.len() < 8 {
+                return Err(bad());
+            }
+            let n = u32::from_le_bytes(raw[0..4].try_into().expect("4 bytes")) as usize;
+            let rgb = u32::from_le_bytes(raw[4..8].try_into().expect("4 bytes")) & 1 == 1;
+            if n != c.points as usize || raw.len() != 8 + n * (24 + if rgb { 6 } else { 0 }) {
+                return Err(bad());
+            }
+            let f = |o: usize| f64::from_le_bytes(raw[o..o + 8].try_into().expect("8 bytes"));
+            for i in 0..n {
+                let o = 8 + 24 * i;
+                out.positions.push([f(o), f(o + 8), f(o + 16)]);
+            }
+            if rgb {
+                let base = 8 + 24 * n;
+                let g = |o: usize| u16::from_le_bytes(raw[o..o + 2].try_into().expect("2 bytes"));
+                for i in 0..n {
+                    let o = base + 6 * i;
+                    out.rgb.push([g(o), g(o + 2), g(o + 4)]);
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// All points inside the half-open world box `[lo, hi)`, sorted lexicographically by
+    /// position (so a tile's points do not depend on how they were binned).
+    pub fn gather(&self, lo: [f64; 3], hi: [f64; 3]) -> std::io::Result<Gathered> {
+        let clo = lo.map(|v| (v / self.cell).floor() as i64);
+        let chi = hi.map(|v| (v / self.cell).floor() as i64);
+        let mut all = Gathered::default();
+        let ncells = (0..3).map(|a| (chi[a] - clo[a] + 1).max(0) as u128).product::<u128>();
+        let keys: Vec<CellKey> = if ncells as usize > self.index.len() {
+            let mut k: Vec<CellKey> =
+                self.index.keys().copied().filter(|k| (0..3).all(|a| k[a] >= clo[a] && k[a] <= chi[a])).collect();
+            k.sort_unstable();
+            k
+        } else {
+            let mut k = Vec::new();
+            for x in clo[0]..=chi[0] {
+                for y in clo[1]..=chi[1] {
+                    for z in clo[2]..=chi[2] {
+                        if self.index.contains_key(&[x, y, z]) {
+                            k.push([x, y, z]);
+                        }
+                    }
+                }
+            }
+            k
+        };
+        let mut cell = Gathered::default();
+        for k in keys {
+            cell.positions.clear();
+            cell.rgb.clear();
+            self.read_cell(k, &mut cell)?;
+            for (i, p) in cell.positions.iter().enumerate() {
+                if (0..3).all(|a| p[a] >= lo[a] && p[a] < hi[a]) {
+                    all.positions.push(*p);
+                    if !cell.rgb.is_empty() {
+                        all.rgb.push(cell.rgb[i]);
+                    }
+                }
+            }
+        }
+        let mut order: Vec<u32> = (0..all.positions.len() as u32).collect();
+        order.sort_by(|&a, &b| {
+            let (p, q) = (all.positions[a as usize], all.positions[b as usize]);
+            p[0].total_cmp(&q[0]).then(p[1].total_cmp(&q[1])).then(p[2].total_cmp(&q[2])).then(a.cmp(&b))
+        });
+        Ok(Gathered {
+            positions: order.iter().map(|&i| all.positions[i as usize]).collect(),
+            rgb: if all.rgb.is_empty() { Vec::new() } else { order.iter().map(|&i| all.rgb[i as usize]).collect() },
+        })
+    }
+
+    /// The spill's path.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn gather_returns_exactly_the_box() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut w = SpillWriter::create(&dir.path().join("s"), 0.3, 1 << 16, true).unwrap();
+        let mut pts = Vec::new();
+        let mut rgb = Vec::new();
+        let mut rng = crate::model::knn::Rng(7);
+        for i in 0..20_000u32 {
+            pts.push([rng.f64() * 2.0, rng.f64() * 2.0 - 1.0, rng.f64()]);
+            rgb.push([i as u16, 0, 1]);
+        }
+        for (c, r) in pts.chunks(777).zip(rgb.chunks(777)) {
+            w.push(c, r).unwrap();
+        }
+        let s = w.finish().unwrap();
+        assert_eq!(s.points, 20_000);
+        let (lo, hi) = ([0.5, -0.2, 0.1], [1.1, 0.7, 0.9]);
+        let g = s.gather(lo, hi).unwrap();
+        let mut want: Vec<([f64; 3], [u16; 3])> = pts
+            .iter()
+            .zip(&rgb)
+            .filter(|(p, _)| (0..3).all(|a| p[a] >= lo[a] && p[a] < hi[a]))
+            .map(|(p, c)| (*p, *c))
+            .collect();
+        want.sort_by(|a, b| a.0[0].total_cmp(&b.0[0]));
+        let got: Vec<([f64; 3], [u16; 3])> = g.positions.iter().copied().zip(g.rgb.iter().copied()).collect();
+        assert_eq!(got, want);
+    }
+}

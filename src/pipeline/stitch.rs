@@ -1,0 +1,189 @@
+//! Stitch: merge the tiles' owned values, grown cells and refined edges on the global lattice,
+//! restore the closure invariant where a surface left a tile's reach (repair waves: the missing
+//! lattice points are evaluated by their owners, at most `max_repair_waves` waves, the rest
+//! capped as outside and counted), refine the edges no owner refined yet (again by the owner of
+//! the edge's lower end), then marching cubes with vertices keyed by global lattice edge — a
+//! seam is an exact key match, never a geometric weld.
+
+use std::collections::BTreeMap;
+
+use rustc_hash::FxHashMap;
+use serde::Serialize;
+
+use super::field::TileField;
+use super::plan::{Plan, TileId};
+use super::spill::Spill;
+use super::tile::{LoadedTile, TileResult, load};
+use crate::error::{Error, MeshError};
+use crate::mesh::grow::{
+    EDGE_EPS, EdgeKey, EdgeVertex, GrowConfig, GrowRules, GrowStats, GrownField, OUTSIDE, assemble, grow_core, polygonise, refine,
+};
+use crate::mesh::{Occupancy, TriMesh};
+
+/// Counters of the stitch.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct StitchStats {
+    /// Lattice points evaluated by repair waves (each by its owner).
+    pub repair_evaluations: u64,
+    /// Repair waves that evaluated something.
+    pub repair_waves: u64,
+    /// Lattice points capped as outside after the last repair wave.
+    pub capped_after_repair: u64,
+    /// Edge vertices refined at the stitch (no owner had refined them).
+    pub refined_at_stitch: u64,
+    /// Edge vertices placed by linear interpolation (the owner's own signs disagreed).
+    pub linear_vertices: u64,
+    /// Tile loads for repairs and refinement.
+    pub tile_loads: u64,
+    /// Lattice points in the final field.
+    pub lattice_points: u64,
+    /// Complete cells.
+    pub cells: u64,
+    /// Small components removed.
+    pub removed_components: u64,
+    /// Seconds.
+    pub secs: f64,
+}
+
+/// Loads owner tiles on demand, keeping the most recent few (their fields can be large).
+struct Owners<'a> {
+    plan: &'a Plan,
+    spill: &'a Spill,
+    field: &'a dyn TileField,
+    cache: Vec<(TileId, LoadedTile<'a>)>,
+    capacity: usize,
+    loads: u64,
+}
+
+impl<'a> Owners<'a> {
+    fn get(&mut self, t: TileId) -> Result<&mut LoadedTile<'a>, Error> {
+        if let Some(i) = self.cache.iter().position(|(id, _)| *id == t) {
+            let e = self.cache.remove(i);
+            self.cache.push(e);
+        } else {
+            if self.cache.len() >= self.capacity.max(1) {
+                self.cache.remove(0);
+            }
+            let lt = load(self.plan, self.spill, self.field, t)?;
+            self.loads += 1;
+            self.cache.push((t, lt));
+        }
+        Ok(&mut self.cache.last_mut().expect("just pushed").1)
+    }
+}
+
+/// Stitch settings.
+#[derive(Debug, Clone)]
+pub struct StitchConfig {
+    /// Growth settings (refinement, batch, cap, small components).
+    pub grow: GrowConfig,
+    /// Repair waves before the remaining missing points are capped as outside.
+    pub max_repair_waves: u64,
+    /// Owner tiles kept loaded.
+    pub cached_tiles: usize,
+}
+
+/// Merges tile results (any order) and meshes them.
+pub fn stitch(
+    plan: &Plan,
+    spill: &Spill,
+    field: &dyn TileField,
+    results: impl IntoIterator<Item = TileResult>,
+    cfg: &StitchConfig,
+) -> Result<(TriMesh, StitchStats), Error> {
+    let t0 = std::time::Instant::now();
+    let lattice = plan.lattice;
+    let mut g = GrownField::new(lattice, None);
+    let mut edge_t: FxHashMap<EdgeKey, f64> = FxHashMap::default();
+    for r in results {
+        for (p, v) in r.values {
+            g.field.set(p, v);
+        }
+        for c in r.cells {
+            g.cells.insert(c);
+        }
+        edge_t.extend(r.edges);
+    }
+    let mut st = StitchStats::default();
+    let mut owners = Owners { plan, spill, field, cache: Vec::new(), capacity: cfg.cached_tiles, loads: 0 };
+    let mut gs = GrowStats::default();
+    {
+        let mut waves = 0u64;
+        let mut repair = 0u64;
+        let mut capped = 0u64;
+        let owners = &mut owners;
+        let mut eval = |pts: &[[i64; 3]], out: &mut Vec<f32>| -> Result<(), MeshError> {
+            out.clear();
+            out.resize(pts.len(), OUTSIDE);
+            if pts.is_empty() {
+                return Ok(());
+            }
+            if waves >= cfg.max_repair_waves {
+                capped += pts.len() as u64;
+                return Ok(());
+            }
+            waves += 1;
+            repair += pts.len() as u64;
+            tracing::debug!(wave = waves, points = pts.len(), "repair wave");
+            let mut by_owner: BTreeMap<TileId, Vec<usize>> = BTreeMap::new();
+            for (i, &p) in pts.iter().enumerate() {
+                by_owner.entry(plan.owner(p)).or_default().push(i);
+            }
+            let mut vals = Vec::new();
+            for (t, idx) in by_owner {
+                let world: Vec<[f64; 3]> = idx.iter().map(|&i| lattice.world(pts[i])).collect();
+                let lt = owners.get(t).map_err(|e| MeshError::Occupancy(format!("loading owner tile {t:?}: {e}")))?;
+                lt.occ.eval_batch(&world, &mut vals)?;
+                for (k, &i) in idx.iter().enumerate() {
+                    out[i] = vals[k];
+                }
+            }
+            Ok(())
+        };
+        let rules = GrowRules { may_eval: &|_| true, may_grow: &|_| true };
+        // One batch per wave, so a wave is one round of owner loads.
+        let wave_cfg = GrowConfig { batch_queries: usize::MAX, ..cfg.grow.clone() };
+        let wave = g.cells.sorted();
+        grow_core(&mut g, wave, &mut eval, &rules, &wave_cfg, &mut gs)?;
+        st.repair_waves = waves;
+        st.repair_evaluations = repair;
+        st.capped_after_repair = capped;
+    }
+    let polys = polygonise(&g)?;
+    let mut ts = vec![0.5; polys.verts.len()];
+    let mut todo: BTreeMap<TileId, Vec<usize>> = BTreeMap::new();
+    for (i, (k, v)) in polys.keys.iter().zip(&polys.verts).enumerate() {
+        match edge_t.get(k) {
+            Some(t) if t.is_nan() => {
+                st.linear_vertices += 1;
+                ts[i] = linear(v);
+            }
+            Some(&t) => ts[i] = t,
+            None => todo.entry(plan.owner(k.0)).or_default().push(i),
+        }
+    }
+    for (t, idx) in todo {
+        let verts: Vec<EdgeVertex> = idx.iter().map(|&i| polys.verts[i]).collect();
+        let lt = owners.get(t)?;
+        let r = refine(&verts, cfg.grow.refine_iterations, &mut lt.occ, cfg.grow.batch_queries, &mut gs)?;
+        st.refined_at_stitch += idx.len() as u64;
+        for (k, &i) in idx.iter().enumerate() {
+            ts[i] = r[k];
+        }
+    }
+    st.tile_loads = owners.loads;
+    drop(owners);
+    st.lattice_points = g.field.len() as u64;
+    st.cells = g.cells.len() as u64;
+    let mesh = assemble(&g, polys, &ts, None, &cfg.grow, &mut gs)?;
+    st.removed_components = gs.removed_components;
+    st.secs = t0.elapsed().as_secs_f64();
+    Ok((mesh, st))
+}
+
+/// Linear interpolation of the zero crossing, kept strictly inside the edge.
+fn linear(v: &EdgeVertex) -> f64 {
+    let (a, b) = (v.fa as f64, v.fb as f64);
+    let t = if a == b { 0.5 } else { a / (a - b) };
+    if t.is_finite() { t.clamp(EDGE_EPS, 1.0 - EDGE_EPS) } else { 0.5 }
+}

@@ -1,0 +1,369 @@
+//! One tile: gather core + halo points from the spill, thin them, build the tile's field, grow
+//! over the cells that touch the tile's own lattice points (evaluating only those: each lattice
+//! point has exactly one owner), and refine the edges whose lower end it owns. The result is a
+//! self-contained file: the stitch needs nothing else from the tile.
+
+use std::path::Path;
+use std::time::Instant;
+
+use rustc_hash::{FxHashMap, FxHashSet};
+use serde::{Deserialize, Serialize};
+
+use super::field::{Capped, TileField};
+use super::plan::{Plan, TileId};
+use super::spill::{Gathered, Spill};
+use crate::error::{Error, MeshError, WriteError};
+use crate::mesh::Occupancy;
+use crate::mesh::grow::{EdgeKey, EdgeVertex, GrowConfig, GrowRules, GrowStats, GrownField, grow_core, refine};
+use crate::mesh::tables::{EDGE_CORNERS, corner_offset, edge_axis};
+
+/// Counters of one tile.
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
+pub struct TileStats {
+    /// Points gathered (core + halo).
+    pub points_seen: u64,
+    /// Points after thinning (what the field sees).
+    pub points_used: u64,
+    /// Owned lattice points evaluated (the stored values).
+    pub lattice_evaluations: u64,
+    /// Margin points evaluated only to steer growth (not stored).
+    pub margin_evaluations: u64,
+    /// Of those, answered by the distance cap.
+    pub capped: u64,
+    /// Evaluations spent refining edges (including probes of a neighbour's end point).
+    pub refine_evaluations: u64,
+    /// Grown cells.
+    pub cells: u64,
+    /// Seconds spent.
+    pub secs: f64,
+}
+
+/// What a tile hands to the stitch.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct TileResult {
+    /// The tile.
+    pub id: TileId,
+    /// Owned lattice values, sorted by point.
+    pub values: Vec<([i64; 3], f32)>,
+    /// Grown cells, sorted.
+    pub cells: Vec<[i64; 3]>,
+    /// Refined edges with an owned lower end, sorted: parameter `t` along the edge, or NaN
+    /// where the tile saw no sign change on it (the stitch then interpolates linearly).
+    pub edges: Vec<(EdgeKey, f64)>,
+    /// Counters.
+    pub stats: TileStats,
+}
+
+/// A tile's points and field, ready to evaluate.
+pub struct LoadedTile<'a> {
+    /// Points gathered (sorted, unthinned).
+    pub gathered: Gathered,
+    /// Thinned points the field sees.
+    pub used: Vec<[f64; 3]>,
+    /// The capped field.
+    pub occ: Capped<'a>,
+}
+
+/// Keeps one point per thinning cell (world-anchored grid of edge `s`): the one closest to the
+/// cell centre, ties by position. The choice depends only on the points in the cell, so
+/// neighbouring tiles agree wherever they both see a whole cell.
+pub fn thin(points: &[[f64; 3]], s: f64) -> Vec<[f64; 3]> {
+    if s <= 0.0 || points.len() < 2 {
+        return points.to_vec();
+    }
+    let mut best: FxHashMap<[i64; 3], (f64, usize)> = FxHashMap::default();
+    for (i, p) in points.iter().enumerate() {
+        let k = p.map(|v| (v / s).floor() as i64);
+        let d: f64 = (0..3).map(|a| (p[a] - (k[a] as f64 + 0.5) * s).powi(2)).sum();
+        let e = best.entry(k).or_insert((d, i));
+        if d < e.0 {
+            *e = (d, i);
+        }
+    }
+    let mut keep: Vec<usize> = best.values().map(|v| v.1).collect();
+    keep.sort_unstable();
+    keep.into_iter().map(|i| points[i]).collect()
+}
+
+/// A tile's core + halo points from the spill.
+pub fn gather(plan: &Plan, spill: &Spill, tile: TileId) -> Result<Gathered, Error> {
+    let (lo, hi) = plan.gather_box(tile);
+    Ok(spill.gather(lo, hi).map_err(|e| WriteError::Io { path: spill.path().to_path_buf(), source: e })?)
+}
+
+/// Gathers, thins and builds the field of a tile.
+pub fn load<'a>(plan: &Plan, spill: &Spill, field: &'a dyn TileField, tile: TileId) -> Result<LoadedTile<'a>, Error> {
+    load_from(plan, field, tile, gather(plan, spill, tile)?)
+}
+
+/// Thins gathered points and builds the field.
+pub fn load_from<'a>(plan: &Plan, field: &'a dyn TileField, tile: TileId, gathered: Gathered) -> Result<LoadedTile<'a>, Error> {
+    let used = thin(&gathered.positions, plan.thin_spacing);
+    let inner = field.build(plan, tile, &used)?;
+    let occ = Capped::new(inner, &used, plan.max_distance);
+    Ok(LoadedTile { gathered, used, occ })
+}
+
+fn owned(core: &([i64; 3], [i64; 3]), p: [i64; 3]) -> bool {
+    (0..3).all(|a| p[a] >= core.0[a] && p[a] <= core.1[a])
+}
+
+/// Cells with at least one owned corner.
+fn touches(core: &([i64; 3], [i64; 3]), c: [i64; 3]) -> bool {
+    (0..3).all(|a| c[a] >= core.0[a] - 1 && c[a] <= core.1[a])
+}
+
+/// Runs one tile.
+pub fn run(plan: &Plan, spill: &Spill, field: &dyn TileField, tile: TileId, gcfg: &GrowConfig) -> Result<TileResult, Error> {
+    run_gathered(plan, field, tile, gather(plan, spill, tile)?, gcfg)
+}
+
+/// Runs one tile on its gathered points.
+pub fn run_gathered(plan: &Plan, field: &dyn TileField, tile: TileId, gathered: Gathered, gcfg: &GrowConfig) -> Result<TileResult, Error> {
+    let t0 = Instant::now();
+    let mut lt = load_from(plan, field, tile, gathered)?;
+    let core = plan.core(tile);
+    let m = plan.margin_cells;
+    let reach = (core.0.map(|v| v - m), core.1.map(|v| v + m));
+    let lattice = plan.lattice;
+    let mut g = GrownField::new(lattice, None);
+    // Seeds: the cells holding points, dilated by `seed_dilation_cells` (the same rule in
+    // every tile and in an untiled run). Dilation makes growth local: a surface passing near
+    // points is found from this tile's own seeds instead of only by growing in from a
+    // neighbour, which would take repair waves at the stitch.
+    let d = plan.seed_dilation_cells;
+    let mut point_cells: Vec<[i64; 3]> = lt.gathered.positions.iter().map(|p| lattice.cell_of(*p)).collect();
+    point_cells.sort_unstable();
+    point_cells.dedup();
+    let mut wave = Vec::new();
+    for c in point_cells {
+        for dx in -d..=d {
+            for dy in -d..=d {
+                for dz in -d..=d {
+                    let n = [c[0] + dx, c[1] + dy, c[2] + dz];
+                    if touches(&reach, n) && g.cells.insert(n) {
+                        wave.push(n);
+                    }
+                }
+            }
+        }
+    }
+    let mut gs = GrowStats::default();
+    {
+        let occ = &mut lt.occ;
+        let mut world = Vec::new();
+        let mut eval = |pts: &[[i64; 3]], out: &mut Vec<f32>| {
+            world.clear();
+            world.extend(pts.iter().map(|&p| lattice.world(p)));
+            occ.eval_batch(&world, out)
+        };
+        // The margin steers: its points are evaluated here only to decide which cells grow.
+        let rules = GrowRules { may_eval: &|p| owned(&reach, p), may_grow: &|c| touches(&reach, c) };
+        grow_core(&mut g, wave, &mut eval, &rules, gcfg, &mut gs)?;
+    }
+    let capped_lattice = lt.occ.capped;
+    // Edges with an owned lower end, of the grown cells.
+    let mut keys: FxHashSet<EdgeKey> = FxHashSet::default();
+    // Only cells touching the core are this tile's to report; margin cells are the
+    // neighbour's (its own growth finds them from its side).
+    let cells: Vec<[i64; 3]> = g.cells.sorted().into_iter().filter(|&c| touches(&core, c)).collect();
+    for &c in &cells {
+        for (e, &(a, _)) in EDGE_CORNERS.iter().enumerate() {
+            let lo = add(c, corner_offset(a));
+            if owned(&core, lo) {
+                keys.insert((lo, edge_axis(e) as u8));
+            }
+        }
+    }
+    let mut keys: Vec<EdgeKey> = keys.into_iter().collect();
+    keys.sort_unstable();
+    // The far end of an edge leaving the core belongs to a neighbour: probe it with this
+    // tile's own field (a refinement evaluation; the stored value stays the owner's).
+    let far = |k: &EdgeKey| {
+        let mut hi = k.0;
+        hi[k.1 as usize] += 1;
+        hi
+    };
+    let probes: Vec<[i64; 3]> = keys.iter().map(far).filter(|p| g.value(*p).is_none()).collect();
+    let mut probe_vals = Vec::new();
+    let world: Vec<[f64; 3]> = probes.iter().map(|&p| lattice.world(p)).collect();
+    for chunk in world.chunks(gcfg.batch_queries.max(1)) {
+        let mut v = Vec::new();
+        lt.occ.eval_batch(chunk, &mut v)?;
+        probe_vals.extend(v);
+    }
+    let probe_of: FxHashMap<[i64; 3], f32> = probes.iter().copied().zip(probe_vals.iter().copied()).collect();
+    let mut verts = Vec::new();
+    let mut which = Vec::new();
+    let mut edges: Vec<(EdgeKey, f64)> = Vec::new();
+    for k in &keys {
+        let hi = far(k);
+        let fa = g.value(k.0).ok_or_else(|| MeshError::Occupancy(format!("owned corner {:?} of a grown cell was not evaluated", k.0)))?;
+        let fb = match g.value(hi) {
+            Some(v) => v,
+            None => probe_of[&hi],
+        };
+        if (fa < 0.0) != (fb < 0.0) {
+            which.push(edges.len());
+            verts.push(EdgeVertex { a: lattice.world(k.0), b: lattice.world(hi), fa, fb });
+            edges.push((*k, 0.0));
+        } else if g.value(hi).is_none() {
+            // Only edges whose crossing the stitch might see (values from two owners) need
+            // the "no crossing here" mark.
+            edges.push((*k, f64::NAN));
+        }
+    }
+    let ts = refine(&verts, gcfg.refine_iterations, &mut lt.occ, gcfg.batch_queries, &mut gs)?;
+    for (i, t) in which.into_iter().zip(ts) {
+        edges[i].1 = t;
+    }
+    let mut values: Vec<([i64; 3], f32)> = Vec::with_capacity(g.field.len());
+    for &c in &cells {
+        for k in 0..8u8 {
+            let p = add(c, corner_offset(k));
+            if owned(&core, p)
+                && let Some(v) = g.field.get(p)
+            {
+                values.push((p, v));
+            }
+        }
+    }
+    values.sort_unstable_by(|a, b| a.0.cmp(&b.0));
+    values.dedup_by(|a, b| a.0 == b.0);
+    // Every evaluated owned point is a corner of a cell touching the core, so the rest of
+    // the field is margin.
+    let margin_evaluations = (g.field.len() - values.len()) as u64;
+    let stats = TileStats {
+        points_seen: lt.gathered.positions.len() as u64,
+        points_used: lt.used.len() as u64,
+        lattice_evaluations: values.len() as u64,
+        margin_evaluations,
+        capped: capped_lattice,
+        refine_evaluations: gs.refine_evaluations + probes.len() as u64,
+        cells: cells.len() as u64,
+        secs: t0.elapsed().as_secs_f64(),
+    };
+    Ok(TileResult { id: tile, values, cells, edges, stats })
+}
+
+fn add(a: [i64; 3], b: [i64; 3]) -> [i64; 3] {
+    [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
+}
+
+const MAGIC: &[u8; 8] = b"PPSTILE1";
+
+impl TileResult {
+    /// Serialises (zstd) to bytes: the tile file of the work directory.
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let mut b = Vec::new();
+        for v in self.id {
+            b.extend_from_slice(&v.to_le_bytes());
+        }
+        let stats = serde_json::to_vec(&self.stats).expect("stats serialise");
+        b.extend_from_slice(&(stats.len() as u64).to_le_bytes());
+        b.extend_from_slice(&stats);
+        b.extend_from_slice(&(self.values.len() as u64).to_le_bytes());
+        for (p, v) in &self.values {
+            for c in p {
+                b.extend_from_slice(&c.to_le_bytes());
+            }
+            b.extend_from_slice(&v.to_le_bytes());
+        }
+        b.extend_from_slice(&(self.cells.len() as u64).to_le_bytes());
+        for c in &self.cells {
+            for v in c {
+                b.extend_from_slice(&v.to_le_bytes());
+            }
+        }
+        b.extend_from_slice(&(self.edges.len() as u64).to_le_bytes());
+        for ((p, a), t) in &self.edges {
+            for c in p {
+                b.extend_from_slice(&c.to_le_bytes());
+            }
+            b.push(*a);
+            b.extend_from_slice(&t.to_le_bytes());
+        }
+        let mut out = MAGIC.to_vec();
+        out.extend(zstd::bulk::compress(&b, 3).expect("in-memory zstd"));
+        out
+    }
+
+    /// Parses a tile file; `None` when it is not one (truncated, foreign, corrupt).
+    pub fn from_bytes(bytes: &[u8]) -> Option<TileResult> {
+        let body = bytes.strip_prefix(MAGIC.as_slice())?;
+        let raw = zstd::stream::decode_all(body).ok()?;
+        let mut r = Reader { b: &raw, o: 0 };
+        let id = [r.i64()?, r.i64()?, r.i64()?];
+        let sl = r.u64()? as usize;
+        let stats: TileStats = serde_json::from_slice(r.take(sl)?).ok()?;
+        let n = r.u64()? as usize;
+        let mut values = Vec::with_capacity(n.min(raw.len() / 28));
+        for _ in 0..n {
+            values.push(([r.i64()?, r.i64()?, r.i64()?], f32::from_le_bytes(r.take(4)?.try_into().ok()?)));
+        }
+        let n = r.u64()? as usize;
+        let mut cells = Vec::with_capacity(n.min(raw.len() / 24));
+        for _ in 0..n {
+            cells.push([r.i64()?, r.i64()?, r.i64()?]);
+        }
+        let n = r.u64()? as usize;
+        let mut edges = Vec::with_capacity(n.min(raw.len() / 33));
+        for _ in 0..n {
+            let p = [r.i64()?, r.i64()?, r.i64()?];
+            let a = r.take(1)?[0];
+            edges.push(((p, a), f64::from_le_bytes(r.take(8)?.try_into().ok()?)));
+        }
+        (r.o == raw.len()).then_some(TileResult { id, values, cells, edges, stats })
+    }
+
+    /// Writes the tile file atomically (temporary file, fsync, rename): a killed run leaves
+    /// either the whole file or none.
+    pub fn write(&self, path: &Path) -> Result<(), WriteError> {
+        crate::io::atomic_write(path, &self.to_bytes())
+    }
+}
+
+struct Reader<'a> {
+    b: &'a [u8],
+    o: usize,
+}
+
+impl<'a> Reader<'a> {
+    fn take(&mut self, n: usize) -> Option<&'a [u8]> {
+        let s = self.b.get(self.o..self.o.checked_add(n)?)?;
+        self.o += n;
+        Some(s)
+    }
+    fn u64(&mut self) -> Option<u64> {
+        Some(u64::from_le_bytes(self.take(8)?.try_into().ok()?))
+    }
+    fn i64(&mut self) -> Option<i64> {
+        Some(i64::from_le_bytes(self.take(8)?.try_into().ok()?))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tile_file_round_trips_and_rejects_truncation() {
+        let r = TileResult {
+            id: [1, -2, 3],
+            values: vec![([1, 2, 3], -0.5), ([1, 2, 4], 0.25)],
+            cells: vec![[0, 0, 0], [5, 6, 7]],
+            edges: vec![(([1, 2, 3], 2), 0.4)],
+            stats: TileStats { points_seen: 9, ..Default::default() },
+        };
+        let b = r.to_bytes();
+        assert_eq!(TileResult::from_bytes(&b), Some(r));
+        assert_eq!(TileResult::from_bytes(&b[..b.len() - 3]), None);
+    }
+
+    #[test]
+    fn thinning_keeps_one_point_per_cell() {
+        let pts: Vec<[f64; 3]> = (0..100).map(|i| [i as f64 * 0.01, 0.0, 0.0]).collect();
+        let t = thin(&pts, 0.1);
+        assert_eq!(t.len(), 10);
+    }
+}
