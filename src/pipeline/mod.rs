@@ -231,16 +231,34 @@ fn spacing(spill: &Spill) -> Result<f64, Error> {
     Ok(meds[meds.len() / 2])
 }
 
-/// Counts core points per tile (one pass over the spill).
+/// The tiles to run, with their core point counts (one pass over the spill). A tile runs when
+/// it owns a corner of a seed cell (a cell holding points, dilated): the surface can pass
+/// through a tile whose core holds no point, just past the last points of a scan.
 fn assign_tiles(plan: &mut Plan, spill: &Spill) -> Result<(), Error> {
     let mut counts: std::collections::BTreeMap<TileId, u64> = Default::default();
     let mut g = Gathered::default();
+    let d = plan.seed_dilation_cells;
+    let mut last: Option<([i64; 3], [i64; 3])> = None;
     for k in spill.cells() {
         g.positions.clear();
         g.rgb.clear();
         spill.read_cell(k, &mut g).map_err(|e| WriteError::Io { path: spill.path().to_path_buf(), source: e })?;
         for p in &g.positions {
-            *counts.entry(plan.tile_of(*p)).or_default() += 1;
+            let c = plan.lattice.cell_of(*p);
+            *counts.entry(plan.owner(c)).or_default() += 1;
+            let lo = plan.owner(c.map(|v| v - d));
+            let hi = plan.owner(c.map(|v| v + d + 1));
+            if last == Some((lo, hi)) {
+                continue;
+            }
+            last = Some((lo, hi));
+            for x in lo[0]..=hi[0] {
+                for y in lo[1]..=hi[1] {
+                    for z in lo[2]..=hi[2] {
+                        counts.entry([x, y, z]).or_default();
+                    }
+                }
+            }
         }
     }
     plan.tiles = counts.keys().copied().collect();

@@ -174,7 +174,6 @@ pub fn stitch(
     st.tile_loads = owners.loads;
     drop(owners);
     st.lattice_points = g.field.len() as u64;
-    st.cells = g.cells.len() as u64;
     let mesh = assemble(&g, polys, &ts, None, &cfg.grow, &mut gs)?;
     st.removed_components = gs.removed_components;
     st.secs = t0.elapsed().as_secs_f64();

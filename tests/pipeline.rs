@@ -1,0 +1,123 @@
+//! The main job with the point-driven stand-in (distance to the union of balls around each
+//! tile's own points): the mesh must not depend on the tile size or the thread count, must
+//! equal the untiled run, must be validator-clean, and every lattice point must be evaluated
+//! once across all tiles.
+
+use std::path::{Path, PathBuf};
+
+use ppsurf_stream::config::Config;
+use ppsurf_stream::mesh::meshio::read_mesh;
+use ppsurf_stream::mesh::validate::validate;
+use ppsurf_stream::model::knn::Rng;
+use ppsurf_stream::pipeline::field::Balls;
+use ppsurf_stream::pipeline::{RunInputs, RunSummary, run};
+
+/// A scene 3 × 2 × 1.1 units at UTM-like coordinates: a sphere, a torus and a ground slab.
+fn scene(path: &Path) -> f64 {
+    let mut rng = Rng(11);
+    let mut s = String::new();
+    let off = [431_000.0, 5_400_000.0, 120.0];
+    let mut push = |p: [f64; 3]| s.push_str(&format!("{:.6} {:.6} {:.6}\n", p[0] + off[0], p[1] + off[1], p[2] + off[2]));
+    for _ in 0..6000 {
+        let v = [rng.normal(), rng.normal(), rng.normal()];
+        let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+        push([0.5 * v[0] / n, 0.5 * v[1] / n, 0.5 * v[2] / n + 0.6]);
+    }
+    for _ in 0..6000 {
+        let (u, w) = (rng.f64() * std::f64::consts::TAU, rng.f64() * std::f64::consts::TAU);
+        let r = 0.6 + 0.2 * w.cos();
+        push([r * u.cos() + 1.5, r * u.sin(), 0.2 * w.sin() + 0.3]);
+    }
+    for _ in 0..8000 {
+        push([rng.f64() * 3.1 - 0.8, rng.f64() * 2.0 - 1.0, 0.0]);
+    }
+    std::fs::write(path, s).unwrap();
+    3.1 // largest extent
+}
+
+fn job(dir: &Path, input: &Path, name: &str, tile: f64, threads: u32, margin: u32) -> (PathBuf, RunSummary) {
+    let mut cfg = Config::default();
+    cfg.tiling.tile_size = tile;
+    cfg.tiling.voxel_size = 0.05;
+    cfg.tiling.margin_voxels = margin;
+    cfg.pipeline.threads = threads;
+    cfg.pipeline.max_repair_waves = 1000;
+    cfg.pipeline.work_dir = dir.join(format!("{name}.work")).to_string_lossy().into_owned();
+    let out = dir.join(format!("{name}.ply"));
+    let inputs = [input.to_path_buf()];
+    let field = Balls { radius_voxels: 1.5 };
+    let ri = RunInputs { inputs: &inputs, output: &out, field: &field, max_neighbours: 32 };
+    let s = run(&ri, &cfg).unwrap_or_else(|e| panic!("{name}: {e}"));
+    (out, s)
+}
+
+#[test]
+fn tiling_and_threads_do_not_change_the_mesh() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("scene.xyz");
+    let extent = scene(&input);
+    let (untiled, s0) = job(dir.path(), &input, "untiled", 10.0 * extent, 1, 2);
+    assert_eq!(s0.tiles, 1);
+    assert_eq!(s0.stitch.repair_evaluations, 0, "one tile holds the whole surface");
+    let reference = std::fs::read(&untiled).unwrap();
+    let mesh = read_mesh(&untiled).unwrap();
+    let report = validate(&mesh);
+    assert!(report.is_valid(), "untiled mesh: {}", report.failures());
+    // Sphere, torus and slab: three closed components; the torus has genus 1.
+    assert_eq!(report.components, 3);
+    assert_eq!(report.genus, Some(1));
+    // World coordinates survive as doubles (UTM-sized offsets).
+    assert!(mesh.positions.iter().all(|p| p[0] > 430_000.0 && p[1] > 5_399_000.0));
+    let mut tiles_seen = Vec::new();
+    for (k, (frac, threads)) in [(0.5, 1), (1.0, 2), (2.0, 1), (1.0, 1), (0.5, 2)].into_iter().enumerate() {
+        let tile = frac * extent / 3.0;
+        let (out, s) = job(dir.path(), &input, &format!("t{k}"), tile, threads, 2);
+        tiles_seen.push(s.tiles);
+        assert!(s.tiles > 1, "tile {tile}: expected several tiles, got {}", s.tiles);
+        assert_eq!(s.stitch.lattice_points, s0.stitch.lattice_points, "tile {tile}: the same lattice points");
+        assert_eq!(
+            s.tile_totals.lattice_evaluations + s.stitch.repair_evaluations,
+            s.stitch.lattice_points,
+            "tile {tile}: each stored lattice value evaluated once, by its owner"
+        );
+        let bytes = std::fs::read(&out).unwrap();
+        assert!(bytes == reference, "tile {tile}, {threads} threads: mesh differs from the untiled run");
+    }
+    assert!(tiles_seen.iter().max() > tiles_seen.iter().min(), "tile sizes must give different tilings: {tiles_seen:?}");
+}
+
+#[test]
+fn owners_only_evaluate_each_lattice_point_exactly_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("scene.xyz");
+    let extent = scene(&input);
+    let (untiled, s0) = job(dir.path(), &input, "untiled", 10.0 * extent, 1, 0);
+    let (tiled, s) = job(dir.path(), &input, "tiled", extent / 3.0, 2, 0);
+    // No margin: no tile evaluates a point it does not own; the stitch repairs the rest.
+    assert_eq!(s.tile_totals.margin_evaluations, 0);
+    assert_eq!(s.tile_totals.lattice_evaluations + s.stitch.repair_evaluations, s.stitch.lattice_points);
+    assert_eq!(s0.tile_totals.lattice_evaluations, s0.stitch.lattice_points);
+    assert_eq!(std::fs::read(untiled).unwrap(), std::fs::read(tiled).unwrap());
+}
+
+#[test]
+fn repair_cap_still_gives_a_closed_mesh() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("scene.xyz");
+    let extent = scene(&input);
+    let mut cfg = Config::default();
+    cfg.tiling.tile_size = extent / 6.0;
+    cfg.tiling.voxel_size = 0.05;
+    cfg.tiling.margin_voxels = 0;
+    cfg.tiling.seed_dilation_cells = 0;
+    cfg.pipeline.max_repair_waves = 0;
+    cfg.pipeline.work_dir = dir.path().join("w").to_string_lossy().into_owned();
+    let out = dir.path().join("capped.ply");
+    let inputs = [input.clone()];
+    let field = Balls { radius_voxels: 1.5 };
+    let s = run(&RunInputs { inputs: &inputs, output: &out, field: &field, max_neighbours: 32 }, &cfg).unwrap();
+    assert!(s.stitch.capped_after_repair > 0, "this tiling needs repairs: {:?}", s.stitch);
+    assert_eq!(s.stitch.repair_evaluations, 0);
+    let report = validate(&read_mesh(&out).unwrap());
+    assert!(report.is_valid(), "{}", report.failures());
+}
