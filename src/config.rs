@@ -54,7 +54,15 @@ pub struct TilingConfig {
 
 impl Default for TilingConfig {
     fn default() -> Self {
-        TilingConfig { tile_size: 1.0, voxel_size: 0.0, voxel_spacing_ratio: 4.0, max_distance_voxels: 6.0, halo_fraction: 0.1, margin_voxels: 2, seed_dilation_cells: 1 }
+        TilingConfig {
+            tile_size: 1.0,
+            voxel_size: 0.0,
+            voxel_spacing_ratio: 4.0,
+            max_distance_voxels: 6.0,
+            halo_fraction: 0.1,
+            margin_voxels: 2,
+            seed_dilation_cells: 1,
+        }
     }
 }
 

@@ -20,9 +20,9 @@ pub mod info;
 pub mod io;
 pub mod logging;
 pub mod mesh;
-pub mod pipeline;
 #[cfg(feature = "model")]
 pub mod model;
+pub mod pipeline;
 #[cfg(feature = "model")]
 pub mod recon;
 #[cfg(feature = "model")]

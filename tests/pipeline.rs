@@ -76,9 +76,9 @@ fn tiling_and_threads_do_not_change_the_mesh() {
         assert!(s.tiles > 1, "tile {tile}: expected several tiles, got {}", s.tiles);
         assert_eq!(s.stitch.lattice_points, s0.stitch.lattice_points, "tile {tile}: the same lattice points");
         assert_eq!(
-            s.tile_totals.lattice_evaluations + s.stitch.repair_evaluations,
+            s.tile_totals.lattice_evaluations + s.stitch.margin_filled + s.stitch.repair_evaluations,
             s.stitch.lattice_points,
-            "tile {tile}: each stored lattice value evaluated once, by its owner"
+            "tile {tile}: each lattice point has one stored value (owner, else a neighbour's margin, else a repair)"
         );
         let bytes = std::fs::read(&out).unwrap();
         assert!(bytes == reference, "tile {tile}, {threads} threads: mesh differs from the untiled run");
@@ -95,6 +95,7 @@ fn owners_only_evaluate_each_lattice_point_exactly_once() {
     let (tiled, s) = job(dir.path(), &input, "tiled", extent / 3.0, 2, 0);
     // No margin: no tile evaluates a point it does not own; the stitch repairs the rest.
     assert_eq!(s.tile_totals.margin_evaluations, 0);
+    assert_eq!(s.stitch.margin_filled, 0);
     assert_eq!(s.tile_totals.lattice_evaluations + s.stitch.repair_evaluations, s.stitch.lattice_points);
     assert_eq!(s0.tile_totals.lattice_evaluations, s0.stitch.lattice_points);
     assert_eq!(std::fs::read(untiled).unwrap(), std::fs::read(tiled).unwrap());

@@ -126,16 +126,26 @@ fn add_stats(a: &mut ReadStats, b: &ReadStats) {
 
 /// Read → bin: one pass over every input into the spill. Reading runs on its own thread and
 /// hands batches over a channel of two, so decoding overlaps binning in bounded memory.
-fn bin(inputs: &[PathBuf], cfg: &Config, spill_path: &Path, cell: f64, stages: &mut Vec<StageMetrics>) -> Result<(Spill, ReadStats), Error> {
+fn bin(
+    inputs: &[PathBuf],
+    cfg: &Config,
+    spill_path: &Path,
+    cell: f64,
+    stages: &mut Vec<StageMetrics>,
+) -> Result<(Spill, ReadStats, Option<String>), Error> {
     let opts = ReadOptions {
         classes_dropped: cfg.input.classes_dropped.clone(),
         allow_truncated: cfg.input.allow_truncated,
         keep_all_records: false,
     };
     let mut has_rgb = false;
+    let mut crs: Option<String> = None;
     for p in inputs {
         let src = io::open(p, &opts)?;
         has_rgb |= src.info().attributes.iter().any(|a| a == "rgb");
+        if crs.is_none() {
+            crs = src.info().crs_wkt.clone();
+        }
     }
     // A tenth of the budget buffers points before they are compressed into the spill.
     let buffer = (cfg.pipeline.memory_budget_bytes / 10) as usize;
@@ -204,7 +214,7 @@ fn bin(inputs: &[PathBuf], cfg: &Config, spill_path: &Path, cell: f64, stages: &
     stages.push(read_m);
     stages.push(bin_m);
     let spill = writer.finish()?;
-    Ok((spill, stats))
+    Ok((spill, stats, crs))
 }
 
 /// Median spacing from up to 24 evenly spread fine cells (their own points only: a random
@@ -269,11 +279,13 @@ fn assign_tiles(plan: &mut Plan, spill: &Spill) -> Result<(), Error> {
 /// Runs the whole job; returns the summary (also written to the work directory).
 pub fn run(ri: &RunInputs<'_>, cfg: &Config) -> Result<RunSummary, Error> {
     let t0 = Instant::now();
-    let threads = if cfg.pipeline.threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { cfg.pipeline.threads as usize };
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(threads)
-        .build()
-        .map_err(|e| ConfigError::Invalid { key: "pipeline.threads".into(), value: threads.to_string(), reason: e.to_string() })?;
+    let threads =
+        if cfg.pipeline.threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { cfg.pipeline.threads as usize };
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().map_err(|e| ConfigError::Invalid {
+        key: "pipeline.threads".into(),
+        value: threads.to_string(),
+        reason: e.to_string(),
+    })?;
     pool.install(|| run_in_pool(ri, cfg, threads, t0))
 }
 
@@ -283,9 +295,11 @@ fn run_in_pool(ri: &RunInputs<'_>, cfg: &Config, threads: usize, t0: Instant) ->
     let mut stages = Vec::new();
     // Fine cells of half a tile: a tile's gather reads a few of them.
     let fine = (cfg.tiling.tile_size / 2.0).max(1e-9);
-    let (spill, read) = bin(ri.inputs, cfg, &dir.join("points.spill"), fine, &mut stages)?;
+    let (spill, read, crs) = bin(ri.inputs, cfg, &dir.join("points.spill"), fine, &mut stages)?;
     if spill.points == 0 {
-        return Err(ReadError::BadData { path: ri.inputs[0].clone(), what: "no usable points (all filtered or none in the file)".into() }.into());
+        return Err(
+            ReadError::BadData { path: ri.inputs[0].clone(), what: "no usable points (all filtered or none in the file)".into() }.into()
+        );
     }
     let sp = spacing(&spill)?;
     let params = PlanParams {
@@ -326,8 +340,12 @@ fn run_in_pool(ri: &RunInputs<'_>, cfg: &Config, threads: usize, t0: Instant) ->
         std::fs::create_dir_all(dir.join("tiles")).map_err(|e| WriteError::Create { path: dir.clone(), source: e })?;
         io::atomic_write(&key_path, key_hash.as_bytes())?;
     }
-    let todo: Vec<TileId> =
-        plan.tiles.iter().copied().filter(|t| std::fs::read(tile_file(&dir, *t)).ok().and_then(|b| TileResult::from_bytes(&b)).is_none()).collect();
+    let todo: Vec<TileId> = plan
+        .tiles
+        .iter()
+        .copied()
+        .filter(|t| std::fs::read(tile_file(&dir, *t)).ok().and_then(|b| TileResult::from_bytes(&b)).is_none())
+        .collect();
     let reused = plan.tiles.len() - todo.len();
     let workers = threads.max(1);
     let (tile_m, infer_m) = run_tiles(&plan, &spill, ri.field, &todo, &gcfg, &dir, workers)?;
@@ -350,13 +368,27 @@ fn run_in_pool(ri: &RunInputs<'_>, cfg: &Config, threads: usize, t0: Instant) ->
         totals.secs += r.stats.secs;
         results.push(r);
     }
-    let scfg = StitchConfig { grow: gcfg.clone(), max_repair_waves: cfg.pipeline.max_repair_waves, cached_tiles: 4 };
+    // Owner tiles reloaded for repairs stay cached within a quarter of the budget (a loaded
+    // tile costs roughly 600 bytes per point it sees: points, k-d trees, latents).
+    let per_tile = results.iter().map(|r| r.stats.points_used).max().unwrap_or(1).max(1) * 600;
+    let cached_tiles = ((cfg.pipeline.memory_budget_bytes / 4) / per_tile).clamp(2, 256) as usize;
+    let scfg = StitchConfig { grow: gcfg.clone(), max_repair_waves: cfg.pipeline.max_repair_waves, cached_tiles };
     let ts = Instant::now();
     let (mesh, sstats) = stitch::stitch(&plan, &spill, ri.field, results, &scfg)?;
-    stages.push(StageMetrics { stage: "stitch".into(), items: mesh.triangles.len() as u64, busy_secs: ts.elapsed().as_secs_f64(), ..Default::default() });
+    stages.push(StageMetrics {
+        stage: "stitch".into(),
+        items: mesh.triangles.len() as u64,
+        busy_secs: ts.elapsed().as_secs_f64(),
+        ..Default::default()
+    });
     let tv = Instant::now();
     let report = crate::mesh::validate::validate(&mesh);
-    stages.push(StageMetrics { stage: "validate".into(), items: mesh.triangles.len() as u64, busy_secs: tv.elapsed().as_secs_f64(), ..Default::default() });
+    stages.push(StageMetrics {
+        stage: "validate".into(),
+        items: mesh.triangles.len() as u64,
+        busy_secs: tv.elapsed().as_secs_f64(),
+        ..Default::default()
+    });
     if !report.is_valid() {
         if !cfg.mesh.allow_open {
             return Err(MeshError::Invalid { summary: report.failures() }.into());
@@ -364,7 +396,7 @@ fn run_in_pool(ri: &RunInputs<'_>, cfg: &Config, threads: usize, t0: Instant) ->
         tracing::warn!("mesh fails validation, written anyway (allow_open): {}", report.failures());
     }
     let tw = Instant::now();
-    write_mesh(&mesh, ri.output, cfg, &plan)?;
+    write_mesh(&mesh, ri.output, cfg, &plan, crs.as_deref())?;
     stages.push(StageMetrics {
         stage: "write".into(),
         items: mesh.positions.len() as u64,
@@ -492,13 +524,22 @@ fn run_tiles(
     Ok((load_m, infer_m))
 }
 
-/// Writes the mesh (double world coordinates, or float minus an offset recorded in a comment
-/// and a sidecar JSON).
-fn write_mesh(mesh: &TriMesh, output: &Path, cfg: &Config, plan: &Plan) -> Result<(), Error> {
+/// A sidecar next to the output: `scan.ply` → `scan.prj`, `scan.offset.json`.
+pub fn sidecar(output: &Path, ext: &str) -> PathBuf {
+    output.with_extension(ext)
+}
+
+/// Writes the mesh (double world coordinates, or float minus an offset recorded in a PLY
+/// comment and `OUTPUT.offset.json`) and the input's CRS as `OUTPUT.prj`.
+fn write_mesh(mesh: &TriMesh, output: &Path, cfg: &Config, plan: &Plan, crs: Option<&str>) -> Result<(), Error> {
     let offset = if cfg.output.double_coordinates { [0.0; 3] } else { plan.lattice.origin };
-    let mut opts = PlyWriteOptions { double_coordinates: cfg.output.double_coordinates, offset, ..Default::default() };
+    let opts = PlyWriteOptions { double_coordinates: cfg.output.double_coordinates, offset, ..Default::default() };
     if !cfg.output.double_coordinates {
-        opts.comments.push(format!("offset {} {} {}", offset[0], offset[1], offset[2]));
+        let json = serde_json::json!({ "offset": offset, "note": "world = vertex + offset" });
+        io::atomic_write(&sidecar(output, "offset.json"), json.to_string().as_bytes())?;
+    }
+    if let Some(wkt) = crs {
+        io::atomic_write(&sidecar(output, "prj"), wkt.as_bytes())?;
     }
     mesh.write_ply(output, opts)?;
     Ok(())

@@ -240,8 +240,7 @@ impl Spill {
         let mut all = Gathered::default();
         let ncells = (0..3).map(|a| (chi[a] - clo[a] + 1).max(0) as u128).product::<u128>();
         let keys: Vec<CellKey> = if ncells as usize > self.index.len() {
-            let mut k: Vec<CellKey> =
-                self.index.keys().copied().filter(|k| (0..3).all(|a| k[a] >= clo[a] && k[a] <= chi[a])).collect();
+            let mut k: Vec<CellKey> = self.index.keys().copied().filter(|k| (0..3).all(|a| k[a] >= clo[a] && k[a] <= chi[a])).collect();
             k.sort_unstable();
             k
         } else {
@@ -310,12 +309,8 @@ mod tests {
         assert_eq!(s.points, 20_000);
         let (lo, hi) = ([0.5, -0.2, 0.1], [1.1, 0.7, 0.9]);
         let g = s.gather(lo, hi).unwrap();
-        let mut want: Vec<([f64; 3], [u16; 3])> = pts
-            .iter()
-            .zip(&rgb)
-            .filter(|(p, _)| (0..3).all(|a| p[a] >= lo[a] && p[a] < hi[a]))
-            .map(|(p, c)| (*p, *c))
-            .collect();
+        let mut want: Vec<([f64; 3], [u16; 3])> =
+            pts.iter().zip(&rgb).filter(|(p, _)| (0..3).all(|a| p[a] >= lo[a] && p[a] < hi[a])).map(|(p, c)| (*p, *c)).collect();
         want.sort_by(|a, b| a.0[0].total_cmp(&b.0[0]));
         let got: Vec<([f64; 3], [u16; 3])> = g.positions.iter().copied().zip(g.rgb.iter().copied()).collect();
         assert_eq!(got, want);

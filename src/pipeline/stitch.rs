@@ -23,6 +23,8 @@ use crate::mesh::{Occupancy, TriMesh};
 /// Counters of the stitch.
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct StitchStats {
+    /// Lattice points no owner evaluated, taken from a neighbour's margin.
+    pub margin_filled: u64,
     /// Lattice points evaluated by repair waves (each by its owner).
     pub repair_evaluations: u64,
     /// Repair waves that evaluated something.
@@ -95,16 +97,30 @@ pub fn stitch(
     let lattice = plan.lattice;
     let mut g = GrownField::new(lattice, None);
     let mut edge_t: FxHashMap<EdgeKey, f64> = FxHashMap::default();
-    for r in results {
-        for (p, v) in r.values {
+    // Margin values fill only points no owner evaluated; among several tiles the first in
+    // tile order wins, so the choice does not depend on the order results arrive in.
+    let mut results: Vec<TileResult> = results.into_iter().collect();
+    results.sort_by_key(|r| r.id);
+    for r in &mut results {
+        for &(p, v) in &r.values {
             g.field.set(p, v);
         }
-        for c in r.cells {
+        for &c in &r.cells {
             g.cells.insert(c);
         }
-        edge_t.extend(r.edges);
+        edge_t.extend(r.edges.drain(..));
+        r.values = Vec::new();
+        r.cells = Vec::new();
     }
     let mut st = StitchStats::default();
+    for r in results {
+        for (p, v) in r.margin_values {
+            if g.field.get(p).is_none() {
+                g.field.set(p, v);
+                st.margin_filled += 1;
+            }
+        }
+    }
     let mut owners = Owners { plan, spill, field, cache: Vec::new(), capacity: cfg.cached_tiles, loads: 0 };
     let mut gs = GrowStats::default();
     {
@@ -124,11 +140,16 @@ pub fn stitch(
             }
             waves += 1;
             repair += pts.len() as u64;
-            tracing::debug!(wave = waves, points = pts.len(), "repair wave");
             let mut by_owner: BTreeMap<TileId, Vec<usize>> = BTreeMap::new();
             for (i, &p) in pts.iter().enumerate() {
                 by_owner.entry(plan.owner(p)).or_default().push(i);
             }
+            tracing::info!(
+                wave = waves,
+                points = pts.len(),
+                owners = by_owner.len(),
+                "stitch repair wave (owners evaluate points their growth did not reach)"
+            );
             let mut vals = Vec::new();
             for (t, idx) in by_owner {
                 let world: Vec<[f64; 3]> = idx.iter().map(|&i| lattice.world(pts[i])).collect();
@@ -174,6 +195,7 @@ pub fn stitch(
     st.tile_loads = owners.loads;
     drop(owners);
     st.lattice_points = g.field.len() as u64;
+    st.cells = g.cells.len() as u64;
     let mesh = assemble(&g, polys, &ts, None, &cfg.grow, &mut gs)?;
     st.removed_components = gs.removed_components;
     st.secs = t0.elapsed().as_secs_f64();

@@ -45,6 +45,10 @@ pub struct TileResult {
     pub id: TileId,
     /// Owned lattice values, sorted by point.
     pub values: Vec<([i64; 3], f32)>,
+    /// Values this tile computed for its neighbours' points (margin), sorted: used by the
+    /// stitch only where the owner itself never evaluated the point, instead of reloading the
+    /// owner.
+    pub margin_values: Vec<([i64; 3], f32)>,
     /// Grown cells, sorted.
     pub cells: Vec<[i64; 3]>,
     /// Refined edges with an owned lower end, sorted: parameter `t` along the edge, or NaN
@@ -230,9 +234,22 @@ pub fn run_gathered(plan: &Plan, field: &dyn TileField, tile: TileId, gathered: 
     }
     values.sort_unstable_by(|a, b| a.0.cmp(&b.0));
     values.dedup_by(|a, b| a.0 == b.0);
+    let mut margin_values: Vec<([i64; 3], f32)> = Vec::new();
+    for c in g.cells.sorted() {
+        for k in 0..8u8 {
+            let p = add(c, corner_offset(k));
+            if !owned(&core, p)
+                && let Some(v) = g.field.get(p)
+            {
+                margin_values.push((p, v));
+            }
+        }
+    }
+    margin_values.sort_unstable_by(|a, b| a.0.cmp(&b.0));
+    margin_values.dedup_by(|a, b| a.0 == b.0);
     // Every evaluated owned point is a corner of a cell touching the core, so the rest of
     // the field is margin.
-    let margin_evaluations = (g.field.len() - values.len()) as u64;
+    let margin_evaluations = margin_values.len() as u64;
     let stats = TileStats {
         points_seen: lt.gathered.positions.len() as u64,
         points_used: lt.used.len() as u64,
@@ -243,14 +260,14 @@ pub fn run_gathered(plan: &Plan, field: &dyn TileField, tile: TileId, gathered: 
         cells: cells.len() as u64,
         secs: t0.elapsed().as_secs_f64(),
     };
-    Ok(TileResult { id: tile, values, cells, edges, stats })
+    Ok(TileResult { id: tile, values, margin_values, cells, edges, stats })
 }
 
 fn add(a: [i64; 3], b: [i64; 3]) -> [i64; 3] {
     [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
 }
 
-const MAGIC: &[u8; 8] = b"PPSTILE1";
+const MAGIC: &[u8; 8] = b"PPSTILE2";
 
 impl TileResult {
     /// Serialises (zstd) to bytes: the tile file of the work directory.
@@ -264,6 +281,13 @@ impl TileResult {
         b.extend_from_slice(&stats);
         b.extend_from_slice(&(self.values.len() as u64).to_le_bytes());
         for (p, v) in &self.values {
+            for c in p {
+                b.extend_from_slice(&c.to_le_bytes());
+            }
+            b.extend_from_slice(&v.to_le_bytes());
+        }
+        b.extend_from_slice(&(self.margin_values.len() as u64).to_le_bytes());
+        for (p, v) in &self.margin_values {
             for c in p {
                 b.extend_from_slice(&c.to_le_bytes());
             }
@@ -302,6 +326,11 @@ impl TileResult {
             values.push(([r.i64()?, r.i64()?, r.i64()?], f32::from_le_bytes(r.take(4)?.try_into().ok()?)));
         }
         let n = r.u64()? as usize;
+        let mut margin_values = Vec::with_capacity(n.min(raw.len() / 28));
+        for _ in 0..n {
+            margin_values.push(([r.i64()?, r.i64()?, r.i64()?], f32::from_le_bytes(r.take(4)?.try_into().ok()?)));
+        }
+        let n = r.u64()? as usize;
         let mut cells = Vec::with_capacity(n.min(raw.len() / 24));
         for _ in 0..n {
             cells.push([r.i64()?, r.i64()?, r.i64()?]);
@@ -313,7 +342,7 @@ impl TileResult {
             let a = r.take(1)?[0];
             edges.push(((p, a), f64::from_le_bytes(r.take(8)?.try_into().ok()?)));
         }
-        (r.o == raw.len()).then_some(TileResult { id, values, cells, edges, stats })
+        (r.o == raw.len()).then_some(TileResult { id, values, margin_values, cells, edges, stats })
     }
 
     /// Writes the tile file atomically (temporary file, fsync, rename): a killed run leaves
@@ -351,6 +380,7 @@ mod tests {
         let r = TileResult {
             id: [1, -2, 3],
             values: vec![([1, 2, 3], -0.5), ([1, 2, 4], 0.25)],
+            margin_values: vec![([9, 2, 3], 1.5)],
             cells: vec![[0, 0, 0], [5, 6, 7]],
             edges: vec![(([1, 2, 3], 2), 0.4)],
             stats: TileStats { points_seen: 9, ..Default::default() },
