@@ -184,14 +184,15 @@ fn file_that_shrinks_while_open_is_an_error_not_a_crash() {
 }
 
 #[test]
-fn run_is_not_faked() {
+fn run_refuses_too_few_points() {
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join("a.xyz");
-    std::fs::write(&p, "1 2 3\n").unwrap();
+    std::fs::write(&p, "1 2 3\n1 2 3\n4 5 6\n").unwrap();
     let out_path = dir.path().join("out.ply");
-    let out = bin().arg(&p).arg("-o").arg(&out_path).output().unwrap();
-    assert_eq!(out.status.code(), Some(70));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("not implemented"));
+    let out = bin().arg("--stand-in").arg("balls").arg(&p).arg("-o").arg(&out_path).output().unwrap();
+    assert_eq!(out.status.code(), Some(65), "{}", String::from_utf8_lossy(&out.stderr));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("3 usable points") && err.contains("a.xyz"), "{err}");
     assert!(!out_path.exists());
 }
 

@@ -122,3 +122,42 @@ fn repair_cap_still_gives_a_closed_mesh() {
     let report = validate(&read_mesh(&out).unwrap());
     assert!(report.is_valid(), "{}", report.failures());
 }
+
+#[test]
+fn the_binary_runs_the_main_job_and_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("scene.xyz");
+    scene(&input);
+    let out = dir.path().join("scene.ply");
+    let run_bin = || {
+        std::process::Command::new(env!("CARGO_BIN_EXE_ppsurf-stream"))
+            .args(["--stand-in", "balls", "--voxel-size", "0.05", "--tile", "1.0", "--float-with-offset"])
+            .arg(&input)
+            .arg("-o")
+            .arg(&out)
+            .output()
+            .unwrap()
+    };
+    let o = run_bin();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let first = std::fs::read(&out).unwrap();
+    let report = validate(&read_mesh(&out).unwrap());
+    assert!(report.is_valid(), "{}", report.failures());
+    // Float output records its offset next to the mesh.
+    let side: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.path().join("scene.offset.json")).unwrap()).unwrap();
+    assert!(side["offset"][0].as_f64().unwrap() > 430_000.0);
+    // A rerun reuses every tile and writes the same bytes.
+    let o = run_bin();
+    assert!(o.status.success());
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.path().join("scene.ply.work/summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["tiles_reused"], summary["tiles"]);
+    assert_eq!(std::fs::read(&out).unwrap(), first);
+    // No temporary files are left next to the output.
+    let stray: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().ends_with(".tmp"))
+        .collect();
+    assert!(stray.is_empty(), "{stray:?}");
+}

@@ -113,6 +113,9 @@ fn tile_file(dir: &Path, t: TileId) -> PathBuf {
     dir.join("tiles").join(format!("tile_{}_{}_{}.bin", t[0], t[1], t[2]))
 }
 
+/// Fewest points a run reconstructs from.
+const MIN_POINTS: u64 = 10;
+
 /// Points per read batch.
 const READ_BATCH: usize = 1 << 18;
 
@@ -296,10 +299,12 @@ fn run_in_pool(ri: &RunInputs<'_>, cfg: &Config, threads: usize, t0: Instant) ->
     // Fine cells of half a tile: a tile's gather reads a few of them.
     let fine = (cfg.tiling.tile_size / 2.0).max(1e-9);
     let (spill, read, crs) = bin(ri.inputs, cfg, &dir.join("points.spill"), fine, &mut stages)?;
-    if spill.points == 0 {
-        return Err(
-            ReadError::BadData { path: ri.inputs[0].clone(), what: "no usable points (all filtered or none in the file)".into() }.into()
-        );
+    if spill.points < MIN_POINTS {
+        return Err(ReadError::BadData {
+            path: ri.inputs[0].clone(),
+            what: format!("only {} usable points after filtering; a surface needs at least {MIN_POINTS}", spill.points),
+        }
+        .into());
     }
     let sp = spacing(&spill)?;
     let params = PlanParams {

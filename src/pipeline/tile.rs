@@ -232,7 +232,7 @@ pub fn run_gathered(plan: &Plan, field: &dyn TileField, tile: TileId, gathered: 
             }
         }
     }
-    values.sort_unstable_by(|a, b| a.0.cmp(&b.0));
+    values.sort_unstable_by_key(|a| a.0);
     values.dedup_by(|a, b| a.0 == b.0);
     let mut margin_values: Vec<([i64; 3], f32)> = Vec::new();
     for c in g.cells.sorted() {
@@ -245,7 +245,7 @@ pub fn run_gathered(plan: &Plan, field: &dyn TileField, tile: TileId, gathered: 
             }
         }
     }
-    margin_values.sort_unstable_by(|a, b| a.0.cmp(&b.0));
+    margin_values.sort_unstable_by_key(|a| a.0);
     margin_values.dedup_by(|a, b| a.0 == b.0);
     // Every evaluated owned point is a corner of a cell touching the core, so the rest of
     // the field is margin.
