@@ -106,7 +106,7 @@ pub struct PipelineConfig {
 
 impl Default for PipelineConfig {
     fn default() -> Self {
-        PipelineConfig { threads: 0, memory_budget_bytes: 2 << 30, work_dir: String::new(), max_repair_waves: 4, remove_work_dir: false }
+        PipelineConfig { threads: 0, memory_budget_bytes: 2 << 30, work_dir: String::new(), max_repair_waves: 2, remove_work_dir: false }
     }
 }
 

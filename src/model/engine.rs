@@ -83,6 +83,26 @@ impl Engine {
         Engine { model, cfg: cfg.clone(), points, tree, projected, device, evaluations: 0 }
     }
 
+    /// An engine from stored `W_z·z + b` rows (see [`Engine::projected_rows`]): no encoding.
+    /// `None` when the rows do not fit the points and the network.
+    pub fn from_projected(model: &PpsurfNet, cfg: &NetConfig, points: Vec<[f32; 3]>, rows: Vec<f32>) -> Option<Engine> {
+        let (n, l) = (points.len(), cfg.latent);
+        if rows.len() != n * l {
+            return None;
+        }
+        let device = Device::flex();
+        let model = model.valid().to_device(&device);
+        let projected = Tensor::<2>::from_data(TensorData::new(rows, [n, l]), &device);
+        let tree = Knn::new(&points);
+        Some(Engine { model, cfg: cfg.clone(), points, tree, projected, device, evaluations: 0 })
+    }
+
+    /// The stored `W_z·z + b` rows, `[N × L]` row-major: what a tile keeps so that reloading
+    /// it (stitch repairs) skips the encoder.
+    pub fn projected_rows(&self) -> Vec<f32> {
+        self.projected.clone().into_data().try_to_vec::<f32>().unwrap_or_default()
+    }
+
     /// Field values at `queries` (model frame): `logit_out − logit_in`, appended to `out` after
     /// clearing it. Memory is bounded by `batch` queries at a time.
     pub fn occupancy(&mut self, queries: &[[f32; 3]], out: &mut Vec<f32>, batch: usize) {

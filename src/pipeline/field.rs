@@ -13,8 +13,10 @@ use crate::mesh::grow::OUTSIDE;
 
 /// Builds the occupancy function of one tile.
 pub trait TileField: Sync {
-    /// The field of tile `tile` seeing `points` (world, sorted, thinned).
-    fn build<'a>(&'a self, plan: &Plan, tile: TileId, points: &[[f64; 3]]) -> Result<Box<dyn Occupancy + 'a>, Error>;
+    /// The field of tile `tile` seeing `points` (world, sorted, thinned). `cache` is a file the
+    /// field may keep its expensive state in (the learned model's encoded latents), so that a
+    /// second build of the same tile in this work directory is cheap.
+    fn build<'a>(&'a self, plan: &Plan, tile: TileId, points: &[[f64; 3]], cache: Option<&std::path::Path>) -> Result<Box<dyn Occupancy + 'a>, Error>;
     /// A name for the manifest (changes invalidate finished tiles).
     fn describe(&self) -> String;
 }
@@ -106,7 +108,7 @@ impl Occupancy for BallsField {
 }
 
 impl TileField for Balls {
-    fn build<'a>(&'a self, plan: &Plan, _tile: TileId, points: &[[f64; 3]]) -> Result<Box<dyn Occupancy + 'a>, Error> {
+    fn build<'a>(&'a self, plan: &Plan, _tile: TileId, points: &[[f64; 3]], _cache: Option<&std::path::Path>) -> Result<Box<dyn Occupancy + 'a>, Error> {
         Ok(Box::new(BallsField { near: Nearest::new(points), r: self.radius_voxels * plan.h() }))
     }
 
@@ -171,12 +173,27 @@ pub fn to_model(p: [f64; 3], centre: [f64; 3], unit: f64) -> [f32; 3] {
 
 #[cfg(feature = "model")]
 impl TileField for Learned {
-    fn build<'a>(&'a self, plan: &Plan, tile: TileId, points: &[[f64; 3]]) -> Result<Box<dyn Occupancy + 'a>, Error> {
+    fn build<'a>(&'a self, plan: &Plan, tile: TileId, points: &[[f64; 3]], cache: Option<&std::path::Path>) -> Result<Box<dyn Occupancy + 'a>, Error> {
+        use crate::model::engine::Engine;
         let centre = plan.centre(tile);
         let unit = plan.model_unit;
         let pts: Vec<[f32; 3]> = points.iter().map(|p| to_model(*p, centre, unit)).collect();
-        let seed = crate::model::knn::mix_seed(self.seed, tile_hash(tile));
-        let engine = crate::model::engine::Engine::new(&self.model, &self.net, pts, self.tta_rounds, seed);
+        let cached = cache.and_then(|c| std::fs::read(c).ok()).and_then(|b| zstd::decode_all(&b[..]).ok()).map(|raw| {
+            raw.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes"))).collect::<Vec<f32>>()
+        });
+        let engine = match cached.and_then(|rows| Engine::from_projected(&self.model, &self.net, pts.clone(), rows)) {
+            Some(e) => e,
+            None => {
+                let seed = crate::model::knn::mix_seed(self.seed, tile_hash(tile));
+                let e = Engine::new(&self.model, &self.net, pts, self.tta_rounds, seed);
+                if let Some(c) = cache {
+                    let raw: Vec<u8> = e.projected_rows().iter().flat_map(|v| v.to_le_bytes()).collect();
+                    let packed = zstd::bulk::compress(&raw, 1).map_err(|e| crate::error::ModelError::Other(format!("zstd: {e}")))?;
+                    crate::io::atomic_write(c, &packed)?;
+                }
+                e
+            }
+        };
         Ok(Box::new(LearnedField { engine, centre, unit, batch: self.batch, buf: Vec::new() }))
     }
 

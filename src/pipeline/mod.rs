@@ -21,7 +21,7 @@ use crate::io::{self, PointBatch, ReadOptions, ReadStats, ply_writer::PlyWriteOp
 use crate::mesh::TriMesh;
 use crate::mesh::grow::GrowConfig;
 use field::TileField;
-use plan::{Plan, PlanParams, TileId, median_spacing};
+use plan::{Plan, PlanParams, TileId};
 use spill::{Gathered, Spill, SpillWriter};
 use stitch::{StitchConfig, StitchStats};
 use tile::{TileResult, TileStats};
@@ -111,6 +111,13 @@ pub fn work_dir(cfg: &Config, output: &Path) -> PathBuf {
 
 fn tile_file(dir: &Path, t: TileId) -> PathBuf {
     dir.join("tiles").join(format!("tile_{}_{}_{}.bin", t[0], t[1], t[2]))
+}
+
+/// The tile's field state (encoded latents): reloading a tile for stitch repairs reads it
+/// instead of running the encoder again. Lives with the tile files, so it is invalidated with
+/// them.
+fn state_file(dir: &Path, t: TileId) -> PathBuf {
+    dir.join("tiles").join(format!("state_{}_{}_{}.zst", t[0], t[1], t[2]))
 }
 
 /// Fewest points a run reconstructs from.
@@ -220,28 +227,36 @@ fn bin(
     Ok((spill, stats, crs))
 }
 
-/// Median spacing from up to 24 evenly spread fine cells (their own points only: a random
-/// sample of the whole scan would overestimate the spacing).
+/// Median nearest-neighbour distance of the spill's sample points (chosen by position hash)
+/// to all points: exact for each sample, so the estimate — and with it the lattice — does not
+/// depend on the binning or the tile size.
 fn spacing(spill: &Spill) -> Result<f64, Error> {
-    let cells = spill.cells();
-    let step = (cells.len() / 24).max(1);
-    let mut meds = Vec::new();
-    let mut g = Gathered::default();
-    for k in cells.iter().step_by(step).take(24) {
-        g.positions.clear();
-        g.rgb.clear();
-        spill.read_cell(*k, &mut g).map_err(|e| WriteError::Io { path: spill.path().to_path_buf(), source: e })?;
-        g.positions.truncate(50_000);
-        let m = median_spacing(&g.positions);
-        if m.is_finite() {
-            meds.push(m);
+    let mut d = Vec::with_capacity(spill.samples.len());
+    for s in &spill.samples {
+        let mut r = spill.cell_size() / 8.0;
+        for _ in 0..6 {
+            let g = spill
+                .gather(s.map(|v| v - r), s.map(|v| v + r))
+                .map_err(|e| WriteError::Io { path: spill.path().to_path_buf(), source: e })?;
+            let nn = g
+                .positions
+                .iter()
+                .map(|q| ((q[0] - s[0]).powi(2) + (q[1] - s[1]).powi(2) + (q[2] - s[2]).powi(2)).sqrt())
+                .filter(|&x| x > 0.0)
+                .fold(f64::INFINITY, f64::min);
+            // Exact once the nearest point lies within the box's inscribed ball.
+            if nn <= r {
+                d.push(nn);
+                break;
+            }
+            r *= 2.0;
         }
     }
-    if meds.is_empty() {
+    if d.is_empty() {
         return Ok(f64::NAN);
     }
-    meds.sort_by(f64::total_cmp);
-    Ok(meds[meds.len() / 2])
+    d.sort_by(f64::total_cmp);
+    Ok(d[d.len() / 2])
 }
 
 /// The tiles to run, with their core point counts (one pass over the spill). A tile runs when
@@ -337,7 +352,24 @@ fn run_in_pool(ri: &RunInputs<'_>, cfg: &Config, threads: usize, t0: Instant) ->
         domain: None,
     };
     // Tiles of an earlier run with the same plan and field are reused.
-    let key = format!("{}|{}|{:?}", ri.field.describe(), serde_json::to_string(&plan).unwrap_or_default(), gcfg);
+    // Inputs by size and modification time (a changed file invalidates every tile).
+    let inputs_id: Vec<String> = ri
+        .inputs
+        .iter()
+        .map(|p| {
+            let m = std::fs::metadata(p).ok();
+            let mtime = m.as_ref().and_then(|m| m.modified().ok()).and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok());
+            format!("{}:{}:{:?}", p.display(), m.map_or(0, |m| m.len()), mtime)
+        })
+        .collect();
+    let key = format!(
+        "{}|{}|{}|{:?}|{:?}",
+        env!("CARGO_PKG_VERSION"),
+        ri.field.describe(),
+        serde_json::to_string(&plan).unwrap_or_default(),
+        gcfg,
+        inputs_id
+    );
     let key_hash = format!("{:016x}", fnv64(key.as_bytes()));
     let key_path = dir.join("tiles").join("KEY");
     if std::fs::read_to_string(&key_path).ok().as_deref() != Some(key_hash.as_str()) {
@@ -379,7 +411,8 @@ fn run_in_pool(ri: &RunInputs<'_>, cfg: &Config, threads: usize, t0: Instant) ->
     let cached_tiles = ((cfg.pipeline.memory_budget_bytes / 4) / per_tile).clamp(2, 256) as usize;
     let scfg = StitchConfig { grow: gcfg.clone(), max_repair_waves: cfg.pipeline.max_repair_waves, cached_tiles };
     let ts = Instant::now();
-    let (mesh, sstats) = stitch::stitch(&plan, &spill, ri.field, results, &scfg)?;
+    let state_of = |t: TileId| Some(state_file(&dir, t));
+    let (mesh, sstats) = stitch::stitch(&plan, &spill, ri.field, results, &scfg, &state_of)?;
     stages.push(StageMetrics {
         stage: "stitch".into(),
         items: mesh.triangles.len() as u64,
@@ -488,7 +521,7 @@ fn run_tiles(
                     let Ok((t, g)) = rx.recv() else { break };
                     m.blocked_secs += tw.elapsed().as_secs_f64();
                     let tb = Instant::now();
-                    let r = tile::run_gathered(plan, field, t, g, gcfg)?;
+                    let r = tile::run_gathered(plan, field, t, g, gcfg, Some(&state_file(dir, t)))?;
                     r.write(&tile_file(dir, t))?;
                     m.busy_secs += tb.elapsed().as_secs_f64();
                     m.items += 1;

@@ -15,7 +15,7 @@ pub type TileId = [i64; 3];
 /// `cargo run --release --example train_spacing` over 64 generated samples (BENCHMARKS.md).
 /// Tiles are scaled so that their operating spacing lands here: the network is not
 /// scale-invariant.
-pub const TRAIN_MEDIAN_SPACING: f64 = 0.0063;
+pub const TRAIN_MEDIAN_SPACING: f64 = 0.0136;
 
 /// Everything the tiles, the stitch and the manifest agree on.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -84,7 +84,10 @@ impl Plan {
         // of radius sqrt(k / π) spacings, with slack for uneven sampling.
         let knn_radius = 1.5 * thin_spacing.max(spacing) * (p.max_neighbours as f64 / std::f64::consts::PI).sqrt();
         let margin = p.margin_voxels as f64;
-        let growth = (margin + p.max_distance_voxels + p.seed_dilation_cells as f64 + 3.0) * h;
+        // The halo covers what the tile evaluates (core + margin + one probe cell) plus the
+        // network's neighbourhoods there. The distance cap needs no halo of its own: growth
+        // follows surfaces, which stay far closer to the points than the cap.
+        let growth = (margin + p.seed_dilation_cells as f64 + 3.0) * h;
         let reach = (p.max_distance_voxels.ceil() as i64) + 2;
         let grid_start = bounds.0.map(|v| ((v - origin_of(v, h)) / h).floor() as i64 - reach);
         let halo = (growth + knn_radius).max(p.halo_fraction * tile_cells as f64 * h);

@@ -56,6 +56,21 @@ pub struct SpillWriter {
     points: u64,
     lo: [f64; 3],
     hi: [f64; 3],
+    samples: std::collections::BinaryHeap<(u64, [u64; 3])>,
+}
+
+/// Points kept as the spacing sample.
+const SAMPLES: usize = 256;
+
+/// A hash of a position: the sample is the points with the smallest hashes, so it depends on
+/// the points alone — not on their order, the binning or the tiling.
+fn point_hash(p: &[f64; 3]) -> u64 {
+    let mut h = 0x9e37_79b9_7f4a_7c15u64;
+    for c in p {
+        h = (h ^ c.to_bits()).wrapping_mul(0xff51_afd7_ed55_8ccd);
+        h ^= h >> 33;
+    }
+    h
 }
 
 fn io_err(path: &Path, source: std::io::Error) -> WriteError {
@@ -80,6 +95,7 @@ impl SpillWriter {
             points: 0,
             lo: [f64::INFINITY; 3],
             hi: [f64::NEG_INFINITY; 3],
+            samples: std::collections::BinaryHeap::new(),
         })
     }
 
@@ -94,6 +110,16 @@ impl SpillWriter {
             for a in 0..3 {
                 self.lo[a] = self.lo[a].min(p[a]);
                 self.hi[a] = self.hi[a].max(p[a]);
+            }
+            let hsh = point_hash(p);
+            if self.samples.len() < SAMPLES || self.samples.peek().is_some_and(|t| hsh < t.0) {
+                let bits = p.map(f64::to_bits);
+                if !self.samples.iter().any(|t| t.1 == bits) {
+                    self.samples.push((hsh, bits));
+                    if self.samples.len() > SAMPLES {
+                        self.samples.pop();
+                    }
+                }
             }
             let key = p.map(|v| (v / self.cell).floor() as i64);
             let e = self.pending.entry(key).or_default();
@@ -166,6 +192,11 @@ impl SpillWriter {
             has_rgb: self.has_rgb,
             points: self.points,
             bounds: (self.lo, self.hi),
+            samples: {
+                let mut v: Vec<[f64; 3]> = self.samples.into_iter().map(|t| t.1.map(f64::from_bits)).collect();
+                v.sort_by(|a, b| a[0].total_cmp(&b[0]).then(a[1].total_cmp(&b[1])).then(a[2].total_cmp(&b[2])));
+                v
+            },
         })
     }
 }
@@ -182,6 +213,8 @@ pub struct Spill {
     pub points: u64,
     /// Bounds of the stored points.
     pub bounds: ([f64; 3], [f64; 3]),
+    /// Up to 256 points chosen by position hash (the spacing sample), sorted.
+    pub samples: Vec<[f64; 3]>,
 }
 
 impl Spill {
@@ -279,6 +312,11 @@ impl Spill {
             positions: order.iter().map(|&i| all.positions[i as usize]).collect(),
             rgb: if all.rgb.is_empty() { Vec::new() } else { order.iter().map(|&i| all.rgb[i as usize]).collect() },
         })
+    }
+
+    /// The fine-cell edge.
+    pub fn cell_size(&self) -> f64 {
+        self.cell
     }
 
     /// The spill's path.

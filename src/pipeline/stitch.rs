@@ -55,6 +55,7 @@ struct Owners<'a> {
     cache: Vec<(TileId, LoadedTile<'a>)>,
     capacity: usize,
     loads: u64,
+    state_of: &'a dyn Fn(TileId) -> Option<std::path::PathBuf>,
 }
 
 impl<'a> Owners<'a> {
@@ -66,7 +67,8 @@ impl<'a> Owners<'a> {
             if self.cache.len() >= self.capacity.max(1) {
                 self.cache.remove(0);
             }
-            let lt = load(self.plan, self.spill, self.field, t)?;
+            let state = (self.state_of)(t);
+            let lt = load(self.plan, self.spill, self.field, t, state.as_deref())?;
             self.loads += 1;
             self.cache.push((t, lt));
         }
@@ -92,6 +94,7 @@ pub fn stitch(
     field: &dyn TileField,
     results: impl IntoIterator<Item = TileResult>,
     cfg: &StitchConfig,
+    state_of: &dyn Fn(TileId) -> Option<std::path::PathBuf>,
 ) -> Result<(TriMesh, StitchStats), Error> {
     let t0 = std::time::Instant::now();
     let lattice = plan.lattice;
@@ -121,7 +124,7 @@ pub fn stitch(
             }
         }
     }
-    let mut owners = Owners { plan, spill, field, cache: Vec::new(), capacity: cfg.cached_tiles, loads: 0 };
+    let mut owners = Owners { plan, spill, field, cache: Vec::new(), capacity: cfg.cached_tiles, loads: 0, state_of };
     let mut gs = GrowStats::default();
     {
         let mut waves = 0u64;

@@ -96,14 +96,20 @@ pub fn gather(plan: &Plan, spill: &Spill, tile: TileId) -> Result<Gathered, Erro
 }
 
 /// Gathers, thins and builds the field of a tile.
-pub fn load<'a>(plan: &Plan, spill: &Spill, field: &'a dyn TileField, tile: TileId) -> Result<LoadedTile<'a>, Error> {
-    load_from(plan, field, tile, gather(plan, spill, tile)?)
+pub fn load<'a>(plan: &Plan, spill: &Spill, field: &'a dyn TileField, tile: TileId, cache: Option<&Path>) -> Result<LoadedTile<'a>, Error> {
+    load_from(plan, field, tile, gather(plan, spill, tile)?, cache)
 }
 
-/// Thins gathered points and builds the field.
-pub fn load_from<'a>(plan: &Plan, field: &'a dyn TileField, tile: TileId, gathered: Gathered) -> Result<LoadedTile<'a>, Error> {
+/// Thins gathered points and builds the field (`cache`: see [`TileField::build`]).
+pub fn load_from<'a>(
+    plan: &Plan,
+    field: &'a dyn TileField,
+    tile: TileId,
+    gathered: Gathered,
+    cache: Option<&Path>,
+) -> Result<LoadedTile<'a>, Error> {
     let used = thin(&gathered.positions, plan.thin_spacing);
-    let inner = field.build(plan, tile, &used)?;
+    let inner = field.build(plan, tile, &used, cache)?;
     let occ = Capped::new(inner, &used, plan.max_distance);
     Ok(LoadedTile { gathered, used, occ })
 }
@@ -118,14 +124,21 @@ fn touches(core: &([i64; 3], [i64; 3]), c: [i64; 3]) -> bool {
 }
 
 /// Runs one tile.
-pub fn run(plan: &Plan, spill: &Spill, field: &dyn TileField, tile: TileId, gcfg: &GrowConfig) -> Result<TileResult, Error> {
-    run_gathered(plan, field, tile, gather(plan, spill, tile)?, gcfg)
+pub fn run(plan: &Plan, spill: &Spill, field: &dyn TileField, tile: TileId, gcfg: &GrowConfig, cache: Option<&Path>) -> Result<TileResult, Error> {
+    run_gathered(plan, field, tile, gather(plan, spill, tile)?, gcfg, cache)
 }
 
 /// Runs one tile on its gathered points.
-pub fn run_gathered(plan: &Plan, field: &dyn TileField, tile: TileId, gathered: Gathered, gcfg: &GrowConfig) -> Result<TileResult, Error> {
+pub fn run_gathered(
+    plan: &Plan,
+    field: &dyn TileField,
+    tile: TileId,
+    gathered: Gathered,
+    gcfg: &GrowConfig,
+    cache: Option<&Path>,
+) -> Result<TileResult, Error> {
     let t0 = Instant::now();
-    let mut lt = load_from(plan, field, tile, gathered)?;
+    let mut lt = load_from(plan, field, tile, gathered, cache)?;
     let core = plan.core(tile);
     let m = plan.margin_cells;
     let reach = (core.0.map(|v| v - m), core.1.map(|v| v + m));
