@@ -16,7 +16,13 @@ pub trait TileField: Sync {
     /// The field of tile `tile` seeing `points` (world, sorted, thinned). `cache` is a file the
     /// field may keep its expensive state in (the learned model's encoded latents), so that a
     /// second build of the same tile in this work directory is cheap.
-    fn build<'a>(&'a self, plan: &Plan, tile: TileId, points: &[[f64; 3]], cache: Option<&std::path::Path>) -> Result<Box<dyn Occupancy + 'a>, Error>;
+    fn build<'a>(
+        &'a self,
+        plan: &Plan,
+        tile: TileId,
+        points: &[[f64; 3]],
+        cache: Option<&std::path::Path>,
+    ) -> Result<Box<dyn Occupancy + 'a>, Error>;
     /// A name for the manifest (changes invalidate finished tiles).
     fn describe(&self) -> String;
 }
@@ -108,7 +114,13 @@ impl Occupancy for BallsField {
 }
 
 impl TileField for Balls {
-    fn build<'a>(&'a self, plan: &Plan, _tile: TileId, points: &[[f64; 3]], _cache: Option<&std::path::Path>) -> Result<Box<dyn Occupancy + 'a>, Error> {
+    fn build<'a>(
+        &'a self,
+        plan: &Plan,
+        _tile: TileId,
+        points: &[[f64; 3]],
+        _cache: Option<&std::path::Path>,
+    ) -> Result<Box<dyn Occupancy + 'a>, Error> {
         Ok(Box::new(BallsField { near: Nearest::new(points), r: self.radius_voxels * plan.h() }))
     }
 
@@ -173,14 +185,21 @@ pub fn to_model(p: [f64; 3], centre: [f64; 3], unit: f64) -> [f32; 3] {
 
 #[cfg(feature = "model")]
 impl TileField for Learned {
-    fn build<'a>(&'a self, plan: &Plan, tile: TileId, points: &[[f64; 3]], cache: Option<&std::path::Path>) -> Result<Box<dyn Occupancy + 'a>, Error> {
+    fn build<'a>(
+        &'a self,
+        plan: &Plan,
+        tile: TileId,
+        points: &[[f64; 3]],
+        cache: Option<&std::path::Path>,
+    ) -> Result<Box<dyn Occupancy + 'a>, Error> {
         use crate::model::engine::Engine;
         let centre = plan.centre(tile);
         let unit = plan.model_unit;
         let pts: Vec<[f32; 3]> = points.iter().map(|p| to_model(*p, centre, unit)).collect();
-        let cached = cache.and_then(|c| std::fs::read(c).ok()).and_then(|b| zstd::decode_all(&b[..]).ok()).map(|raw| {
-            raw.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes"))).collect::<Vec<f32>>()
-        });
+        let cached = cache
+            .and_then(|c| std::fs::read(c).ok())
+            .and_then(|b| zstd::decode_all(&b[..]).ok())
+            .map(|raw| raw.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes"))).collect::<Vec<f32>>());
         let engine = match cached.and_then(|rows| Engine::from_projected(&self.model, &self.net, pts.clone(), rows)) {
             Some(e) => e,
             None => {

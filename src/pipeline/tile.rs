@@ -124,7 +124,14 @@ fn touches(core: &([i64; 3], [i64; 3]), c: [i64; 3]) -> bool {
 }
 
 /// Runs one tile.
-pub fn run(plan: &Plan, spill: &Spill, field: &dyn TileField, tile: TileId, gcfg: &GrowConfig, cache: Option<&Path>) -> Result<TileResult, Error> {
+pub fn run(
+    plan: &Plan,
+    spill: &Spill,
+    field: &dyn TileField,
+    tile: TileId,
+    gcfg: &GrowConfig,
+    cache: Option<&Path>,
+) -> Result<TileResult, Error> {
     run_gathered(plan, field, tile, gather(plan, spill, tile)?, gcfg, cache)
 }
 
