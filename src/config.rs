@@ -60,7 +60,7 @@ impl Default for TilingConfig {
             voxel_spacing_ratio: 4.0,
             max_distance_voxels: 6.0,
             halo_fraction: 0.1,
-            margin_voxels: 2,
+            margin_voxels: 4,
             seed_dilation_cells: 1,
         }
     }

@@ -261,6 +261,14 @@ pub enum Error {
     /// Interrupted by the user.
     #[error("interrupted")]
     Interrupted,
+    /// Another run holds the work directory: retry later.
+    #[error("work directory is in use by {holder} (lock file {}); retry when it has finished", path.display())]
+    Locked {
+        /// The lock file.
+        path: PathBuf,
+        /// Who holds it (pid and host).
+        holder: String,
+    },
 }
 
 impl Error {
@@ -277,6 +285,7 @@ impl Error {
             Error::Model(ModelError::Read { .. } | ModelError::Mismatch { .. }) => ExitCode::DataErr,
             Error::Model(_) => ExitCode::Software,
             Error::Interrupted => ExitCode::Interrupted,
+            Error::Locked { .. } => ExitCode::TempFail,
         }
     }
 }

@@ -161,3 +161,28 @@ fn the_binary_runs_the_main_job_and_resumes() {
         .collect();
     assert!(stray.is_empty(), "{stray:?}");
 }
+
+#[test]
+fn a_second_run_on_a_held_work_directory_exits_75() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("scene.xyz");
+    scene(&input);
+    let out = dir.path().join("scene.ply");
+    let work = dir.path().join("scene.ply.work");
+    std::fs::create_dir_all(&work).unwrap();
+    // This test process stands in for the first run: alive, on this host.
+    let host = std::fs::read_to_string("/proc/sys/kernel/hostname").unwrap().trim().to_string();
+    std::fs::write(work.join("lock"), format!("{}@{host}", std::process::id())).unwrap();
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_ppsurf-stream"))
+        .args(["--stand-in", "balls", "--voxel-size", "0.05"])
+        .arg(&input)
+        .arg("-o")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(75));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains(&format!("process {}", std::process::id())), "{err}");
+    assert!(!out.exists());
+    assert!(work.join("lock").exists(), "the holder's lock is left alone");
+}

@@ -4,6 +4,7 @@
 //! lattice, so the mesh does not depend on the tiling, the thread count or the finishing order.
 
 pub mod field;
+pub mod lock;
 pub mod plan;
 pub mod spill;
 pub mod stitch;
@@ -310,6 +311,7 @@ pub fn run(ri: &RunInputs<'_>, cfg: &Config) -> Result<RunSummary, Error> {
 fn run_in_pool(ri: &RunInputs<'_>, cfg: &Config, threads: usize, t0: Instant) -> Result<RunSummary, Error> {
     let dir = work_dir(cfg, ri.output);
     std::fs::create_dir_all(dir.join("tiles")).map_err(|e| WriteError::Create { path: dir.clone(), source: e })?;
+    let _lock = lock::WorkLock::acquire(&dir)?;
     let mut stages = Vec::new();
     // Fine cells of half a tile: a tile's gather reads a few of them.
     let fine = (cfg.tiling.tile_size / 2.0).max(1e-9);
