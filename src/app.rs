@@ -110,6 +110,8 @@ fn run_main(cli: &Cli, args: &RunArgs, mut cfg: Config) -> Result<ExitCode> {
         _ => learned_field(&cfg)?,
     };
     let ri = crate::pipeline::RunInputs { inputs: &args.inputs, output, field: field.as_ref(), max_neighbours };
+    // Only the main job stops cleanly on SIGINT/SIGTERM; other commands keep the default action.
+    crate::signal::install();
     let s = crate::pipeline::run(&ri, &cfg)?;
     tracing::info!(
         output = %output.display(),

@@ -261,6 +261,9 @@ pub enum Error {
     /// Interrupted by the user.
     #[error("interrupted")]
     Interrupted,
+    /// SIGTERM (a scheduler's pre-emption): stopped cleanly, finished tiles kept.
+    #[error("terminated (SIGTERM): stopped cleanly, finished tiles are kept; rerun the same command to resume")]
+    Preempted,
     /// Another run holds the work directory: retry later.
     #[error("work directory is in use by {holder} (lock file {}); retry when it has finished", path.display())]
     Locked {
@@ -285,7 +288,7 @@ impl Error {
             Error::Model(ModelError::Read { .. } | ModelError::Mismatch { .. }) => ExitCode::DataErr,
             Error::Model(_) => ExitCode::Software,
             Error::Interrupted => ExitCode::Interrupted,
-            Error::Locked { .. } => ExitCode::TempFail,
+            Error::Locked { .. } | Error::Preempted => ExitCode::TempFail,
         }
     }
 }

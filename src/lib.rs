@@ -25,5 +25,6 @@ pub mod model;
 pub mod pipeline;
 #[cfg(feature = "model")]
 pub mod recon;
+pub mod signal;
 #[cfg(feature = "model")]
 pub mod synth;

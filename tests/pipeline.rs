@@ -80,6 +80,9 @@ fn tiling_and_threads_do_not_change_the_mesh() {
             s.stitch.lattice_points,
             "tile {tile}: each lattice point has one stored value (owner, else a neighbour's margin, else a repair)"
         );
+        // The stand-in is exact wherever a tile sees the points, so the seams agree everywhere.
+        assert!(s.stitch.seam_samples > 0, "tile {tile}: margins overlap their neighbours");
+        assert_eq!(s.stitch.seam_disagreements, 0, "tile {tile}: seam sign agreement");
         let bytes = std::fs::read(&out).unwrap();
         assert!(bytes == reference, "tile {tile}, {threads} threads: mesh differs from the untiled run");
     }
@@ -185,4 +188,48 @@ fn a_second_run_on_a_held_work_directory_exits_75() {
     assert!(err.contains(&format!("process {}", std::process::id())), "{err}");
     assert!(!out.exists());
     assert!(work.join("lock").exists(), "the holder's lock is left alone");
+}
+
+#[test]
+fn sigterm_stops_cleanly_with_75_and_a_rerun_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("scene.xyz");
+    scene(&input);
+    let out = dir.path().join("scene.ply");
+    let cmd = || {
+        let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_ppsurf-stream"));
+        // Small tiles: many of them, so the signal lands between tiles.
+        c.args(["--stand-in", "balls", "--voxel-size", "0.02", "--tile", "0.25", "--threads", "1"]).arg(&input).arg("-o").arg(&out);
+        c
+    };
+    let mut child = cmd().stderr(std::process::Stdio::piped()).spawn().unwrap();
+    let tiles = dir.path().join("scene.ply.work/tiles");
+    // Wait for the first finished tile, then pre-empt.
+    let t0 = std::time::Instant::now();
+    while std::fs::read_dir(&tiles)
+        .map(|d| d.filter_map(|e| e.ok()).filter(|e| e.file_name().to_string_lossy().starts_with("tile_")).count())
+        .unwrap_or(0)
+        < 2
+    {
+        assert!(t0.elapsed().as_secs() < 120, "no tile finished");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    std::process::Command::new("kill").arg("-TERM").arg(child.id().to_string()).status().unwrap();
+    let o = child.wait_with_output().unwrap();
+    if o.status.success() {
+        // The run finished before the signal landed: nothing to check on this machine.
+        eprintln!("notice: run finished before SIGTERM");
+        return;
+    }
+    assert_eq!(o.status.code(), Some(75), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(!out.exists(), "nothing at the output path after a pre-emption");
+    let kept =
+        std::fs::read_dir(&tiles).unwrap().filter_map(|e| e.ok()).filter(|e| e.file_name().to_string_lossy().starts_with("tile_")).count();
+    assert!(kept >= 2);
+    let o = cmd().output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.path().join("scene.ply.work/summary.json")).unwrap()).unwrap();
+    assert!(summary["tiles_reused"].as_u64().unwrap() >= 2, "{summary}");
+    assert!(validate(&read_mesh(&out).unwrap()).is_valid());
 }

@@ -390,6 +390,7 @@ fn run_in_pool(ri: &RunInputs<'_>, cfg: &Config, threads: usize, t0: Instant) ->
     let (tile_m, infer_m) = run_tiles(&plan, &spill, ri.field, &todo, &gcfg, &dir, workers)?;
     stages.push(tile_m);
     stages.push(infer_m);
+    crate::signal::check()?;
     // Stitch: tile files in sorted order.
     let mut totals = TileStats::default();
     let mut results = Vec::with_capacity(plan.tiles.len());
@@ -435,6 +436,7 @@ fn run_in_pool(ri: &RunInputs<'_>, cfg: &Config, threads: usize, t0: Instant) ->
         }
         tracing::warn!("mesh fails validation, written anyway (allow_open): {}", report.failures());
     }
+    crate::signal::check()?;
     let tw = Instant::now();
     write_mesh(&mesh, ri.output, cfg, &plan, crs.as_deref())?;
     stages.push(StageMetrics {
@@ -498,6 +500,9 @@ fn run_tiles(
         let loader = s.spawn(move || -> Result<StageMetrics, Error> {
             let mut load_m = StageMetrics { stage: "tile_load".into(), ..Default::default() };
             for &t in todo {
+                if crate::signal::pending().is_some() {
+                    break;
+                }
                 let tt = Instant::now();
                 let (lo, hi) = plan.gather_box(t);
                 let g = spill.gather(lo, hi).map_err(|e| WriteError::Io { path: spill.path().to_path_buf(), source: e })?;
@@ -522,6 +527,7 @@ fn run_tiles(
                     let tw = Instant::now();
                     let Ok((t, g)) = rx.recv() else { break };
                     m.blocked_secs += tw.elapsed().as_secs_f64();
+                    crate::signal::check()?;
                     let tb = Instant::now();
                     let r = tile::run_gathered(plan, field, t, g, gcfg, Some(&state_file(dir, t)))?;
                     r.write(&tile_file(dir, t))?;

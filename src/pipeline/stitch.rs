@@ -25,6 +25,14 @@ use crate::mesh::{Occupancy, TriMesh};
 pub struct StitchStats {
     /// Lattice points no owner evaluated, taken from a neighbour's margin.
     pub margin_filled: u64,
+    /// Seam samples: lattice points evaluated both by their owner and by a neighbour's margin.
+    pub seam_samples: u64,
+    /// Of those, where the two disagree on inside/outside.
+    pub seam_disagreements: u64,
+    /// Largest disagreement fraction of one tile pair.
+    pub worst_seam_disagreement: f64,
+    /// Tile pairs disagreeing on more than 1 % of at least 20 samples.
+    pub seams_failed: u64,
     /// Lattice points evaluated by repair waves (each by its owner).
     pub repair_evaluations: u64,
     /// Repair waves that evaluated something.
@@ -116,6 +124,28 @@ pub fn stitch(
         r.cells = Vec::new();
     }
     let mut st = StitchStats::default();
+    // Seam sign agreement (DESIGN §3): where a tile's margin overlaps its neighbour's own points,
+    // both evaluated the same lattice points; compare their inside/outside per tile pair.
+    let mut seams: BTreeMap<(TileId, TileId), (u64, u64)> = BTreeMap::new();
+    for r in &results {
+        for &(p, v) in &r.margin_values {
+            if let Some(owner_v) = g.field.get(p) {
+                let e = seams.entry((r.id, plan.owner(p))).or_default();
+                e.0 += 1;
+                e.1 += u64::from((v < 0.0) != (owner_v < 0.0));
+            }
+        }
+    }
+    for (&(a, b), &(n, bad)) in &seams {
+        st.seam_samples += n;
+        st.seam_disagreements += bad;
+        let frac = bad as f64 / n as f64;
+        st.worst_seam_disagreement = st.worst_seam_disagreement.max(frac);
+        if frac > 0.01 && n >= 20 {
+            st.seams_failed += 1;
+            tracing::warn!(tile = ?a, neighbour = ?b, samples = n, disagreeing = bad, "tiles disagree on inside/outside at a seam (> 1 %)");
+        }
+    }
     for r in results {
         for (p, v) in r.margin_values {
             if g.field.get(p).is_none() {
