@@ -202,7 +202,7 @@ fn sigterm_stops_cleanly_with_75_and_a_rerun_resumes() {
         c.args(["--stand-in", "balls", "--voxel-size", "0.02", "--tile", "0.25", "--threads", "1"]).arg(&input).arg("-o").arg(&out);
         c
     };
-    let mut child = cmd().stderr(std::process::Stdio::piped()).spawn().unwrap();
+    let child = cmd().stderr(std::process::Stdio::piped()).spawn().unwrap();
     let tiles = dir.path().join("scene.ply.work/tiles");
     // Wait for the first finished tile, then pre-empt.
     let t0 = std::time::Instant::now();

@@ -223,14 +223,8 @@ impl TileField for Learned {
 
 /// A stable 64-bit id of a tile (seeds its encoder subsampling).
 pub fn tile_hash(t: TileId) -> u64 {
-    let mut h = 0xcbf2_9ce4_8422_2325u64;
-    for v in t {
-        for b in v.to_le_bytes() {
-            h ^= b as u64;
-            h = h.wrapping_mul(0x100_0000_01b3);
-        }
-    }
-    h
+    let bytes: Vec<u8> = t.iter().flat_map(|v| v.to_le_bytes()).collect();
+    super::fnv64(&bytes)
 }
 
 #[cfg(test)]
