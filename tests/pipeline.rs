@@ -233,3 +233,26 @@ fn sigterm_stops_cleanly_with_75_and_a_rerun_resumes() {
     assert!(summary["tiles_reused"].as_u64().unwrap() >= 2, "{summary}");
     assert!(validate(&read_mesh(&out).unwrap()).is_valid());
 }
+
+#[test]
+fn a_budget_too_small_for_a_tile_is_refused_with_64() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("dense.xyz");
+    let mut rng = Rng(3);
+    let mut s = String::new();
+    for _ in 0..200_000 {
+        s.push_str(&format!("{:.5} {:.5} 0\n", rng.f64(), rng.f64()));
+    }
+    std::fs::write(&input, s).unwrap();
+    let out = dir.path().join("dense.ply");
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_ppsurf-stream"))
+        .args(["--stand-in", "balls", "--tile", "100", "--memory", "64MiB"])
+        .arg(&input)
+        .arg("-o")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(64), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("memory_budget_bytes"));
+    assert!(!out.exists());
+}

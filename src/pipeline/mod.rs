@@ -295,6 +295,33 @@ fn assign_tiles(plan: &mut Plan, spill: &Spill) -> Result<(), Error> {
     Ok(())
 }
 
+/// Bytes a loaded tile costs per point it sees (points, thinned copy, k-d trees, latents and
+/// their projection, batch buffers), measured roughly on the cpu profile.
+const TILE_BYTES_PER_POINT: u64 = 600;
+
+/// Refuses a budget too small for the largest tile (exit 64) before any tile runs: tiles are
+/// not split yet, so a smaller budget cannot be honoured.
+fn check_budget(plan: &Plan, cfg: &Config, workers: usize) -> Result<(), Error> {
+    let max_core = plan.tile_points.iter().copied().max().unwrap_or(0);
+    let grow = (1.0 + 2.0 * plan.halo / plan.tile_size()).powi(3);
+    let per_tile = (max_core as f64 * grow) as u64 * TILE_BYTES_PER_POINT;
+    let need = per_tile * (workers as u64 + 2) + cfg.pipeline.memory_budget_bytes / 10;
+    if need > cfg.pipeline.memory_budget_bytes {
+        return Err(ConfigError::Invalid {
+            key: "pipeline.memory_budget_bytes".into(),
+            value: cfg.pipeline.memory_budget_bytes.to_string(),
+            reason: format!(
+                "too small: the largest tile holds {max_core} core points (~{} MB loaded, {workers} workers + 2 queued) and needs about {} MB; \
+                 raise --memory, lower --tile or --threads",
+                per_tile >> 20,
+                need >> 20
+            ),
+        }
+        .into());
+    }
+    Ok(())
+}
+
 /// Runs the whole job; returns the summary (also written to the work directory).
 pub fn run(ri: &RunInputs<'_>, cfg: &Config) -> Result<RunSummary, Error> {
     let t0 = Instant::now();
@@ -336,6 +363,7 @@ fn run_in_pool(ri: &RunInputs<'_>, cfg: &Config, threads: usize, t0: Instant) ->
     };
     let mut plan = Plan::new(spill.bounds, sp, &params);
     assign_tiles(&mut plan, &spill)?;
+    check_budget(&plan, cfg, threads)?;
     tracing::info!(
         points = spill.points,
         median_spacing = plan.spacing,
