@@ -225,11 +225,6 @@ impl Spill {
         k
     }
 
-    /// Bytes on disk.
-    pub fn bytes(&self) -> u64 {
-        self.index.values().flatten().map(|c| c.len as u64).sum()
-    }
-
     /// Points of one fine cell, appended to `out` (chunks in file order).
     pub fn read_cell(&self, key: CellKey, out: &mut Gathered) -> std::io::Result<()> {
         use std::os::unix::fs::FileExt;

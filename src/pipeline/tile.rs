@@ -123,18 +123,6 @@ fn touches(core: &([i64; 3], [i64; 3]), c: [i64; 3]) -> bool {
     (0..3).all(|a| c[a] >= core.0[a] - 1 && c[a] <= core.1[a])
 }
 
-/// Runs one tile.
-pub fn run(
-    plan: &Plan,
-    spill: &Spill,
-    field: &dyn TileField,
-    tile: TileId,
-    gcfg: &GrowConfig,
-    cache: Option<&Path>,
-) -> Result<TileResult, Error> {
-    run_gathered(plan, field, tile, gather(plan, spill, tile)?, gcfg, cache)
-}
-
 /// Runs one tile on its gathered points.
 pub fn run_gathered(
     plan: &Plan,
