@@ -24,8 +24,11 @@ fn usage(key: &str, msg: String) -> Error {
 pub fn run(cli: Cli) -> Result<ExitCode> {
     let cfg = base_config(&cli)?;
     match &cli.command {
-        None => run_main(&cli, &cli.run, cfg),
-        Some(Command::Run(args)) => run_main(&cli, args, cfg),
+        None => run_main(&cli, &cli.run, cfg, false),
+        Some(Command::Run(args)) => run_main(&cli, args, cfg, false),
+        Some(Command::Plan(args)) => run_main(&cli, args, cfg, true),
+        Some(Command::Tile(args)) => tile_cmd(&cli, args),
+        Some(Command::Stitch(args)) => stitch_cmd(&cli, args),
         Some(Command::Info(args)) => {
             if cli.global.dump_config {
                 return dump(&cfg);
@@ -94,7 +97,22 @@ fn dump(cfg: &Config) -> Result<ExitCode> {
     Ok(ExitCode::Ok)
 }
 
-fn run_main(cli: &Cli, args: &RunArgs, mut cfg: Config) -> Result<ExitCode> {
+/// The field a config names: the network, or a stand-in for tests.
+fn field_for(cfg: &Config) -> Result<(Box<dyn crate::pipeline::field::TileField>, usize)> {
+    match cfg.model.stand_in.as_str() {
+        "balls" => Ok((Box::new(crate::pipeline::field::Balls { radius_voxels: 1.5 }), 32)),
+        _ => learned_field(cfg),
+    }
+}
+
+/// A bar on an interactive stderr with human logs; JSON lines to `file` when asked.
+fn progress_for(cli: &Cli, file: Option<&std::path::Path>) -> Result<crate::pipeline::progress::Progress> {
+    use std::io::IsTerminal;
+    let bar = std::io::stderr().is_terminal() && cli.global.log_format == crate::cli::LogFormat::Human && cli.global.quiet == 0;
+    Ok(crate::pipeline::progress::Progress::new(file, bar)?)
+}
+
+fn run_main(cli: &Cli, args: &RunArgs, mut cfg: Config, plan_only: bool) -> Result<ExitCode> {
     args.apply(&mut cfg).map_err(|m| usage("--classes", m))?;
     cfg.validate()?;
     if cli.global.dump_config {
@@ -105,14 +123,26 @@ fn run_main(cli: &Cli, args: &RunArgs, mut cfg: Config) -> Result<ExitCode> {
         crate::io::detect_format(input)?;
     }
     let output = args.output.as_deref().ok_or_else(|| usage("--output", "an output mesh is required".into()))?;
-    let (field, max_neighbours): (Box<dyn crate::pipeline::field::TileField>, usize) = match cfg.model.stand_in.as_str() {
-        "balls" => (Box::new(crate::pipeline::field::Balls { radius_voxels: 1.5 }), 32),
-        _ => learned_field(&cfg)?,
-    };
-    let ri = crate::pipeline::RunInputs { inputs: &args.inputs, output, field: field.as_ref(), max_neighbours };
-    // Only the main job stops cleanly on SIGINT/SIGTERM; other commands keep the default action.
+    let (field, max_neighbours) = field_for(&cfg)?;
+    let progress = progress_for(cli, args.progress.as_deref())?;
+    let ri = crate::pipeline::RunInputs { inputs: &args.inputs, output, field: field.as_ref(), max_neighbours, progress: &progress };
+    // The pipeline commands stop cleanly on SIGINT/SIGTERM; other commands keep the default.
     crate::signal::install();
-    let s = crate::pipeline::run(&ri, &cfg)?;
+    if plan_only || args.dry_run {
+        let m = crate::pipeline::plan(&ri, &cfg);
+        progress.finish(m.is_ok());
+        let m = m?;
+        if args.dry_run {
+            print!("{}", crate::pipeline::describe_plan(&m, field.as_ref()));
+        } else {
+            println!("{}", m.tiles.len());
+        }
+        tracing::info!(tiles = m.tiles.len(), unfinished = m.unfinished().len(), work_dir = %crate::pipeline::work_dir(&cfg, output).display(), "planned");
+        return Ok(ExitCode::Ok);
+    }
+    let s = crate::pipeline::run(&ri, &cfg);
+    progress.finish(s.as_ref().is_ok_and(|s| s.failed_tiles.is_empty()));
+    let s = s?;
     tracing::info!(
         output = %output.display(),
         vertices = s.vertices,
@@ -122,7 +152,78 @@ fn run_main(cli: &Cli, args: &RunArgs, mut cfg: Config) -> Result<ExitCode> {
         points_per_sec = (s.read.points_delivered as f64 / s.secs).round(),
         "done"
     );
-    Ok(ExitCode::Ok)
+    Ok(partial_code(&s))
+}
+
+/// Exit 2 when the mesh was written with holes (`--allow-partial`).
+fn partial_code(s: &crate::pipeline::RunSummary) -> ExitCode {
+    if s.failed_tiles.is_empty() {
+        return ExitCode::Ok;
+    }
+    tracing::warn!(
+        failed = s.failed_tiles.len(),
+        tiles = s.tiles,
+        points_outside = s.stitch.failed_tile_points,
+        "mesh written with holes where tiles failed (--allow-partial): indices {:?}",
+        s.failed_tiles
+    );
+    ExitCode::Partial
+}
+
+fn array_index() -> Option<(usize, &'static str)> {
+    ["SLURM_ARRAY_TASK_ID", "JOB_COMPLETION_INDEX", "AWS_BATCH_JOB_ARRAY_INDEX"]
+        .into_iter()
+        .find_map(|k| std::env::var(k).ok().and_then(|v| v.trim().parse().ok()).map(|n| (n, k)))
+}
+
+fn tile_cmd(cli: &Cli, args: &crate::cli::TileArgs) -> Result<ExitCode> {
+    let index = match args.index {
+        Some(i) => i,
+        None => array_index()
+            .map(|(i, k)| {
+                tracing::debug!(index = i, "tile index from {k}");
+                i
+            })
+            .ok_or_else(|| usage("--index", "no tile index: pass --index N or set SLURM_ARRAY_TASK_ID / JOB_COMPLETION_INDEX".into()))?,
+    };
+    let m = crate::pipeline::manifest::Manifest::load(&args.work_dir)?;
+    if cli.global.dump_config {
+        return dump(&m.config);
+    }
+    if index >= m.tiles.len() {
+        // Array jobs are often sized generously; an index past the plan has nothing to do.
+        tracing::warn!(index, tiles = m.tiles.len(), "index beyond the plan: nothing to do");
+        return Ok(ExitCode::Ok);
+    }
+    let (field, _) = field_for(&m.config)?;
+    crate::signal::install();
+    match crate::pipeline::tile_index(&args.work_dir, index, field.as_ref(), cli.global.threads.unwrap_or(0))? {
+        crate::pipeline::TileOutcome::Failed(msg) => {
+            tracing::error!(index, "tile failed (recorded for the stitch): {msg}");
+            Ok(ExitCode::Partial)
+        }
+        _ => Ok(ExitCode::Ok),
+    }
+}
+
+fn stitch_cmd(cli: &Cli, args: &crate::cli::StitchArgs) -> Result<ExitCode> {
+    let m = crate::pipeline::manifest::Manifest::load(&args.work_dir)?;
+    if cli.global.dump_config {
+        return dump(&m.config);
+    }
+    let (field, _) = field_for(&m.config)?;
+    let progress = progress_for(cli, args.progress.as_deref())?;
+    let ov = crate::pipeline::StitchOverrides {
+        allow_partial: args.allow_partial,
+        allow_open: args.allow_open,
+        threads: cli.global.threads.unwrap_or(0),
+    };
+    crate::signal::install();
+    let s = crate::pipeline::stitch_dir(&args.work_dir, field.as_ref(), ov, &progress);
+    progress.finish(s.as_ref().is_ok_and(|s| s.failed_tiles.is_empty()));
+    let s = s?;
+    tracing::info!(output = %m.output.display(), vertices = s.vertices, faces = s.faces, tiles = s.tiles, secs = s.secs, "stitched");
+    Ok(partial_code(&s))
 }
 
 #[cfg(feature = "model")]

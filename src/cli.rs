@@ -56,8 +56,15 @@ pub enum LogFormat {
 /// Subcommands.
 #[derive(Debug, Subcommand)]
 pub enum Command {
-    /// The main job: tiled reconstruction of INPUT... into one mesh.
+    /// The main job: tiled reconstruction of INPUT... into one mesh (= plan, tile, stitch).
     Run(RunArgs),
+    /// Array jobs, step 1: bin the inputs into the work directory and write its manifest;
+    /// prints the tile count (or the plan with --dry-run).
+    Plan(RunArgs),
+    /// Array jobs, step 2: run one tile of a planned work directory (safe to run twice).
+    Tile(TileArgs),
+    /// Array jobs, step 3: merge the tiles of a planned work directory and write the mesh.
+    Stitch(StitchArgs),
     /// Describe point files: format, counts, bounds, CRS and unit.
     Info(InfoArgs),
     /// Check a mesh: closed, manifold, oriented, no degenerate/duplicate faces, no self-intersections.
@@ -75,6 +82,35 @@ pub enum Command {
     Scan(ScanArgs),
     /// Write generated training samples for inspection (points PLY + labelled queries).
     Synth(SynthArgs),
+}
+
+/// `tile` arguments.
+#[derive(Debug, Args)]
+pub struct TileArgs {
+    /// Work directory written by `plan` (shared by all tasks).
+    #[arg(long, value_name = "DIR")]
+    pub work_dir: PathBuf,
+    /// Tile index; default from SLURM_ARRAY_TASK_ID, JOB_COMPLETION_INDEX (Kubernetes Indexed
+    /// Jobs) or AWS_BATCH_JOB_ARRAY_INDEX.
+    #[arg(long, value_name = "N")]
+    pub index: Option<usize>,
+}
+
+/// `stitch` arguments.
+#[derive(Debug, Args)]
+pub struct StitchArgs {
+    /// Work directory written by `plan`.
+    #[arg(long, value_name = "DIR")]
+    pub work_dir: PathBuf,
+    /// Mesh even if tiles failed (holes where they were); exits 2.
+    #[arg(long)]
+    pub allow_partial: bool,
+    /// Write the mesh even if it fails validation.
+    #[arg(long)]
+    pub allow_open: bool,
+    /// Append progress as JSON lines to FILE.
+    #[arg(long, value_name = "FILE")]
+    pub progress: Option<PathBuf>,
 }
 
 /// `synth` arguments.
@@ -227,6 +263,15 @@ pub struct RunArgs {
     /// Write the mesh even if it fails validation (exit 0 with a warning).
     #[arg(long)]
     pub allow_open: bool,
+    /// Mesh even if some tiles failed (holes where they were); exits 2.
+    #[arg(long)]
+    pub allow_partial: bool,
+    /// Append progress as JSON lines to FILE (phase, done, of, ETA).
+    #[arg(long, value_name = "FILE")]
+    pub progress: Option<PathBuf>,
+    /// Read and plan, print the tiles with estimated time and memory, run nothing.
+    #[arg(long)]
+    pub dry_run: bool,
     /// Testing: an analytic stand-in instead of the network ("balls").
     #[arg(long, value_name = "NAME", hide = true)]
     pub stand_in: Option<String>,
@@ -313,6 +358,9 @@ impl RunArgs {
         }
         if self.allow_open {
             cfg.mesh.allow_open = true;
+        }
+        if self.allow_partial {
+            cfg.pipeline.allow_partial = true;
         }
         if let Some(s) = &self.stand_in {
             cfg.model.stand_in = s.clone();

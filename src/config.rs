@@ -102,11 +102,28 @@ pub struct PipelineConfig {
     pub max_repair_waves: u64,
     /// Delete the work directory after a successful run.
     pub remove_work_dir: bool,
+    /// Keep the spill after a successful run, so a rerun with changed settings skips reading
+    /// the inputs (costs about 24 bytes per point of disk).
+    pub keep_spill: bool,
+    /// Per-tile cap on evaluated lattice points: a runaway tile (vegetation foam) fails alone
+    /// instead of stalling the job (DESIGN §6).
+    pub max_tile_evaluations: u64,
+    /// Mesh even when some tiles failed (their regions become holes); the exit code is 2.
+    pub allow_partial: bool,
 }
 
 impl Default for PipelineConfig {
     fn default() -> Self {
-        PipelineConfig { threads: 0, memory_budget_bytes: 2 << 30, work_dir: String::new(), max_repair_waves: 2, remove_work_dir: false }
+        PipelineConfig {
+            threads: 0,
+            memory_budget_bytes: 2 << 30,
+            work_dir: String::new(),
+            max_repair_waves: 2,
+            remove_work_dir: false,
+            keep_spill: false,
+            max_tile_evaluations: 200_000_000,
+            allow_partial: false,
+        }
     }
 }
 
@@ -270,6 +287,9 @@ impl Config {
         }
         if !["", "balls"].contains(&self.model.stand_in.as_str()) {
             return inv("model.stand_in", self.model.stand_in.clone(), "must be \"\" (the network) or \"balls\"");
+        }
+        if self.pipeline.max_tile_evaluations == 0 {
+            return inv("pipeline.max_tile_evaluations", "0".into(), "must be positive");
         }
         if self.pipeline.memory_budget_bytes < 64 << 20 {
             return inv("pipeline.memory_budget_bytes", self.pipeline.memory_budget_bytes.to_string(), "too small to run (minimum 64 MiB)");

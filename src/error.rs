@@ -264,6 +264,21 @@ pub enum Error {
     /// SIGTERM (a scheduler's pre-emption): stopped cleanly, finished tiles kept.
     #[error("terminated (SIGTERM): stopped cleanly, finished tiles are kept; rerun the same command to resume")]
     Preempted,
+    /// Some tiles failed or were not run; the mesh was not written.
+    #[error(
+        "{failed} of {tiles} tiles failed or did not run ({first}); listed in {}; the mesh was not written — rerun to retry them, or pass --allow-partial to mesh the rest with holes",
+        manifest.display()
+    )]
+    Partial {
+        /// Tiles not done.
+        failed: usize,
+        /// Tiles in the plan.
+        tiles: usize,
+        /// The first few, with their errors.
+        first: String,
+        /// The manifest listing them.
+        manifest: PathBuf,
+    },
     /// Another run holds the work directory: retry later.
     #[error("work directory is in use by {holder} (lock file {}); retry when it has finished", path.display())]
     Locked {
@@ -289,6 +304,7 @@ impl Error {
             Error::Model(_) => ExitCode::Software,
             Error::Interrupted => ExitCode::Interrupted,
             Error::Locked { .. } | Error::Preempted => ExitCode::TempFail,
+            Error::Partial { .. } => ExitCode::Partial,
         }
     }
 }

@@ -9,31 +9,12 @@ use ppsurf_stream::config::Config;
 use ppsurf_stream::mesh::meshio::read_mesh;
 use ppsurf_stream::mesh::validate::validate;
 use ppsurf_stream::model::knn::Rng;
-use ppsurf_stream::pipeline::field::Balls;
-use ppsurf_stream::pipeline::{RunInputs, RunSummary, run};
 
-/// A scene 3 × 2 × 1.1 units at UTM-like coordinates: a sphere, a torus and a ground slab.
-fn scene(path: &Path) -> f64 {
-    let mut rng = Rng(11);
-    let mut s = String::new();
-    let off = [431_000.0, 5_400_000.0, 120.0];
-    let mut push = |p: [f64; 3]| s.push_str(&format!("{:.6} {:.6} {:.6}\n", p[0] + off[0], p[1] + off[1], p[2] + off[2]));
-    for _ in 0..6000 {
-        let v = [rng.normal(), rng.normal(), rng.normal()];
-        let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
-        push([0.5 * v[0] / n, 0.5 * v[1] / n, 0.5 * v[2] / n + 0.6]);
-    }
-    for _ in 0..6000 {
-        let (u, w) = (rng.f64() * std::f64::consts::TAU, rng.f64() * std::f64::consts::TAU);
-        let r = 0.6 + 0.2 * w.cos();
-        push([r * u.cos() + 1.5, r * u.sin(), 0.2 * w.sin() + 0.3]);
-    }
-    for _ in 0..8000 {
-        push([rng.f64() * 3.1 - 0.8, rng.f64() * 2.0 - 1.0, 0.0]);
-    }
-    std::fs::write(path, s).unwrap();
-    3.1 // largest extent
-}
+mod common;
+use common::scene;
+use ppsurf_stream::pipeline::field::Balls;
+use ppsurf_stream::pipeline::progress::Progress;
+use ppsurf_stream::pipeline::{RunInputs, RunSummary, run};
 
 fn job(dir: &Path, input: &Path, name: &str, tile: f64, threads: u32, margin: u32) -> (PathBuf, RunSummary) {
     let mut cfg = Config::default();
@@ -46,7 +27,7 @@ fn job(dir: &Path, input: &Path, name: &str, tile: f64, threads: u32, margin: u3
     let out = dir.join(format!("{name}.ply"));
     let inputs = [input.to_path_buf()];
     let field = Balls { radius_voxels: 1.5 };
-    let ri = RunInputs { inputs: &inputs, output: &out, field: &field, max_neighbours: 32 };
+    let ri = RunInputs { inputs: &inputs, output: &out, field: &field, max_neighbours: 32, progress: &Progress::quiet() };
     let s = run(&ri, &cfg).unwrap_or_else(|e| panic!("{name}: {e}"));
     (out, s)
 }
@@ -119,7 +100,8 @@ fn repair_cap_still_gives_a_closed_mesh() {
     let out = dir.path().join("capped.ply");
     let inputs = [input.clone()];
     let field = Balls { radius_voxels: 1.5 };
-    let s = run(&RunInputs { inputs: &inputs, output: &out, field: &field, max_neighbours: 32 }, &cfg).unwrap();
+    let s =
+        run(&RunInputs { inputs: &inputs, output: &out, field: &field, max_neighbours: 32, progress: &Progress::quiet() }, &cfg).unwrap();
     assert!(s.stitch.capped_after_repair > 0, "this tiling needs repairs: {:?}", s.stitch);
     assert_eq!(s.stitch.repair_evaluations, 0);
     let report = validate(&read_mesh(&out).unwrap());

@@ -184,7 +184,7 @@ impl Default for ReadOptions {
 }
 
 /// Counters kept by every reader.
-#[derive(Debug, Default, Clone, Copy, Serialize)]
+#[derive(Debug, Default, Clone, Copy, Serialize, serde::Deserialize)]
 pub struct ReadStats {
     /// Records consumed from the file.
     pub records_read: u64,

@@ -37,6 +37,9 @@ pub struct PlyMeshWriter {
     num_vertices: u64,
     num_faces: u64,
     opts: PlyWriteOptions,
+    /// Set once the target is in place; until then dropping removes the temporaries (also on
+    /// an error inside `finish`, e.g. a full disk).
+    done: bool,
 }
 
 fn tmp_name(target: &Path, tag: &str) -> PathBuf {
@@ -78,6 +81,7 @@ impl PlyMeshWriter {
             num_vertices: 0,
             num_faces: 0,
             opts,
+            done: false,
         };
         let header = w.header();
         w.header_len = header.len();
@@ -170,6 +174,7 @@ impl PlyMeshWriter {
         drop(faces);
         let _ = std::fs::remove_file(&self.tmp_faces);
         std::fs::rename(&self.tmp_main, &self.target).map_err(io)?;
+        self.done = true;
         if let Some(dir) = self.target.parent() {
             let dir = if dir.as_os_str().is_empty() { Path::new(".") } else { dir };
             if let Ok(d) = File::open(dir) {
@@ -187,7 +192,7 @@ impl PlyMeshWriter {
 
 impl Drop for PlyMeshWriter {
     fn drop(&mut self) {
-        if self.main.is_some() || self.faces.is_some() {
+        if !self.done {
             self.main = None;
             self.faces = None;
             let _ = std::fs::remove_file(&self.tmp_main);

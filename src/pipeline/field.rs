@@ -25,6 +25,10 @@ pub trait TileField: Sync {
     ) -> Result<Box<dyn Occupancy + 'a>, Error>;
     /// A name for the manifest (changes invalidate finished tiles).
     fn describe(&self) -> String;
+    /// Rough CPU-core seconds per point a tile sees, for `--dry-run` estimates.
+    fn core_secs_per_point(&self) -> f64 {
+        1e-5
+    }
 }
 
 /// Nearest-point distances over a tile's points.
@@ -127,6 +131,11 @@ impl TileField for Balls {
     fn describe(&self) -> String {
         format!("balls(r={} h)", self.radius_voxels)
     }
+
+    fn core_secs_per_point(&self) -> f64 {
+        // 1M-point block: 15.6 s of tile work on 2 cores (BENCHMARKS.md).
+        3e-5
+    }
 }
 
 /// The learned model: one engine per tile in the tile's model frame
@@ -218,6 +227,12 @@ impl TileField for Learned {
 
     fn describe(&self) -> String {
         format!("ppsurf(weights={}, tta={}, seed={})", self.weights_hash, self.tta_rounds, self.seed)
+    }
+
+    fn core_secs_per_point(&self) -> f64 {
+        // cpu profile, 10 TTA rounds: ~850 input points/s on 2 cores (BENCHMARKS.md, README
+        // sample), scaled by the TTA rounds that dominate.
+        2.4e-3 * (self.tta_rounds.max(1) as f64 / 10.0).max(0.3)
     }
 }
 

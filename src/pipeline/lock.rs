@@ -35,7 +35,15 @@ impl WorkLock {
                 Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
                     let holder = std::fs::read_to_string(&path).unwrap_or_default();
                     let (pid, h) = holder.split_once('@').unwrap_or(("", ""));
-                    let stale = h == host() && pid.parse::<u32>().is_ok_and(|p| !alive(p));
+                    // An empty lock older than a few seconds: its writer was killed between
+                    // creating and writing it.
+                    let abandoned = holder.is_empty()
+                        && std::fs::metadata(&path)
+                            .and_then(|m| m.modified())
+                            .ok()
+                            .and_then(|t| t.elapsed().ok())
+                            .is_some_and(|age| age.as_secs() >= 10);
+                    let stale = abandoned || (h == host() && pid.parse::<u32>().is_ok_and(|p| !alive(p)));
                     if !stale {
                         let holder =
                             if holder.is_empty() { "another run (lock being written)".into() } else { format!("process {pid} on {h}") };

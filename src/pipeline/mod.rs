@@ -2,16 +2,24 @@
 //! crossbeam channels (DESIGN.md §2). Tiles are independent: each owns its lattice points and
 //! writes one self-contained file into the work directory; the stitch merges them on the global
 //! lattice, so the mesh does not depend on the tiling, the thread count or the finishing order.
+//!
+//! The same phases run as separate commands for array jobs (DESIGN.md §6): [`plan`] bins the
+//! input and writes the manifest, [`tile_index`] runs one tile (any process, any machine sharing
+//! the work directory; running an index twice is harmless), [`stitch_dir`] merges the tiles and
+//! writes the mesh. [`run`] does all three in one process.
 
 pub mod field;
 pub mod lock;
+pub mod manifest;
 pub mod plan;
+pub mod progress;
 pub mod spill;
 pub mod stitch;
 pub mod tile;
 
+use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use crossbeam_channel::bounded;
 use serde::Serialize;
@@ -22,7 +30,9 @@ use crate::io::{self, PointBatch, ReadOptions, ReadStats, ply_writer::PlyWriteOp
 use crate::mesh::TriMesh;
 use crate::mesh::grow::GrowConfig;
 use field::TileField;
+use manifest::{Manifest, TileRecord, TileState, TileStatus};
 use plan::{Plan, PlanParams, TileId};
+use progress::Progress;
 use spill::{Gathered, Spill, SpillWriter};
 use stitch::{StitchConfig, StitchStats};
 use tile::{TileResult, TileStats};
@@ -71,10 +81,14 @@ pub struct RunSummary {
     pub tile_size: f64,
     /// Halo.
     pub halo: f64,
-    /// Tiles run.
+    /// Tiles in the plan.
     pub tiles: usize,
-    /// Tiles reused from an earlier run.
+    /// Tiles whose results were already in the work directory (an earlier run or `tile` job).
     pub tiles_reused: usize,
+    /// Indices of tiles that failed (meshed as holes with `--allow-partial`).
+    pub failed_tiles: Vec<usize>,
+    /// Whether the spill of an earlier run was reused (no input read).
+    pub spill_reused: bool,
     /// Sum of the tiles' counters.
     pub tile_totals: TileStats,
     /// Stitch counters.
@@ -99,6 +113,8 @@ pub struct RunInputs<'a> {
     pub field: &'a dyn TileField,
     /// The network's largest neighbourhood (sizes the halo).
     pub max_neighbours: usize,
+    /// Progress reporting.
+    pub progress: &'a Progress,
 }
 
 /// The work directory of a run.
@@ -114,11 +130,24 @@ fn tile_file(dir: &Path, t: TileId) -> PathBuf {
     dir.join("tiles").join(format!("tile_{}_{}_{}.bin", t[0], t[1], t[2]))
 }
 
+/// The status a tile run leaves (done or failed, seconds, error, who ran it).
+fn status_file(dir: &Path, t: TileId) -> PathBuf {
+    dir.join("tiles").join(format!("tile_{}_{}_{}.json", t[0], t[1], t[2]))
+}
+
 /// The tile's field state (encoded latents): reloading a tile for stitch repairs reads it
 /// instead of running the encoder again. Lives with the tile files, so it is invalidated with
 /// them.
 fn state_file(dir: &Path, t: TileId) -> PathBuf {
     dir.join("tiles").join(format!("state_{}_{}_{}.zst", t[0], t[1], t[2]))
+}
+
+fn spill_path(dir: &Path) -> PathBuf {
+    dir.join("points.spill")
+}
+
+fn spill_index_path(dir: &Path) -> PathBuf {
+    dir.join("points.spill.idx")
 }
 
 /// Fewest points a run reconstructs from.
@@ -133,6 +162,37 @@ fn add_stats(a: &mut ReadStats, b: &ReadStats) {
     a.dropped_nonfinite += b.dropped_nonfinite;
     a.dropped_class += b.dropped_class;
     a.dropped_withheld += b.dropped_withheld;
+}
+
+fn alive(pid: u32) -> bool {
+    Path::new(&format!("/proc/{pid}")).exists()
+}
+
+/// Removes temporary files (`.NAME.PID.tmp`, see [`io::atomic_write`] and the PLY writer) that
+/// a killed process left in `dir`, when `keep(NAME)` says they are ours and their process is
+/// gone. Live processes' files are left alone (a concurrent `tile` job may be writing).
+fn sweep_temps(dir: &Path, ours: &dyn Fn(&str) -> bool) {
+    let Ok(rd) = std::fs::read_dir(dir) else { return };
+    for e in rd.filter_map(|e| e.ok()) {
+        let name = e.file_name().to_string_lossy().into_owned();
+        let Some(inner) = name.strip_prefix('.').and_then(|n| n.strip_suffix(".tmp")) else { continue };
+        let Some((stem, pid)) = inner.rsplit_once('.') else { continue };
+        let Ok(pid) = pid.parse::<u32>() else { continue };
+        if ours(stem) && !alive(pid) {
+            tracing::debug!(file = %e.path().display(), "removing a temporary file of a killed run");
+            let _ = std::fs::remove_file(e.path());
+        }
+    }
+}
+
+/// Sweeps the work directory and the output's directory (only the output's own temporaries).
+fn sweep_all(dir: &Path, output: &Path) {
+    sweep_temps(dir, &|_| true);
+    sweep_temps(&dir.join("tiles"), &|_| true);
+    let name = output.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let stem = output.file_stem().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let parent = output.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    sweep_temps(parent, &|s: &str| s.starts_with(&format!("{name}.")) || s == format!("{stem}.prj") || s == format!("{stem}.offset.json"));
 }
 
 /// Read → bin: one pass over every input into the spill. Reading runs on its own thread and
@@ -299,13 +359,25 @@ fn assign_tiles(plan: &mut Plan, spill: &Spill) -> Result<(), Error> {
 /// their projection, batch buffers), measured roughly on the cpu profile.
 const TILE_BYTES_PER_POINT: u64 = 600;
 
+/// Estimated bytes of one loaded tile with `core` points (its halo adds points in proportion).
+fn tile_bytes(plan: &Plan, core: u64) -> u64 {
+    let grow = (1.0 + 2.0 * plan.halo / plan.tile_size()).powi(3);
+    (core as f64 * grow) as u64 * TILE_BYTES_PER_POINT
+}
+
+/// Estimated peak bytes of the tile stage: `workers` tiles running, two queued, the spill
+/// buffer.
+fn tile_stage_bytes(plan: &Plan, cfg: &Config, workers: usize) -> u64 {
+    let max_core = plan.tile_points.iter().copied().max().unwrap_or(0);
+    tile_bytes(plan, max_core) * (workers as u64 + 2) + cfg.pipeline.memory_budget_bytes / 10
+}
+
 /// Refuses a budget too small for the largest tile (exit 64) before any tile runs: tiles are
 /// not split yet, so a smaller budget cannot be honoured.
 fn check_budget(plan: &Plan, cfg: &Config, workers: usize) -> Result<(), Error> {
     let max_core = plan.tile_points.iter().copied().max().unwrap_or(0);
-    let grow = (1.0 + 2.0 * plan.halo / plan.tile_size()).powi(3);
-    let per_tile = (max_core as f64 * grow) as u64 * TILE_BYTES_PER_POINT;
-    let need = per_tile * (workers as u64 + 2) + cfg.pipeline.memory_budget_bytes / 10;
+    let per_tile = tile_bytes(plan, max_core);
+    let need = tile_stage_bytes(plan, cfg, workers);
     if need > cfg.pipeline.memory_budget_bytes {
         return Err(ConfigError::Invalid {
             key: "pipeline.memory_budget_bytes".into(),
@@ -322,27 +394,105 @@ fn check_budget(plan: &Plan, cfg: &Config, workers: usize) -> Result<(), Error> 
     Ok(())
 }
 
-/// Runs the whole job; returns the summary (also written to the work directory).
-pub fn run(ri: &RunInputs<'_>, cfg: &Config) -> Result<RunSummary, Error> {
-    let t0 = Instant::now();
-    let threads =
-        if cfg.pipeline.threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { cfg.pipeline.threads as usize };
+fn threads_of(cfg: &Config) -> usize {
+    if cfg.pipeline.threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { cfg.pipeline.threads as usize }
+}
+
+fn in_pool<T: Send>(cfg: &Config, f: impl FnOnce(usize) -> Result<T, Error> + Send) -> Result<T, Error> {
+    let threads = threads_of(cfg);
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().map_err(|e| ConfigError::Invalid {
         key: "pipeline.threads".into(),
         value: threads.to_string(),
         reason: e.to_string(),
     })?;
-    pool.install(|| run_in_pool(ri, cfg, threads, t0))
+    pool.install(|| f(threads))
 }
 
-fn run_in_pool(ri: &RunInputs<'_>, cfg: &Config, threads: usize, t0: Instant) -> Result<RunSummary, Error> {
-    let dir = work_dir(cfg, ri.output);
-    std::fs::create_dir_all(dir.join("tiles")).map_err(|e| WriteError::Create { path: dir.clone(), source: e })?;
-    let _lock = lock::WorkLock::acquire(&dir)?;
-    let mut stages = Vec::new();
+/// Growth settings of the tiles and the stitch.
+fn grow_config(cfg: &Config) -> GrowConfig {
+    GrowConfig {
+        refine_iterations: cfg.mesh.refine_iterations,
+        min_component_faces: cfg.mesh.min_component_faces,
+        batch_queries: cfg.mesh.batch_queries as usize,
+        max_evaluations: cfg.pipeline.max_tile_evaluations,
+        domain: None,
+    }
+}
+
+/// A plan and its open spill.
+pub struct Planned {
+    /// The manifest (written to the work directory).
+    pub manifest: Manifest,
+    /// The spill.
+    pub spill: Spill,
+    /// Whether the spill of an earlier plan was reused.
+    pub spill_reused: bool,
+}
+
+/// Reads the tile states from the work directory's files into the manifest.
+fn refresh_states(m: &mut Manifest, dir: &Path) {
+    for rec in &mut m.tiles {
+        let key = u64::from_str_radix(&rec.key, 16).unwrap_or(0);
+        rec.state = TileState::Pending;
+        rec.secs = None;
+        rec.error = None;
+        if let Some(r) = std::fs::read(tile_file(dir, rec.id)).ok().and_then(|b| TileResult::from_bytes(&b))
+            && r.key == key
+        {
+            rec.state = TileState::Done;
+            rec.secs = Some(r.stats.secs);
+            continue;
+        }
+        if let Some(s) = std::fs::read(status_file(dir, rec.id)).ok().and_then(|b| serde_json::from_slice::<TileStatus>(&b).ok())
+            && s.key == rec.key
+            && s.state == TileState::Failed
+        {
+            rec.state = TileState::Failed;
+            rec.secs = Some(s.secs);
+            rec.error = s.error;
+        }
+    }
+}
+
+/// Plan: inputs → spill (reused when the inputs, the input filters and the fine-cell size are
+/// unchanged and the spill is complete), spacing, lattice, tiles, per-tile keys → manifest.
+/// The caller holds the work-directory lock.
+fn plan_in(ri: &RunInputs<'_>, cfg: &Config, dir: &Path, stages: &mut Vec<StageMetrics>) -> Result<Planned, Error> {
+    std::fs::create_dir_all(dir.join("tiles")).map_err(|e| WriteError::Create { path: dir.to_path_buf(), source: e })?;
+    sweep_all(dir, ri.output);
+    let inputs: Vec<manifest::InputRecord> = ri.inputs.iter().map(|p| manifest::input_record(p)).collect::<Result<_, _>>()?;
     // Fine cells of half a tile: a tile's gather reads a few of them.
     let fine = (cfg.tiling.tile_size / 2.0).max(1e-9);
-    let (spill, read, crs) = bin(ri.inputs, cfg, &dir.join("points.spill"), fine, &mut stages)?;
+    let spill_key = manifest::hex_hash(
+        format!(
+            "{}|{}|{}|{}",
+            env!("CARGO_PKG_VERSION"),
+            serde_json::to_string(&inputs).unwrap_or_default(),
+            serde_json::to_string(&cfg.input).unwrap_or_default(),
+            fine.to_bits()
+        )
+        .as_bytes(),
+    );
+    let old = Manifest::load(dir).ok();
+    let reuse = old
+        .as_ref()
+        .filter(|m| m.spill_key == spill_key)
+        .and_then(|m| Spill::open(&spill_path(dir), &spill_index_path(dir)).map(|s| (s, m.read, m.crs.clone())));
+    let spill_reused = reuse.is_some();
+    let (spill, read, crs) = match reuse {
+        Some(r) => {
+            tracing::info!(points = r.0.points, "reusing the spill of an earlier run (inputs unchanged)");
+            r
+        }
+        None => {
+            ri.progress.phase("read", ri.inputs.len() as u64);
+            // A stale index must never describe a new spill: remove it before writing.
+            let _ = std::fs::remove_file(spill_index_path(dir));
+            let (spill, read, crs) = bin(ri.inputs, cfg, &spill_path(dir), fine, stages)?;
+            spill.save_index(&spill_index_path(dir))?;
+            (spill, read, crs)
+        }
+    };
     if spill.points < MIN_POINTS {
         return Err(ReadError::BadData {
             path: ri.inputs[0].clone(),
@@ -351,19 +501,9 @@ fn run_in_pool(ri: &RunInputs<'_>, cfg: &Config, threads: usize, t0: Instant) ->
         .into());
     }
     let sp = spacing(&spill)?;
-    let params = PlanParams {
-        tile_size: cfg.tiling.tile_size,
-        voxel_size: cfg.tiling.voxel_size,
-        voxel_spacing_ratio: cfg.tiling.voxel_spacing_ratio,
-        max_distance_voxels: cfg.tiling.max_distance_voxels,
-        halo_fraction: cfg.tiling.halo_fraction,
-        margin_voxels: cfg.tiling.margin_voxels,
-        seed_dilation_cells: cfg.tiling.seed_dilation_cells,
-        max_neighbours: ri.max_neighbours,
-    };
+    let params = PlanParams::from_config(&cfg.tiling, ri.max_neighbours);
     let mut plan = Plan::new(spill.bounds, sp, &params);
     assign_tiles(&mut plan, &spill)?;
-    check_budget(&plan, cfg, threads)?;
     tracing::info!(
         points = spill.points,
         median_spacing = plan.spacing,
@@ -374,57 +514,256 @@ fn run_in_pool(ri: &RunInputs<'_>, cfg: &Config, threads: usize, t0: Instant) ->
         tiles = plan.tiles.len(),
         "plan (tile edge snapped to a multiple of the voxel size)"
     );
-    let gcfg = GrowConfig {
-        refine_iterations: cfg.mesh.refine_iterations,
-        min_component_faces: cfg.mesh.min_component_faces,
-        batch_queries: cfg.mesh.batch_queries as usize,
-        max_evaluations: 200_000_000,
-        domain: None,
-    };
-    // Tiles of an earlier run with the same plan and field are reused.
-    // Inputs by size and modification time (a changed file invalidates every tile).
-    let inputs_id: Vec<String> = ri
-        .inputs
-        .iter()
-        .map(|p| {
-            let m = std::fs::metadata(p).ok();
-            let mtime = m.as_ref().and_then(|m| m.modified().ok()).and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok());
-            format!("{}:{}:{:?}", p.display(), m.map_or(0, |m| m.len()), mtime)
-        })
-        .collect();
-    let key = format!(
-        "{}|{}|{}|{:?}|{:?}",
-        env!("CARGO_PKG_VERSION"),
-        ri.field.describe(),
-        serde_json::to_string(&plan).unwrap_or_default(),
-        gcfg,
-        inputs_id
+    // What every tile's result depends on besides its own points. The evaluation cap is left
+    // out: raising it must not invalidate tiles that finished under it.
+    let gkey = GrowConfig { max_evaluations: 0, ..grow_config(cfg) };
+    let tile_key = manifest::hex_hash(
+        format!(
+            "{}|{}|{}|{:?}",
+            env!("CARGO_PKG_VERSION"),
+            ri.field.describe(),
+            serde_json::to_string(&plan.tile_invariant()).unwrap_or_default(),
+            gkey
+        )
+        .as_bytes(),
     );
-    let key_hash = format!("{:016x}", fnv64(key.as_bytes()));
-    let key_path = dir.join("tiles").join("KEY");
-    if std::fs::read_to_string(&key_path).ok().as_deref() != Some(key_hash.as_str()) {
-        let _ = std::fs::remove_dir_all(dir.join("tiles"));
-        std::fs::create_dir_all(dir.join("tiles")).map_err(|e| WriteError::Create { path: dir.clone(), source: e })?;
-        io::atomic_write(&key_path, key_hash.as_bytes())?;
-    }
-    let todo: Vec<TileId> = plan
+    let tiles: Vec<TileRecord> = plan
         .tiles
         .iter()
-        .copied()
-        .filter(|t| std::fs::read(tile_file(&dir, *t)).ok().and_then(|b| TileResult::from_bytes(&b)).is_none())
+        .zip(&plan.tile_points)
+        .enumerate()
+        .map(|(index, (&id, &core_points))| {
+            let (lo, hi) = plan.gather_box(id);
+            let k = fnv64(format!("{tile_key}|{id:?}|{:016x}", spill.content_key(lo, hi)).as_bytes()).max(1);
+            TileRecord { index, id, core_points, key: format!("{k:016x}"), state: TileState::Pending, secs: None, error: None }
+        })
         .collect();
-    let reused = plan.tiles.len() - todo.len();
-    let workers = threads.max(1);
-    let (tile_m, infer_m) = run_tiles(&plan, &spill, ri.field, &todo, &gcfg, &dir, workers)?;
-    stages.push(tile_m);
-    stages.push(infer_m);
-    crate::signal::check()?;
-    // Stitch: tile files in sorted order.
+    let mut m = Manifest {
+        format: manifest::FORMAT,
+        version: env!("CARGO_PKG_VERSION").into(),
+        field: ri.field.describe(),
+        config: cfg.clone(),
+        config_hash: manifest::hex_hash(cfg.to_toml().as_bytes()),
+        inputs,
+        spill_key,
+        output: ri.output.to_path_buf(),
+        crs,
+        read,
+        tile_key,
+        plan,
+        tiles,
+    };
+    refresh_states(&mut m, dir);
+    m.save(dir)?;
+    Ok(Planned { manifest: m, spill, spill_reused })
+}
+
+/// Outcome of running one tile.
+#[derive(Debug, Clone, PartialEq)]
+pub enum TileOutcome {
+    /// Its result was already there (same key): nothing run.
+    AlreadyDone,
+    /// Ran and finished.
+    Done,
+    /// Ran and failed (for example its evaluation cap, DESIGN §6): recorded, not fatal.
+    Failed(String),
+}
+
+fn me() -> String {
+    let host = std::fs::read_to_string("/proc/sys/kernel/hostname").map(|s| s.trim().to_string()).unwrap_or_default();
+    format!("{}@{host}", std::process::id())
+}
+
+/// Runs one tile on gathered points and records the outcome in the work directory. Errors
+/// that are the tile's own (a runaway growth hitting the cap) become `Failed`; anything else
+/// (I/O, signals) stops the run.
+fn run_tile(m: &Manifest, rec: &TileRecord, g: Gathered, field: &dyn TileField, dir: &Path) -> Result<(TileOutcome, TileResult), Error> {
+    let gcfg = grow_config(&m.config);
+    let t0 = Instant::now();
+    let key = u64::from_str_radix(&rec.key, 16).unwrap_or(0);
+    match tile::run_gathered(&m.plan, field, rec.id, g, &gcfg, Some(&state_file(dir, rec.id))) {
+        Ok(mut r) => {
+            r.key = key;
+            r.write(&tile_file(dir, rec.id))?;
+            let st = TileStatus { key: rec.key.clone(), state: TileState::Done, secs: r.stats.secs, error: None, by: me() };
+            io::atomic_write(&status_file(dir, rec.id), &serde_json::to_vec(&st).unwrap_or_default())?;
+            Ok((TileOutcome::Done, r))
+        }
+        Err(e @ Error::Mesh(MeshError::EvaluationCap { .. })) => {
+            let msg = e.to_string();
+            tracing::warn!(index = rec.index, tile = ?rec.id, "tile failed: {msg}");
+            let st = TileStatus {
+                key: rec.key.clone(),
+                state: TileState::Failed,
+                secs: t0.elapsed().as_secs_f64(),
+                error: Some(msg.clone()),
+                by: me(),
+            };
+            io::atomic_write(&status_file(dir, rec.id), &serde_json::to_vec(&st).unwrap_or_default())?;
+            Ok((TileOutcome::Failed(msg), TileResult::default()))
+        }
+        Err(e) => Err(e),
+    }
+}
+
+/// `plan`: bins the inputs and writes the manifest; returns it (tile states included).
+pub fn plan(ri: &RunInputs<'_>, cfg: &Config) -> Result<Manifest, Error> {
+    let dir = work_dir(cfg, ri.output);
+    std::fs::create_dir_all(&dir).map_err(|e| WriteError::Create { path: dir.clone(), source: e })?;
+    let _lock = lock::WorkLock::acquire(&dir)?;
+    let mut stages = Vec::new();
+    let p = in_pool(cfg, |_| plan_in(ri, cfg, &dir, &mut stages))?;
+    Ok(p.manifest)
+}
+
+/// `tile --index N`: runs tile `index` of the manifest in `dir` unless its current result is
+/// already there. Takes no lock: array tasks run concurrently, and a tile run twice writes the
+/// same bytes (atomic renames). `threads` overrides the manifest's thread count (0 = keep).
+pub fn tile_index(dir: &Path, index: usize, field: &dyn TileField, threads: u32) -> Result<TileOutcome, Error> {
+    let mut m = Manifest::load(dir)?;
+    if threads > 0 {
+        m.config.pipeline.threads = threads;
+    }
+    let Some(rec) = m.tiles.get(index).cloned() else {
+        return Err(ConfigError::Invalid {
+            key: "--index".into(),
+            value: index.to_string(),
+            reason: format!("the plan in {} has {} tiles (indices 0..{})", dir.display(), m.tiles.len(), m.tiles.len().saturating_sub(1)),
+        }
+        .into());
+    };
+    if field.describe() != m.field {
+        return Err(ConfigError::Invalid {
+            key: "model".into(),
+            value: field.describe(),
+            reason: format!("the plan was made for {}; tile jobs use the plan's model", m.field),
+        }
+        .into());
+    }
+    let key = u64::from_str_radix(&rec.key, 16).unwrap_or(0);
+    if std::fs::read(tile_file(dir, rec.id)).ok().and_then(|b| TileResult::from_bytes(&b)).is_some_and(|r| r.key == key) {
+        tracing::info!(index, tile = ?rec.id, "tile already done");
+        return Ok(TileOutcome::AlreadyDone);
+    }
+    let spill = Spill::open(&spill_path(dir), &spill_index_path(dir))
+        .ok_or_else(|| ReadError::BadData { path: spill_path(dir), what: "the spill is missing or incomplete; rerun `plan`".into() })?;
+    let cfg = m.config.clone();
+    in_pool(&cfg, |_| {
+        let (lo, hi) = m.plan.gather_box(rec.id);
+        let g = spill.gather(lo, hi).map_err(|e| WriteError::Io { path: spill.path().to_path_buf(), source: e })?;
+        let (o, r) = run_tile(&m, &rec, g, field, dir)?;
+        if o == TileOutcome::Done {
+            tracing::info!(index, tile = ?rec.id, points = r.stats.points_seen, secs = r.stats.secs, "tile done");
+        }
+        Ok(o)
+    })
+}
+
+/// Settings a `stitch` may change after the plan.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct StitchOverrides {
+    /// Mesh even when tiles failed (their regions become holes), exit 2.
+    pub allow_partial: bool,
+    /// Write a mesh that fails validation.
+    pub allow_open: bool,
+    /// Threads (0 = keep the plan's).
+    pub threads: u32,
+}
+
+/// `stitch`: merges the tiles of the plan in `dir` and writes the mesh to the plan's output.
+pub fn stitch_dir(dir: &Path, field: &dyn TileField, ov: StitchOverrides, progress: &Progress) -> Result<RunSummary, Error> {
+    let t0 = Instant::now();
+    let _lock = lock::WorkLock::acquire(dir)?;
+    let mut m = Manifest::load(dir)?;
+    apply_overrides(&mut m.config, ov);
+    sweep_all(dir, &m.output.clone());
+    let spill = Spill::open(&spill_path(dir), &spill_index_path(dir))
+        .ok_or_else(|| ReadError::BadData { path: spill_path(dir), what: "the spill is missing or incomplete; rerun `plan`".into() })?;
+    let cfg = m.config.clone();
+    in_pool(&cfg, |_| stitch_in(&mut m, &spill, field, dir, Vec::new(), None, true, progress, t0))
+}
+
+fn apply_overrides(cfg: &mut Config, ov: StitchOverrides) {
+    cfg.pipeline.allow_partial |= ov.allow_partial;
+    cfg.mesh.allow_open |= ov.allow_open;
+    if ov.threads > 0 {
+        cfg.pipeline.threads = ov.threads;
+    }
+}
+
+/// Runs the whole job; returns the summary (also written to the work directory).
+pub fn run(ri: &RunInputs<'_>, cfg: &Config) -> Result<RunSummary, Error> {
+    let t0 = Instant::now();
+    let dir = work_dir(cfg, ri.output);
+    std::fs::create_dir_all(&dir).map_err(|e| WriteError::Create { path: dir.clone(), source: e })?;
+    let _lock = lock::WorkLock::acquire(&dir)?;
+    in_pool(cfg, |threads| {
+        let mut stages = Vec::new();
+        let Planned { mut manifest, spill, spill_reused } = plan_in(ri, cfg, &dir, &mut stages)?;
+        check_budget(&manifest.plan, cfg, threads)?;
+        let todo: Vec<usize> = manifest.unfinished();
+        let reused = manifest.tiles.len() - todo.len();
+        let (tile_m, infer_m) = run_tiles(&manifest, &spill, ri.field, &todo, &dir, threads, ri.progress)?;
+        stages.push(tile_m);
+        stages.push(infer_m);
+        crate::signal::check()?;
+        let mut s = stitch_in(&mut manifest, &spill, ri.field, &dir, stages, Some(reused), spill_reused, ri.progress, t0)?;
+        s.spill_reused = spill_reused;
+        Ok(s)
+    })
+}
+
+/// Stitch, validate, write, summary. The caller holds the lock.
+#[allow(clippy::too_many_arguments)]
+fn stitch_in(
+    m: &mut Manifest,
+    spill: &Spill,
+    field: &dyn TileField,
+    dir: &Path,
+    mut stages: Vec<StageMetrics>,
+    reused: Option<usize>,
+    spill_reused: bool,
+    progress: &Progress,
+    t0: Instant,
+) -> Result<RunSummary, Error> {
+    refresh_states(m, dir);
+    m.save(dir)?;
+    let cfg = m.config.clone();
+    let plan = &m.plan;
+    let failed: Vec<&TileRecord> = m.tiles.iter().filter(|t| t.state != TileState::Done).collect();
+    let failed_idx: Vec<usize> = failed.iter().map(|t| t.index).collect();
+    let reused = reused.unwrap_or(m.tiles.len() - failed.len());
+    if !failed.is_empty() {
+        let list: Vec<String> = failed
+            .iter()
+            .take(20)
+            .map(|t| {
+                format!(
+                    "{} {:?}: {}",
+                    t.index,
+                    t.id,
+                    t.error.as_deref().unwrap_or(if t.state == TileState::Pending { "not run" } else { "failed" })
+                )
+            })
+            .collect();
+        for l in &list {
+            tracing::warn!("tile {l}");
+        }
+        if !cfg.pipeline.allow_partial {
+            return Err(Error::Partial {
+                failed: failed.len(),
+                tiles: m.tiles.len(),
+                first: list.join("; "),
+                manifest: manifest::path(dir),
+            });
+        }
+    }
+    progress.phase("stitch", 1);
     let mut totals = TileStats::default();
     let mut results = Vec::with_capacity(plan.tiles.len());
-    for t in &plan.tiles {
-        let p = tile_file(&dir, *t);
-        let bytes = std::fs::read(&p).map_err(|e| WriteError::Io { path: p.clone(), source: e })?;
+    for rec in m.tiles.iter().filter(|t| t.state == TileState::Done) {
+        let p = tile_file(dir, rec.id);
+        let bytes = std::fs::read(&p).map_err(|e| ReadError::Io { path: p.clone(), source: e })?;
         let r = TileResult::from_bytes(&bytes).ok_or_else(|| MeshError::Occupancy(format!("corrupt tile file {}", p.display())))?;
         totals.points_seen += r.stats.points_seen;
         totals.points_used += r.stats.points_used;
@@ -438,18 +777,22 @@ fn run_in_pool(ri: &RunInputs<'_>, cfg: &Config, threads: usize, t0: Instant) ->
     }
     // Owner tiles reloaded for repairs stay cached within a quarter of the budget (a loaded
     // tile costs roughly 600 bytes per point it sees: points, k-d trees, latents).
-    let per_tile = results.iter().map(|r| r.stats.points_used).max().unwrap_or(1).max(1) * 600;
+    let per_tile = results.iter().map(|r| r.stats.points_used).max().unwrap_or(1).max(1) * TILE_BYTES_PER_POINT;
     let cached_tiles = ((cfg.pipeline.memory_budget_bytes / 4) / per_tile).clamp(2, 256) as usize;
-    let scfg = StitchConfig { grow: gcfg.clone(), max_repair_waves: cfg.pipeline.max_repair_waves, cached_tiles };
+    let failed_ids: BTreeSet<TileId> = failed.iter().map(|t| t.id).collect();
+    // The per-tile cap is the tiles' own; repairs are bounded by their waves.
+    let grow = GrowConfig { max_evaluations: u64::MAX, ..grow_config(&cfg) };
+    let scfg = StitchConfig { grow, max_repair_waves: cfg.pipeline.max_repair_waves, cached_tiles, failed: failed_ids };
     let ts = Instant::now();
-    let state_of = |t: TileId| Some(state_file(&dir, t));
-    let (mesh, sstats) = stitch::stitch(&plan, &spill, ri.field, results, &scfg, &state_of)?;
+    let state_of = |t: TileId| Some(state_file(dir, t));
+    let (mesh, sstats) = stitch::stitch(plan, spill, field, results, &scfg, &state_of)?;
     stages.push(StageMetrics {
         stage: "stitch".into(),
         items: mesh.triangles.len() as u64,
         busy_secs: ts.elapsed().as_secs_f64(),
         ..Default::default()
     });
+    crate::signal::check()?;
     let tv = Instant::now();
     let report = crate::mesh::validate::validate(&mesh);
     stages.push(StageMetrics {
@@ -465,26 +808,29 @@ fn run_in_pool(ri: &RunInputs<'_>, cfg: &Config, threads: usize, t0: Instant) ->
         tracing::warn!("mesh fails validation, written anyway (allow_open): {}", report.failures());
     }
     crate::signal::check()?;
+    progress.advance(1);
     let tw = Instant::now();
-    write_mesh(&mesh, ri.output, cfg, &plan, crs.as_deref())?;
+    write_mesh(&mesh, &m.output, &cfg, plan, m.crs.as_deref())?;
     stages.push(StageMetrics {
         stage: "write".into(),
         items: mesh.positions.len() as u64,
-        bytes: std::fs::metadata(ri.output).map(|m| m.len()).unwrap_or(0),
+        bytes: std::fs::metadata(&m.output).map(|x| x.len()).unwrap_or(0),
         busy_secs: tw.elapsed().as_secs_f64(),
         ..Default::default()
     });
     let summary = RunSummary {
         version: env!("CARGO_PKG_VERSION").into(),
-        field: ri.field.describe(),
-        inputs: ri.inputs.to_vec(),
-        read,
+        field: field.describe(),
+        inputs: m.inputs.iter().map(|i| i.path.clone()).collect(),
+        read: m.read,
         voxel_size: plan.h(),
         median_spacing: plan.spacing,
         tile_size: plan.tile_size(),
         halo: plan.halo,
         tiles: plan.tiles.len(),
         tiles_reused: reused,
+        failed_tiles: failed_idx.clone(),
+        spill_reused,
         tile_totals: totals,
         stitch: sstats,
         stages,
@@ -494,51 +840,97 @@ fn run_in_pool(ri: &RunInputs<'_>, cfg: &Config, threads: usize, t0: Instant) ->
     };
     let json = serde_json::to_vec_pretty(&summary).unwrap_or_default();
     io::atomic_write(&dir.join("summary.json"), &json)?;
-    drop(spill);
-    if cfg.pipeline.remove_work_dir {
-        let _ = std::fs::remove_dir_all(&dir);
-    } else {
-        let _ = std::fs::remove_file(dir.join("points.spill"));
+    if failed_idx.is_empty() {
+        // The spill is only needed again for failed tiles; a rerun re-reads the inputs.
+        if cfg.pipeline.remove_work_dir {
+            let _ = std::fs::remove_dir_all(dir);
+        } else if !cfg.pipeline.keep_spill {
+            let _ = std::fs::remove_file(spill_index_path(dir));
+            let _ = std::fs::remove_file(spill_path(dir));
+        }
     }
     Ok(summary)
 }
 
+/// What `--dry-run` prints: the plan, per tile and in total, with estimates.
+pub fn describe_plan(m: &Manifest, field: &dyn TileField) -> String {
+    let plan = &m.plan;
+    let threads = threads_of(&m.config);
+    let spp = field.core_secs_per_point();
+    let mut s = format!(
+        "plan: {} tiles, tile edge {} (requested {}), voxel h {} (median spacing {}), halo {}\n",
+        m.tiles.len(),
+        plan.tile_size(),
+        m.config.tiling.tile_size,
+        plan.h(),
+        plan.spacing,
+        plan.halo
+    );
+    s.push_str("index  tile                 core_points  state    est_secs  est_MB\n");
+    let mut total_secs = 0.0;
+    for t in &m.tiles {
+        let seen = tile_bytes(plan, t.core_points) / TILE_BYTES_PER_POINT;
+        let secs = seen as f64 * spp;
+        total_secs += if t.state == TileState::Done { 0.0 } else { secs };
+        s.push_str(&format!(
+            "{:<6} {:<20} {:>11}  {:<8} {:>8.1}  {:>6}\n",
+            t.index,
+            format!("{:?}", t.id),
+            t.core_points,
+            format!("{:?}", t.state).to_lowercase(),
+            secs,
+            tile_bytes(plan, t.core_points) >> 20
+        ));
+    }
+    let done = m.tiles.iter().filter(|t| t.state == TileState::Done).count();
+    s.push_str(&format!(
+        "total: {} points, {} tiles ({} done), estimated {:.0} s for the remaining tiles on {} threads, peak memory ~{} MB of {} MB budget\n",
+        m.read.points_delivered,
+        m.tiles.len(),
+        done,
+        total_secs / threads as f64,
+        threads,
+        tile_stage_bytes(plan, &m.config, threads) >> 20,
+        m.config.pipeline.memory_budget_bytes >> 20
+    ));
+    s
+}
+
 /// Tile load → infer → tile files. A loader thread gathers points (bounded channel of two
 /// tiles ahead), `workers` threads run tiles; results go straight to their files, so finishing
-/// order does not matter.
+/// order does not matter. A tile that fails on its own (evaluation cap) is recorded and the
+/// others go on; any other error stops the stage.
 fn run_tiles(
-    plan: &Plan,
+    m: &Manifest,
     spill: &Spill,
     field: &dyn TileField,
-    todo: &[TileId],
-    gcfg: &GrowConfig,
+    todo: &[usize],
     dir: &Path,
     workers: usize,
+    progress: &Progress,
 ) -> Result<(StageMetrics, StageMetrics), Error> {
     let mut infer_m = StageMetrics { stage: "infer".into(), ..Default::default() };
+    progress.phase("tiles", todo.len() as u64);
     if todo.is_empty() {
         return Ok((StageMetrics { stage: "tile_load".into(), ..Default::default() }, infer_m));
     }
-    let (tx, rx) = bounded::<(TileId, Gathered)>(2);
-    let total = todo.len();
-    let done = std::sync::atomic::AtomicUsize::new(0);
-    let t_start = Instant::now();
-    let last_log = std::sync::Mutex::new(Instant::now());
+    let plan = &m.plan;
+    let (tx, rx) = bounded::<(usize, Gathered)>(2);
     let load_m = std::thread::scope(|s| -> Result<StageMetrics, Error> {
         let loader = s.spawn(move || -> Result<StageMetrics, Error> {
             let mut load_m = StageMetrics { stage: "tile_load".into(), ..Default::default() };
-            for &t in todo {
+            for &i in todo {
                 if crate::signal::pending().is_some() {
                     break;
                 }
                 let tt = Instant::now();
-                let (lo, hi) = plan.gather_box(t);
+                let (lo, hi) = plan.gather_box(m.tiles[i].id);
                 let g = spill.gather(lo, hi).map_err(|e| WriteError::Io { path: spill.path().to_path_buf(), source: e })?;
                 load_m.busy_secs += tt.elapsed().as_secs_f64();
                 load_m.items += 1;
                 load_m.bytes += (g.positions.len() * 24) as u64;
                 let tt = Instant::now();
-                if tx.send((t, g)).is_err() {
+                if tx.send((i, g)).is_err() {
                     break;
                 }
                 load_m.blocked_secs += tt.elapsed().as_secs_f64();
@@ -548,48 +940,39 @@ fn run_tiles(
         let mut handles = Vec::new();
         for _ in 0..workers {
             let rx = rx.clone();
-            let (done, last_log) = (&done, &last_log);
             handles.push(s.spawn(move || -> Result<StageMetrics, Error> {
-                let mut m = StageMetrics::default();
+                let mut wm = StageMetrics::default();
                 loop {
                     let tw = Instant::now();
-                    let Ok((t, g)) = rx.recv() else { break };
-                    m.blocked_secs += tw.elapsed().as_secs_f64();
+                    let Ok((i, g)) = rx.recv() else { break };
+                    wm.blocked_secs += tw.elapsed().as_secs_f64();
                     crate::signal::check()?;
                     let tb = Instant::now();
-                    let r = tile::run_gathered(plan, field, t, g, gcfg, Some(&state_file(dir, t)))?;
-                    r.write(&tile_file(dir, t))?;
-                    m.busy_secs += tb.elapsed().as_secs_f64();
-                    m.items += 1;
-                    m.bytes += (r.values.len() * 28) as u64;
-                    let n = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
-                    let mut ll = last_log.lock().unwrap_or_else(|e| e.into_inner());
-                    if ll.elapsed() > Duration::from_secs(5) || n == total {
-                        *ll = Instant::now();
-                        let el = t_start.elapsed().as_secs_f64();
-                        let eta = el / n as f64 * (total - n) as f64;
-                        tracing::info!(done = n, of = total, elapsed_secs = el.round(), eta_secs = eta.round(), "tiles");
-                    }
+                    let (_, r) = run_tile(m, &m.tiles[i], g, field, dir)?;
+                    wm.busy_secs += tb.elapsed().as_secs_f64();
+                    wm.items += 1;
+                    wm.bytes += (r.values.len() * 28) as u64;
+                    progress.advance(1);
                 }
-                Ok(m)
+                Ok(wm)
             }));
         }
         drop(rx);
         let mut first_err = None;
         for h in handles {
             match h.join() {
-                Ok(Ok(m)) => {
-                    infer_m.items += m.items;
-                    infer_m.bytes += m.bytes;
-                    infer_m.busy_secs += m.busy_secs;
-                    infer_m.blocked_secs += m.blocked_secs;
+                Ok(Ok(wm)) => {
+                    infer_m.items += wm.items;
+                    infer_m.bytes += wm.bytes;
+                    infer_m.busy_secs += wm.busy_secs;
+                    infer_m.blocked_secs += wm.blocked_secs;
                 }
                 Ok(Err(e)) => first_err = first_err.or(Some(e)),
                 Err(_) => first_err = first_err.or(Some(MeshError::Occupancy("tile worker panicked".into()).into())),
             }
         }
         let load_m = match loader.join() {
-            Ok(Ok(m)) => m,
+            Ok(Ok(lm)) => lm,
             Ok(Err(e)) => return Err(first_err.unwrap_or(e)),
             Err(_) => return Err(first_err.unwrap_or_else(|| MeshError::Occupancy("tile loader panicked".into()).into())),
         };

@@ -71,7 +71,30 @@ pub struct PlanParams {
     pub max_neighbours: usize,
 }
 
+impl PlanParams {
+    /// The plan inputs of a tiling configuration.
+    pub fn from_config(t: &crate::config::TilingConfig, max_neighbours: usize) -> PlanParams {
+        PlanParams {
+            tile_size: t.tile_size,
+            voxel_size: t.voxel_size,
+            voxel_spacing_ratio: t.voxel_spacing_ratio,
+            max_distance_voxels: t.max_distance_voxels,
+            halo_fraction: t.halo_fraction,
+            margin_voxels: t.margin_voxels,
+            seed_dilation_cells: t.seed_dilation_cells,
+            max_neighbours,
+        }
+    }
+}
+
 impl Plan {
+    /// The part of the plan a tile's result depends on: without the tile list, the bounds and
+    /// the measured spacing (whose effects are in the lattice, grid start and halo), so adding
+    /// points far away does not invalidate a tile.
+    pub fn tile_invariant(&self) -> Plan {
+        Plan { tiles: Vec::new(), tile_points: Vec::new(), bounds: ([0.0; 3], [0.0; 3]), spacing: 0.0, ..self.clone() }
+    }
+
     /// Derives the lattice, tile size and halo from the data bounds and spacing.
     pub fn new(bounds: ([f64; 3], [f64; 3]), spacing: f64, p: &PlanParams) -> Plan {
         let spacing = if spacing.is_finite() && spacing > 0.0 { spacing } else { 1e-3 };

@@ -1,7 +1,10 @@
 //! The bin stage's spill: every kept input point, decoded once, grouped into fine cells and
 //! appended as zstd-compressed chunks to one file in the work directory, with an in-memory
 //! chunk index. Tiles gather their core + halo points from it by positioned reads (no memory
-//! map, so no file pages count against the budget).
+//! map, so no file pages count against the budget). The index is saved beside the spill
+//! (`points.spill.idx`) once the spill is complete, so separate `tile` and `stitch` processes
+//! reopen it, and each cell carries an order-independent content hash: a tile's key covers
+//! exactly the cells it reads, so a changed input invalidates only the tiles it touches.
 //!
 //! Chunk layout (little endian, then zstd): `n: u32`, `flags: u32` (bit 0: colour), `n × 3 f64`
 //! positions, then `n × 3 u16` colours when flagged.
@@ -16,6 +19,8 @@ use crate::error::WriteError;
 
 /// Fine-cell key.
 pub type CellKey = [i64; 3];
+
+const INDEX_MAGIC: &[u8; 8] = b"PPSSPIX1";
 
 /// One chunk in the spill file.
 #[derive(Debug, Clone, Copy)]
@@ -52,11 +57,23 @@ pub struct SpillWriter {
     buffer_bytes: usize,
     chunk_points: usize,
     index: FxHashMap<CellKey, Vec<Chunk>>,
+    hashes: FxHashMap<CellKey, CellHash>,
     has_rgb: bool,
     points: u64,
     lo: [f64; 3],
     hi: [f64; 3],
     samples: std::collections::BinaryHeap<(u64, [u64; 3])>,
+}
+
+/// Order-independent content hash of a cell's points (two wrapping sums of per-point hashes),
+/// so neither the input order nor the chunking changes it.
+pub type CellHash = (u64, u64);
+
+fn add_point(h: &mut CellHash, p: &[f64; 3], rgb: [u16; 3]) {
+    let a = point_hash(p) ^ ((rgb[0] as u64) | (rgb[1] as u64) << 16 | (rgb[2] as u64) << 32).wrapping_mul(0x2545_f491_4f6c_dd1d);
+    h.0 = h.0.wrapping_add(a);
+    let b = (a ^ (a >> 31)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    h.1 = h.1.wrapping_add(b ^ (b >> 29));
 }
 
 /// Points kept as the spacing sample.
@@ -91,6 +108,7 @@ impl SpillWriter {
             buffer_bytes: buffer_bytes.max(1 << 16),
             chunk_points: 16_384,
             index: FxHashMap::default(),
+            hashes: FxHashMap::default(),
             has_rgb,
             points: 0,
             lo: [f64::INFINITY; 3],
@@ -122,10 +140,12 @@ impl SpillWriter {
                 }
             }
             let key = p.map(|v| (v / self.cell).floor() as i64);
+            let c = if self.has_rgb { rgb.get(i).copied().unwrap_or([0; 3]) } else { [0; 3] };
+            add_point(self.hashes.entry(key).or_default(), p, c);
             let e = self.pending.entry(key).or_default();
             e.pos.push(*p);
             if self.has_rgb {
-                e.rgb.push(rgb.get(i).copied().unwrap_or([0; 3]));
+                e.rgb.push(c);
             }
             self.pending_bytes += pb;
             if e.pos.len() >= self.chunk_points {
@@ -187,8 +207,10 @@ impl SpillWriter {
         Ok(Spill {
             path: self.path,
             file,
+            len: self.offset,
             cell: self.cell,
             index: self.index,
+            hashes: self.hashes,
             has_rgb: self.has_rgb,
             points: self.points,
             bounds: (self.lo, self.hi),
@@ -205,8 +227,10 @@ impl SpillWriter {
 pub struct Spill {
     path: PathBuf,
     file: File,
+    len: u64,
     cell: f64,
     index: FxHashMap<CellKey, Vec<Chunk>>,
+    hashes: FxHashMap<CellKey, CellHash>,
     /// Whether points carry colour.
     pub has_rgb: bool,
     /// Points stored.
@@ -309,6 +333,122 @@ impl Spill {
         })
     }
 
+    /// FNV-64 over the sorted (cell, content hash) pairs of the non-empty fine cells that
+    /// overlap the world box `[lo, hi)`: what a tile gathering that box depends on.
+    pub fn content_key(&self, lo: [f64; 3], hi: [f64; 3]) -> u64 {
+        let clo = lo.map(|v| (v / self.cell).floor() as i64);
+        let chi = hi.map(|v| (v / self.cell).floor() as i64);
+        let mut cells: Vec<(CellKey, CellHash)> =
+            self.hashes.iter().filter(|(k, _)| (0..3).all(|a| k[a] >= clo[a] && k[a] <= chi[a])).map(|(k, h)| (*k, *h)).collect();
+        cells.sort_unstable();
+        let mut bytes = Vec::with_capacity(cells.len() * 40);
+        for (k, h) in cells {
+            for v in k {
+                bytes.extend_from_slice(&v.to_le_bytes());
+            }
+            bytes.extend_from_slice(&h.0.to_le_bytes());
+            bytes.extend_from_slice(&h.1.to_le_bytes());
+        }
+        super::fnv64(&bytes)
+    }
+
+    /// Saves the index (atomically) so another process can [`Spill::open`] the spill.
+    pub fn save_index(&self, path: &Path) -> Result<(), WriteError> {
+        let mut b = Vec::new();
+        b.extend_from_slice(INDEX_MAGIC);
+        b.extend_from_slice(&self.len.to_le_bytes());
+        b.extend_from_slice(&self.cell.to_le_bytes());
+        b.push(u8::from(self.has_rgb));
+        b.extend_from_slice(&self.points.to_le_bytes());
+        for v in self.bounds.0.iter().chain(&self.bounds.1) {
+            b.extend_from_slice(&v.to_le_bytes());
+        }
+        b.extend_from_slice(&(self.samples.len() as u64).to_le_bytes());
+        for s in &self.samples {
+            for v in s {
+                b.extend_from_slice(&v.to_le_bytes());
+            }
+        }
+        let keys = self.cells();
+        b.extend_from_slice(&(keys.len() as u64).to_le_bytes());
+        for k in keys {
+            for v in k {
+                b.extend_from_slice(&v.to_le_bytes());
+            }
+            let h = self.hashes.get(&k).copied().unwrap_or_default();
+            b.extend_from_slice(&h.0.to_le_bytes());
+            b.extend_from_slice(&h.1.to_le_bytes());
+            let chunks = &self.index[&k];
+            b.extend_from_slice(&(chunks.len() as u64).to_le_bytes());
+            for c in chunks {
+                b.extend_from_slice(&c.offset.to_le_bytes());
+                b.extend_from_slice(&c.len.to_le_bytes());
+                b.extend_from_slice(&c.points.to_le_bytes());
+            }
+        }
+        let comp = zstd::bulk::compress(&b, 3).map_err(|e| io_err(path, e))?;
+        crate::io::atomic_write(path, &comp)
+    }
+
+    /// Reopens a complete spill from its index. `None` when the index is missing, corrupt or
+    /// does not match the spill file (a run killed while binning): bin again.
+    pub fn open(spill: &Path, index: &Path) -> Option<Spill> {
+        let comp = std::fs::read(index).ok()?;
+        let raw = zstd::stream::decode_all(comp.as_slice()).ok()?;
+        let mut r = Rd { b: &raw, o: 0 };
+        if r.take(8)? != INDEX_MAGIC {
+            return None;
+        }
+        let len = r.u64()?;
+        let cell = r.f64()?;
+        let has_rgb = r.take(1)?[0] == 1;
+        let points = r.u64()?;
+        let mut bv = [0f64; 6];
+        for v in &mut bv {
+            *v = r.f64()?;
+        }
+        let ns = r.u64()? as usize;
+        let mut samples = Vec::with_capacity(ns.min(1 << 16));
+        for _ in 0..ns {
+            samples.push([r.f64()?, r.f64()?, r.f64()?]);
+        }
+        let nc = r.u64()? as usize;
+        let mut index_map = FxHashMap::default();
+        let mut hashes = FxHashMap::default();
+        for _ in 0..nc {
+            let k = [r.u64()? as i64, r.u64()? as i64, r.u64()? as i64];
+            hashes.insert(k, (r.u64()?, r.u64()?));
+            let n = r.u64()? as usize;
+            let mut chunks = Vec::with_capacity(n.min(1 << 20));
+            for _ in 0..n {
+                let offset = r.u64()?;
+                let l = r.u32()?;
+                let p = r.u32()?;
+                chunks.push(Chunk { offset, len: l, points: p });
+            }
+            index_map.insert(k, chunks);
+        }
+        if r.o != raw.len() {
+            return None;
+        }
+        let file = File::open(spill).ok()?;
+        if file.metadata().ok()?.len() != len {
+            return None;
+        }
+        Some(Spill {
+            path: spill.to_path_buf(),
+            file,
+            len,
+            cell,
+            index: index_map,
+            hashes,
+            has_rgb,
+            points,
+            bounds: ([bv[0], bv[1], bv[2]], [bv[3], bv[4], bv[5]]),
+            samples,
+        })
+    }
+
     /// The fine-cell edge.
     pub fn cell_size(&self) -> f64 {
         self.cell
@@ -317,6 +457,28 @@ impl Spill {
     /// The spill's path.
     pub fn path(&self) -> &Path {
         &self.path
+    }
+}
+
+struct Rd<'a> {
+    b: &'a [u8],
+    o: usize,
+}
+
+impl<'a> Rd<'a> {
+    fn take(&mut self, n: usize) -> Option<&'a [u8]> {
+        let s = self.b.get(self.o..self.o.checked_add(n)?)?;
+        self.o += n;
+        Some(s)
+    }
+    fn u64(&mut self) -> Option<u64> {
+        Some(u64::from_le_bytes(self.take(8)?.try_into().ok()?))
+    }
+    fn u32(&mut self) -> Option<u32> {
+        Some(u32::from_le_bytes(self.take(4)?.try_into().ok()?))
+    }
+    fn f64(&mut self) -> Option<f64> {
+        Some(f64::from_bits(self.u64()?))
     }
 }
 
@@ -347,5 +509,40 @@ mod tests {
         want.sort_by(|a, b| a.0[0].total_cmp(&b.0[0]));
         let got: Vec<([f64; 3], [u16; 3])> = g.positions.iter().copied().zip(g.rgb.iter().copied()).collect();
         assert_eq!(got, want);
+        // The saved index reopens the same spill; a spill of another length is refused.
+        s.save_index(&dir.path().join("s.idx")).unwrap();
+        let r = Spill::open(&dir.path().join("s"), &dir.path().join("s.idx")).expect("reopens");
+        assert_eq!(r.gather(lo, hi).unwrap().positions, g.positions);
+        assert_eq!(r.content_key(lo, hi), s.content_key(lo, hi));
+        assert_eq!(r.samples, s.samples);
+        std::fs::OpenOptions::new().append(true).open(dir.path().join("s")).unwrap().write_all(b"x").unwrap();
+        assert!(Spill::open(&dir.path().join("s"), &dir.path().join("s.idx")).is_none());
+    }
+
+    #[test]
+    fn content_keys_ignore_order_and_see_only_their_cells() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut rng = crate::model::knn::Rng(9);
+        let pts: Vec<[f64; 3]> = (0..5000).map(|_| [rng.f64() * 4.0, rng.f64() * 4.0, rng.f64()]).collect();
+        let build = |name: &str, pts: &[[f64; 3]], buffer: usize| {
+            let mut w = SpillWriter::create(&dir.path().join(name), 1.0, buffer, false).unwrap();
+            for c in pts.chunks(333) {
+                w.push(c, &[]).unwrap();
+            }
+            w.finish().unwrap()
+        };
+        let a = build("a", &pts, 1 << 16);
+        let mut rev = pts.clone();
+        rev.reverse();
+        let b = build("b", &rev, 1 << 20);
+        let (lo, hi) = ([0.0, 0.0, 0.0], [1.5, 1.5, 1.0]);
+        assert_eq!(a.content_key(lo, hi), b.content_key(lo, hi), "order and chunking do not matter");
+        // Move one point far from the box: the box's key stays, a box around it changes.
+        let mut moved = pts.clone();
+        let i = moved.iter().position(|p| p[0] > 3.0 && p[1] > 3.0).unwrap();
+        moved[i][2] += 0.01;
+        let c = build("c", &moved, 1 << 16);
+        assert_eq!(a.content_key(lo, hi), c.content_key(lo, hi));
+        assert_ne!(a.content_key([3.0, 3.0, 0.0], [4.0, 4.0, 1.0]), c.content_key([3.0, 3.0, 0.0], [4.0, 4.0, 1.0]));
     }
 }

@@ -39,6 +39,8 @@ pub struct StitchStats {
     pub repair_waves: u64,
     /// Lattice points capped as outside after the last repair wave.
     pub capped_after_repair: u64,
+    /// Lattice points owned by failed tiles, set outside (`--allow-partial`: the holes).
+    pub failed_tile_points: u64,
     /// Edge vertices refined at the stitch (no owner had refined them).
     pub refined_at_stitch: u64,
     /// Edge vertices placed by linear interpolation (the owner's own signs disagreed).
@@ -93,6 +95,8 @@ pub struct StitchConfig {
     pub max_repair_waves: u64,
     /// Owner tiles kept loaded.
     pub cached_tiles: usize,
+    /// Tiles that failed (`--allow-partial`): their lattice points are outside, unevaluated.
+    pub failed: std::collections::BTreeSet<TileId>,
 }
 
 /// Merges tile results (any order) and meshes them.
@@ -160,6 +164,7 @@ pub fn stitch(
         let mut waves = 0u64;
         let mut repair = 0u64;
         let mut capped = 0u64;
+        let mut failed_points = 0u64;
         let owners = &mut owners;
         let mut eval = |pts: &[[i64; 3]], out: &mut Vec<f32>| -> Result<(), MeshError> {
             out.clear();
@@ -175,7 +180,12 @@ pub fn stitch(
             repair += pts.len() as u64;
             let mut by_owner: BTreeMap<TileId, Vec<usize>> = BTreeMap::new();
             for (i, &p) in pts.iter().enumerate() {
-                by_owner.entry(plan.owner(p)).or_default().push(i);
+                let t = plan.owner(p);
+                if cfg.failed.contains(&t) {
+                    failed_points += 1;
+                } else {
+                    by_owner.entry(t).or_default().push(i);
+                }
             }
             tracing::info!(
                 wave = waves,
@@ -202,6 +212,7 @@ pub fn stitch(
         st.repair_waves = waves;
         st.repair_evaluations = repair;
         st.capped_after_repair = capped;
+        st.failed_tile_points = failed_points;
     }
     let polys = polygonise(&g)?;
     let mut ts = vec![0.5; polys.verts.len()];
@@ -213,6 +224,10 @@ pub fn stitch(
                 ts[i] = linear(v);
             }
             Some(&t) => ts[i] = t,
+            None if cfg.failed.contains(&plan.owner(k.0)) => {
+                st.linear_vertices += 1;
+                ts[i] = linear(v);
+            }
             None => todo.entry(plan.owner(k.0)).or_default().push(i),
         }
     }

@@ -43,6 +43,9 @@ pub struct TileStats {
 pub struct TileResult {
     /// The tile.
     pub id: TileId,
+    /// The manifest's key of the tile this result was computed for (0 = none): a file of an
+    /// older plan, input or binary is recognised and recomputed.
+    pub key: u64,
     /// Owned lattice values, sorted by point.
     pub values: Vec<([i64; 3], f32)>,
     /// Values this tile computed for its neighbours' points (margin), sorted: used by the
@@ -268,14 +271,14 @@ pub fn run_gathered(
         cells: cells.len() as u64,
         secs: t0.elapsed().as_secs_f64(),
     };
-    Ok(TileResult { id: tile, values, margin_values, cells, edges, stats })
+    Ok(TileResult { id: tile, key: 0, values, margin_values, cells, edges, stats })
 }
 
 fn add(a: [i64; 3], b: [i64; 3]) -> [i64; 3] {
     [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
 }
 
-const MAGIC: &[u8; 8] = b"PPSTILE2";
+const MAGIC: &[u8; 8] = b"PPSTILE3";
 
 impl TileResult {
     /// Serialises (zstd) to bytes: the tile file of the work directory.
@@ -284,6 +287,7 @@ impl TileResult {
         for v in self.id {
             b.extend_from_slice(&v.to_le_bytes());
         }
+        b.extend_from_slice(&self.key.to_le_bytes());
         let stats = serde_json::to_vec(&self.stats).expect("stats serialise");
         b.extend_from_slice(&(stats.len() as u64).to_le_bytes());
         b.extend_from_slice(&stats);
@@ -326,6 +330,7 @@ impl TileResult {
         let raw = zstd::stream::decode_all(body).ok()?;
         let mut r = Reader { b: &raw, o: 0 };
         let id = [r.i64()?, r.i64()?, r.i64()?];
+        let key = r.u64()?;
         let sl = r.u64()? as usize;
         let stats: TileStats = serde_json::from_slice(r.take(sl)?).ok()?;
         let n = r.u64()? as usize;
@@ -350,7 +355,7 @@ impl TileResult {
             let a = r.take(1)?[0];
             edges.push(((p, a), f64::from_le_bytes(r.take(8)?.try_into().ok()?)));
         }
-        (r.o == raw.len()).then_some(TileResult { id, values, margin_values, cells, edges, stats })
+        (r.o == raw.len()).then_some(TileResult { id, key, values, margin_values, cells, edges, stats })
     }
 
     /// Writes the tile file atomically (temporary file, fsync, rename): a killed run leaves
@@ -387,6 +392,7 @@ mod tests {
     fn tile_file_round_trips_and_rejects_truncation() {
         let r = TileResult {
             id: [1, -2, 3],
+            key: 0xdead_beef,
             values: vec![([1, 2, 3], -0.5), ([1, 2, 4], 0.25)],
             margin_values: vec![([9, 2, 3], 1.5)],
             cells: vec![[0, 0, 0], [5, 6, 7]],

@@ -154,3 +154,26 @@ pub fn shared_data(test: &str) -> Option<PathBuf> {
         None
     }
 }
+
+/// A scene 3 × 2 × 1.1 units at UTM-like coordinates: a sphere, a torus and a ground slab.
+pub fn scene(path: &Path) -> f64 {
+    let mut rng = ppsurf_stream::model::knn::Rng(11);
+    let mut s = String::new();
+    let off = [431_000.0, 5_400_000.0, 120.0];
+    let mut push = |p: [f64; 3]| s.push_str(&format!("{:.6} {:.6} {:.6}\n", p[0] + off[0], p[1] + off[1], p[2] + off[2]));
+    for _ in 0..6000 {
+        let v = [rng.normal(), rng.normal(), rng.normal()];
+        let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+        push([0.5 * v[0] / n, 0.5 * v[1] / n, 0.5 * v[2] / n + 0.6]);
+    }
+    for _ in 0..6000 {
+        let (u, w) = (rng.f64() * std::f64::consts::TAU, rng.f64() * std::f64::consts::TAU);
+        let r = 0.6 + 0.2 * w.cos();
+        push([r * u.cos() + 1.5, r * u.sin(), 0.2 * w.sin() + 0.3]);
+    }
+    for _ in 0..8000 {
+        push([rng.f64() * 3.1 - 0.8, rng.f64() * 2.0 - 1.0, 0.0]);
+    }
+    std::fs::write(path, s).unwrap();
+    3.1 // largest extent
+}
