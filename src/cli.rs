@@ -254,6 +254,9 @@ pub struct RunArgs {
     /// Write float coordinates minus an offset instead of doubles.
     #[arg(long)]
     pub float_with_offset: bool,
+    /// No vertex colours, even when the input has colour.
+    #[arg(long)]
+    pub no_colors: bool,
     /// Work directory (spill, tile files, summary; default OUTPUT.work).
     #[arg(long, value_name = "DIR")]
     pub work_dir: Option<PathBuf>,
@@ -349,6 +352,9 @@ impl RunArgs {
         }
         if self.float_with_offset {
             cfg.output.double_coordinates = false;
+        }
+        if self.no_colors {
+            cfg.output.vertex_colors = false;
         }
         if let Some(d) = &self.work_dir {
             cfg.pipeline.work_dir = d.to_string_lossy().into_owned();

@@ -133,11 +133,13 @@ impl Default for PipelineConfig {
 pub struct OutputConfig {
     /// Write `double` world coordinates; false writes `float` minus an offset recorded in the file.
     pub double_coordinates: bool,
+    /// Vertex colours from the nearest input point, when the input has colour.
+    pub vertex_colors: bool,
 }
 
 impl Default for OutputConfig {
     fn default() -> Self {
-        OutputConfig { double_coordinates: true }
+        OutputConfig { double_coordinates: true, vertex_colors: true }
     }
 }
 

@@ -238,3 +238,50 @@ fn a_budget_too_small_for_a_tile_is_refused_with_64() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("memory_budget_bytes"));
     assert!(!out.exists());
 }
+
+#[test]
+fn vertex_colours_come_from_the_nearest_input_point_whatever_the_tiling() {
+    let dir = tempfile::tempdir().unwrap();
+    let xyz = dir.path().join("scene.xyz");
+    scene(&xyz);
+    // The same scene as LAS with colour: objects red, the slab blue (8-bit values in the 16-bit
+    // fields, as many LAS writers store them).
+    let pts: Vec<common::Pt> = std::fs::read_to_string(&xyz)
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let v: Vec<f64> = l.split_whitespace().map(|t| t.parse().unwrap()).collect();
+            let slab = v[2] - 120.0 < 0.02;
+            common::Pt {
+                xyz: [v[0], v[1], v[2]],
+                intensity: 0,
+                class: 1,
+                withheld: false,
+                rgb: if slab { [0, 0, 255] } else { [255, 0, 0] },
+            }
+        })
+        .collect();
+    let input = dir.path().join("scene.las");
+    common::write_las(&input, (1, 2), 2, &pts);
+    let (a, _) = job(dir.path(), &input, "one", 100.0, 1, 2);
+    let (b, sb) = job(dir.path(), &input, "many", 0.7, 2, 2);
+    assert!(sb.tiles > 4);
+    assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap(), "colours do not depend on the tiling");
+    let mut src = ppsurf_stream::io::open(&b, &Default::default()).unwrap();
+    let mut batch = Default::default();
+    let (mut red, mut blue, mut n) = (0, 0, 0);
+    while src.fill(&mut batch, 1 << 16).unwrap() > 0 {
+        for (p, c) in batch.positions.iter().zip(&batch.rgb) {
+            n += 1;
+            // Vertices well above the slab are on the sphere or the torus, well below on the
+            // slab's underside.
+            if p[2] - 120.0 > 0.2 && *c == [255 * 257, 0, 0] {
+                red += 1;
+            }
+            if p[2] - 120.0 < -0.02 && *c == [0, 0, 255 * 257] {
+                blue += 1;
+            }
+        }
+    }
+    assert!(n > 1000 && red > n / 4 && blue > n / 10, "{n} vertices, {red} red above, {blue} blue below");
+}

@@ -57,9 +57,20 @@ impl Lattice {
 impl TriMesh {
     /// Writes the mesh as binary PLY (atomic).
     pub fn write_ply(&self, path: &std::path::Path, opts: crate::io::ply_writer::PlyWriteOptions) -> Result<(), crate::error::WriteError> {
+        self.write_ply_colored(path, opts, None)
+    }
+
+    /// Writes the mesh as binary PLY (atomic), with one colour per vertex when given.
+    pub fn write_ply_colored(
+        &self,
+        path: &std::path::Path,
+        mut opts: crate::io::ply_writer::PlyWriteOptions,
+        colors: Option<&[[u8; 3]]>,
+    ) -> Result<(), crate::error::WriteError> {
+        opts.colors = colors.is_some();
         let mut w = crate::io::ply_writer::PlyMeshWriter::create(path, opts)?;
-        for p in &self.positions {
-            w.push_vertex(*p, None)?;
+        for (i, p) in self.positions.iter().enumerate() {
+            w.push_vertex(*p, colors.and_then(|c| c.get(i).copied()))?;
         }
         for t in &self.triangles {
             w.push_face(*t)?;

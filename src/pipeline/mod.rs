@@ -808,9 +808,22 @@ fn stitch_in(
         tracing::warn!("mesh fails validation, written anyway (allow_open): {}", report.failures());
     }
     crate::signal::check()?;
+    let colors = if spill.has_rgb && cfg.output.vertex_colors {
+        let tc = Instant::now();
+        let c = vertex_colors(&mesh, plan, spill)?;
+        stages.push(StageMetrics {
+            stage: "color".into(),
+            items: c.len() as u64,
+            busy_secs: tc.elapsed().as_secs_f64(),
+            ..Default::default()
+        });
+        Some(c)
+    } else {
+        None
+    };
     progress.advance(1);
     let tw = Instant::now();
-    write_mesh(&mesh, &m.output, &cfg, plan, m.crs.as_deref())?;
+    write_mesh(&mesh, &m.output, &cfg, plan, m.crs.as_deref(), colors.as_deref())?;
     stages.push(StageMetrics {
         stage: "write".into(),
         items: mesh.positions.len() as u64,
@@ -988,7 +1001,14 @@ pub fn sidecar(output: &Path, ext: &str) -> PathBuf {
 
 /// Writes the mesh (double world coordinates, or float minus an offset recorded in a PLY
 /// comment and `OUTPUT.offset.json`) and the input's CRS as `OUTPUT.prj`.
-fn write_mesh(mesh: &TriMesh, output: &Path, cfg: &Config, plan: &Plan, crs: Option<&str>) -> Result<(), Error> {
+fn write_mesh(
+    mesh: &TriMesh,
+    output: &Path,
+    cfg: &Config,
+    plan: &Plan,
+    crs: Option<&str>,
+    colors: Option<&[[u8; 3]]>,
+) -> Result<(), Error> {
     let offset = if cfg.output.double_coordinates { [0.0; 3] } else { plan.lattice.origin };
     let opts = PlyWriteOptions { double_coordinates: cfg.output.double_coordinates, offset, ..Default::default() };
     if !cfg.output.double_coordinates {
@@ -998,6 +1018,44 @@ fn write_mesh(mesh: &TriMesh, output: &Path, cfg: &Config, plan: &Plan, crs: Opt
     if let Some(wkt) = crs {
         io::atomic_write(&sidecar(output, "prj"), wkt.as_bytes())?;
     }
-    mesh.write_ply(output, opts)?;
+    mesh.write_ply_colored(output, opts, colors)?;
     Ok(())
+}
+
+/// The colour of each vertex: that of its nearest input point (all points, not the thinned
+/// ones). Vertices are grouped by the tile whose core holds them, and each group looks up the
+/// points of its core plus the distance cap around it (no vertex lies farther from every point),
+/// so memory stays at one tile's points.
+fn vertex_colors(mesh: &TriMesh, plan: &Plan, spill: &Spill) -> Result<Vec<[u8; 3]>, Error> {
+    use kiddo::{ImmutableKdTree, SquaredEuclidean};
+    use rayon::prelude::*;
+    let mut by_tile: std::collections::BTreeMap<TileId, Vec<u32>> = Default::default();
+    for (i, p) in mesh.positions.iter().enumerate() {
+        by_tile.entry(plan.tile_of(*p)).or_default().push(i as u32);
+    }
+    // 8-bit colours stored in 16-bit fields stay as they are; 16-bit ones keep their high byte.
+    let to8 = |c: u16| if spill.rgb_max <= 255 { c as u8 } else { (c >> 8) as u8 };
+    let mut out = vec![[200u8; 3]; mesh.positions.len()];
+    let reach = plan.max_distance + 2.0 * plan.h();
+    for (t, idx) in by_tile {
+        let (lo, hi) = plan.core_box(t);
+        let g = spill
+            .gather(lo.map(|v| v - reach), hi.map(|v| v + reach))
+            .map_err(|e| WriteError::Io { path: spill.path().to_path_buf(), source: e })?;
+        if g.positions.is_empty() || g.rgb.len() != g.positions.len() {
+            continue;
+        }
+        let tree = ImmutableKdTree::<f64, 3>::new_from_slice(&g.positions).map_err(|e| MeshError::Occupancy(format!("k-d tree: {e}")))?;
+        let found: Vec<[u8; 3]> = idx
+            .par_iter()
+            .map(|&i| {
+                let n = tree.query(&mesh.positions[i as usize]).nearest_one::<SquaredEuclidean<f64>>().execute();
+                g.rgb[n.item as usize].map(to8)
+            })
+            .collect();
+        for (k, &i) in idx.iter().enumerate() {
+            out[i as usize] = found[k];
+        }
+    }
+    Ok(out)
 }

@@ -20,7 +20,7 @@ use crate::error::WriteError;
 /// Fine-cell key.
 pub type CellKey = [i64; 3];
 
-const INDEX_MAGIC: &[u8; 8] = b"PPSSPIX1";
+const INDEX_MAGIC: &[u8; 8] = b"PPSSPIX2";
 
 /// One chunk in the spill file.
 #[derive(Debug, Clone, Copy)]
@@ -59,6 +59,7 @@ pub struct SpillWriter {
     index: FxHashMap<CellKey, Vec<Chunk>>,
     hashes: FxHashMap<CellKey, CellHash>,
     has_rgb: bool,
+    rgb_max: u16,
     points: u64,
     lo: [f64; 3],
     hi: [f64; 3],
@@ -110,6 +111,7 @@ impl SpillWriter {
             index: FxHashMap::default(),
             hashes: FxHashMap::default(),
             has_rgb,
+            rgb_max: 0,
             points: 0,
             lo: [f64::INFINITY; 3],
             hi: [f64::NEG_INFINITY; 3],
@@ -141,6 +143,7 @@ impl SpillWriter {
             }
             let key = p.map(|v| (v / self.cell).floor() as i64);
             let c = if self.has_rgb { rgb.get(i).copied().unwrap_or([0; 3]) } else { [0; 3] };
+            self.rgb_max = self.rgb_max.max(c[0]).max(c[1]).max(c[2]);
             add_point(self.hashes.entry(key).or_default(), p, c);
             let e = self.pending.entry(key).or_default();
             e.pos.push(*p);
@@ -212,6 +215,7 @@ impl SpillWriter {
             index: self.index,
             hashes: self.hashes,
             has_rgb: self.has_rgb,
+            rgb_max: self.rgb_max,
             points: self.points,
             bounds: (self.lo, self.hi),
             samples: {
@@ -233,6 +237,9 @@ pub struct Spill {
     hashes: FxHashMap<CellKey, CellHash>,
     /// Whether points carry colour.
     pub has_rgb: bool,
+    /// Largest colour channel value: LAS files store 8-bit colours in 16-bit fields as often as
+    /// full 16-bit ones, and this tells which.
+    pub rgb_max: u16,
     /// Points stored.
     pub points: u64,
     /// Bounds of the stored points.
@@ -359,6 +366,7 @@ impl Spill {
         b.extend_from_slice(&self.len.to_le_bytes());
         b.extend_from_slice(&self.cell.to_le_bytes());
         b.push(u8::from(self.has_rgb));
+        b.extend_from_slice(&self.rgb_max.to_le_bytes());
         b.extend_from_slice(&self.points.to_le_bytes());
         for v in self.bounds.0.iter().chain(&self.bounds.1) {
             b.extend_from_slice(&v.to_le_bytes());
@@ -402,6 +410,7 @@ impl Spill {
         let len = r.u64()?;
         let cell = r.f64()?;
         let has_rgb = r.take(1)?[0] == 1;
+        let rgb_max = u16::from_le_bytes(r.take(2)?.try_into().ok()?);
         let points = r.u64()?;
         let mut bv = [0f64; 6];
         for v in &mut bv {
@@ -443,6 +452,7 @@ impl Spill {
             index: index_map,
             hashes,
             has_rgb,
+            rgb_max,
             points,
             bounds: ([bv[0], bv[1], bv[2]], [bv[3], bv[4], bv[5]]),
             samples,
