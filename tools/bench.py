@@ -317,6 +317,7 @@ def main():
     ap.add_argument("--sets", default="abc,meshes,shadow")
     ap.add_argument("--fresh", action="store_true")
     ap.add_argument("--no-write", action="store_true", help="print the tables instead of writing BENCHMARKS.md")
+    ap.add_argument("--report-only", action="store_true", help="tables from the cached results only; run nothing new")
     args = ap.parse_args()
     if not DATA.exists():
         sys.exit(f"{DATA} is absent: the bench needs ../shared/data")
@@ -340,6 +341,8 @@ def main():
     for k, (s, shape, pts, gt) in enumerate(inputs):
         for meth, fn in METHODS.items():
             key = f"{s}/{shape}/{meth}/{args.resolution}"
+            if key not in cache and args.report_only:
+                continue
             if key not in cache:
                 out = args.work / "rec" / s / f"{shape}.{meth}.ply"
                 out.parent.mkdir(parents=True, exist_ok=True)

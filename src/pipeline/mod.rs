@@ -808,7 +808,8 @@ fn stitch_in(
         tracing::warn!("mesh fails validation, written anyway (allow_open): {}", report.failures());
     }
     crate::signal::check()?;
-    let colors = if spill.has_rgb && cfg.output.vertex_colors {
+    // All-zero colour fields (LAS formats with RGB that nobody filled) are no colour.
+    let colors = if spill.has_rgb && spill.rgb_max > 0 && cfg.output.vertex_colors {
         let tc = Instant::now();
         let c = vertex_colors(&mesh, plan, spill)?;
         stages.push(StageMetrics {
