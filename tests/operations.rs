@@ -61,17 +61,31 @@ fn kill_9_at_random_moments_then_rerun_gives_the_same_bytes() {
     let dir = tempfile::tempdir().unwrap();
     let input = dir.path().join("scene.xyz");
     scene(&input);
-    let (want, secs) = reference(dir.path(), &input);
+    let (want, _) = reference(dir.path(), &input);
+    let tiles_of = |work: &Path| {
+        std::fs::read_dir(work.join("tiles"))
+            .map(|d| d.filter_map(|e| e.ok()).filter(|e| e.file_name().to_string_lossy().ends_with(".bin")).count())
+            .unwrap_or(0)
+    };
+    let n = tiles_of(&dir.path().join("reference.ply.work"));
     let run_dir = dir.path().join("killed");
     std::fs::create_dir_all(&run_dir).unwrap();
     let out = run_dir.join("scene.ply");
+    let work = run_dir.join("scene.ply.work");
+    // Kill moments: while reading, at three random tile counts, and after the last tile
+    // (stitch or write), each plus a random few milliseconds.
     let mut rng = Rng(2024);
+    let mut targets: Vec<usize> = (0..3).map(|_| 1 + (rng.f64() * (n - 1) as f64) as usize).collect();
+    targets.sort_unstable();
+    targets.insert(0, 0);
+    targets.push(n);
     let mut killed = 0;
-    for round in 0..5 {
+    for (round, &target) in targets.iter().enumerate() {
         let mut child = run_cmd(&input, &out, &["--threads", "2"]).stderr(Stdio::null()).spawn().unwrap();
-        // Anywhere from reading to writing: runs resume, so each round gets further.
-        let wait = Duration::from_secs_f64(secs * (0.05 + 0.9 * rng.f64()));
-        std::thread::sleep(wait);
+        while tiles_of(&work) < target && child.try_wait().unwrap().is_none() {
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        std::thread::sleep(Duration::from_micros((rng.f64() * 30_000.0) as u64));
         match child.try_wait().unwrap() {
             Some(status) => eprintln!("round {round}: finished before the kill ({status})"),
             None => {
@@ -81,7 +95,7 @@ fn kill_9_at_random_moments_then_rerun_gives_the_same_bytes() {
             }
         }
     }
-    assert!(killed >= 3, "the runs must really be killed ({killed} of 5)");
+    assert!(killed >= 3, "the runs must really be killed ({killed} of {})", targets.len());
     let o = run_cmd(&input, &out, &["--threads", "2"]).output().unwrap();
     ok(&o, "final rerun");
     assert_eq!(std::fs::read(&out).unwrap(), want, "the resumed mesh must be byte-identical");

@@ -759,25 +759,17 @@ fn stitch_in(
         }
     }
     progress.phase("stitch", 1);
-    let mut totals = TileStats::default();
-    let mut results = Vec::with_capacity(plan.tiles.len());
-    for rec in m.tiles.iter().filter(|t| t.state == TileState::Done) {
-        let p = tile_file(dir, rec.id);
+    let done: Vec<TileId> = m.tiles.iter().filter(|t| t.state == TileState::Done).map(|t| t.id).collect();
+    let load_result = |t: TileId| -> Result<TileResult, Error> {
+        let p = tile_file(dir, t);
         let bytes = std::fs::read(&p).map_err(|e| ReadError::Io { path: p.clone(), source: e })?;
-        let r = TileResult::from_bytes(&bytes).ok_or_else(|| MeshError::Occupancy(format!("corrupt tile file {}", p.display())))?;
-        totals.points_seen += r.stats.points_seen;
-        totals.points_used += r.stats.points_used;
-        totals.lattice_evaluations += r.stats.lattice_evaluations;
-        totals.margin_evaluations += r.stats.margin_evaluations;
-        totals.capped += r.stats.capped;
-        totals.refine_evaluations += r.stats.refine_evaluations;
-        totals.cells += r.stats.cells;
-        totals.secs += r.stats.secs;
-        results.push(r);
-    }
+        Ok(TileResult::from_bytes(&bytes).ok_or_else(|| MeshError::Occupancy(format!("corrupt tile file {}", p.display())))?)
+    };
+    // The largest tile's point count sizes the repair cache (from the manifest: no file read).
+    let max_seen = m.tiles.iter().map(|t| tile_bytes(plan, t.core_points) / TILE_BYTES_PER_POINT).max().unwrap_or(1);
     // Owner tiles reloaded for repairs stay cached within a quarter of the budget (a loaded
     // tile costs roughly 600 bytes per point it sees: points, k-d trees, latents).
-    let per_tile = results.iter().map(|r| r.stats.points_used).max().unwrap_or(1).max(1) * TILE_BYTES_PER_POINT;
+    let per_tile = max_seen.max(1) * TILE_BYTES_PER_POINT;
     let cached_tiles = ((cfg.pipeline.memory_budget_bytes / 4) / per_tile).clamp(2, 256) as usize;
     let failed_ids: BTreeSet<TileId> = failed.iter().map(|t| t.id).collect();
     // The per-tile cap is the tiles' own; repairs are bounded by their waves.
@@ -785,7 +777,7 @@ fn stitch_in(
     let scfg = StitchConfig { grow, max_repair_waves: cfg.pipeline.max_repair_waves, cached_tiles, failed: failed_ids };
     let ts = Instant::now();
     let state_of = |t: TileId| Some(state_file(dir, t));
-    let (mesh, sstats) = stitch::stitch(plan, spill, field, results, &scfg, &state_of)?;
+    let (mesh, sstats, totals) = stitch::stitch(plan, spill, field, &done, &load_result, &scfg, &state_of)?;
     stages.push(StageMetrics {
         stage: "stitch".into(),
         items: mesh.triangles.len() as u64,

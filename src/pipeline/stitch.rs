@@ -13,7 +13,7 @@ use serde::Serialize;
 use super::field::TileField;
 use super::plan::{Plan, TileId};
 use super::spill::Spill;
-use super::tile::{LoadedTile, TileResult, load};
+use super::tile::{LoadedTile, TileResult, TileStats, load};
 use crate::error::{Error, MeshError};
 use crate::mesh::grow::{
     EDGE_EPS, EdgeKey, EdgeVertex, GrowConfig, GrowRules, GrowStats, GrownField, OUTSIDE, assemble, grow_core, polygonise, refine,
@@ -99,44 +99,63 @@ pub struct StitchConfig {
     pub failed: std::collections::BTreeSet<TileId>,
 }
 
-/// Merges tile results (any order) and meshes them.
+/// Merges the tiles' results and meshes them. Results are read through `load`, one tile at a
+/// time and twice (owned values, cells and edges first; margin values after every owner is in),
+/// so the stitch never holds more than one tile file besides the merged field. Returns the mesh,
+/// the stitch counters and the sum of the tiles' own counters.
 pub fn stitch(
     plan: &Plan,
     spill: &Spill,
     field: &dyn TileField,
-    results: impl IntoIterator<Item = TileResult>,
+    ids: &[TileId],
+    load_result: &dyn Fn(TileId) -> Result<TileResult, Error>,
     cfg: &StitchConfig,
     state_of: &dyn Fn(TileId) -> Option<std::path::PathBuf>,
-) -> Result<(TriMesh, StitchStats), Error> {
+) -> Result<(TriMesh, StitchStats, TileStats), Error> {
     let t0 = std::time::Instant::now();
     let lattice = plan.lattice;
     let mut g = GrownField::new(lattice, None);
     let mut edge_t: FxHashMap<EdgeKey, f64> = FxHashMap::default();
-    // Margin values fill only points no owner evaluated; among several tiles the first in
-    // tile order wins, so the choice does not depend on the order results arrive in.
-    let mut results: Vec<TileResult> = results.into_iter().collect();
-    results.sort_by_key(|r| r.id);
-    for r in &mut results {
+    // Tile order, so that where margin values fill a point (first tile wins) the choice does not
+    // depend on the order the tiles finished in.
+    let mut ids = ids.to_vec();
+    ids.sort_unstable();
+    let mut totals = TileStats::default();
+    for &t in &ids {
+        let r = load_result(t)?;
         for &(p, v) in &r.values {
             g.field.set(p, v);
         }
         for &c in &r.cells {
             g.cells.insert(c);
         }
-        edge_t.extend(r.edges.drain(..));
-        r.values = Vec::new();
-        r.cells = Vec::new();
+        edge_t.extend(r.edges);
+        let s = &r.stats;
+        totals.points_seen += s.points_seen;
+        totals.points_used += s.points_used;
+        totals.lattice_evaluations += s.lattice_evaluations;
+        totals.margin_evaluations += s.margin_evaluations;
+        totals.capped += s.capped;
+        totals.refine_evaluations += s.refine_evaluations;
+        totals.cells += s.cells;
+        totals.secs += s.secs;
     }
     let mut st = StitchStats::default();
     // Seam sign agreement (DESIGN §3): where a tile's margin overlaps its neighbour's own points,
-    // both evaluated the same lattice points; compare their inside/outside per tile pair.
+    // both evaluated the same lattice points; compare their inside/outside per tile pair. The
+    // margin fill comes after the comparison so that it compares owners' values only.
     let mut seams: BTreeMap<(TileId, TileId), (u64, u64)> = BTreeMap::new();
-    for r in &results {
-        for &(p, v) in &r.margin_values {
-            if let Some(owner_v) = g.field.get(p) {
-                let e = seams.entry((r.id, plan.owner(p))).or_default();
-                e.0 += 1;
-                e.1 += u64::from((v < 0.0) != (owner_v < 0.0));
+    let mut fill: Vec<([i64; 3], f32)> = Vec::new();
+    for &t in &ids {
+        let r = load_result(t)?;
+        for (p, v) in r.margin_values {
+            match g.field.get(p) {
+                Some(owner_v) => {
+                    let e = seams.entry((r.id, plan.owner(p))).or_default();
+                    e.0 += 1;
+                    e.1 += u64::from((v < 0.0) != (owner_v < 0.0));
+                }
+                None => fill.push((p, v)),
             }
         }
     }
@@ -150,12 +169,10 @@ pub fn stitch(
             tracing::warn!(tile = ?a, neighbour = ?b, samples = n, disagreeing = bad, "tiles disagree on inside/outside at a seam (> 1 %)");
         }
     }
-    for r in results {
-        for (p, v) in r.margin_values {
-            if g.field.get(p).is_none() {
-                g.field.set(p, v);
-                st.margin_filled += 1;
-            }
+    for (p, v) in fill {
+        if g.field.get(p).is_none() {
+            g.field.set(p, v);
+            st.margin_filled += 1;
         }
     }
     let mut owners = Owners { plan, spill, field, cache: Vec::new(), capacity: cfg.cached_tiles, loads: 0, state_of };
@@ -247,7 +264,7 @@ pub fn stitch(
     let mesh = assemble(&g, polys, &ts, None, &cfg.grow, &mut gs)?;
     st.removed_components = gs.removed_components;
     st.secs = t0.elapsed().as_secs_f64();
-    Ok((mesh, st))
+    Ok((mesh, st, totals))
 }
 
 /// Linear interpolation of the zero crossing, kept strictly inside the edge.
