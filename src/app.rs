@@ -114,6 +114,7 @@ fn progress_for(cli: &Cli, file: Option<&std::path::Path>) -> Result<crate::pipe
 
 fn run_main(cli: &Cli, args: &RunArgs, mut cfg: Config, plan_only: bool) -> Result<ExitCode> {
     args.apply(&mut cfg).map_err(|m| usage("--classes", m))?;
+    cfg.fit_memory_to_cgroup(crate::config::cgroup_memory_limit());
     cfg.validate()?;
     if cli.global.dump_config {
         return dump(&cfg);

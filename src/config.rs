@@ -330,3 +330,54 @@ pub fn parse_bytes(s: &str) -> Result<u64, String> {
     };
     Ok((v * mult) as u64)
 }
+
+/// The memory limit of this process's cgroup (v2 `memory.max`, or v1 `memory.limit_in_bytes`),
+/// when one is set.
+pub fn cgroup_memory_limit() -> Option<u64> {
+    ["/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory/memory.limit_in_bytes"]
+        .iter()
+        .filter_map(|p| std::fs::read_to_string(p).ok())
+        .filter_map(|s| s.trim().parse::<u64>().ok())
+        // "max" does not parse; v1 reports "no limit" as a number near i64::MAX.
+        .find(|&v| v < 1 << 60)
+}
+
+impl Config {
+    /// Lowers a default memory budget to 80 % of the cgroup's limit (a container or a Slurm
+    /// job smaller than the default), so the default never exceeds what the process may use.
+    /// An explicit `--memory` or config value is left alone.
+    pub fn fit_memory_to_cgroup(&mut self, limit: Option<u64>) {
+        if self.pipeline.memory_budget_bytes != PipelineConfig::default().memory_budget_bytes {
+            return;
+        }
+        if let Some(l) = limit {
+            let fit = l / 10 * 8;
+            if fit < self.pipeline.memory_budget_bytes {
+                tracing::info!(cgroup_limit = l, budget = fit, "memory budget lowered to 80 % of the cgroup limit");
+                self.pipeline.memory_budget_bytes = fit.max(64 << 20);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn default_budget_fits_a_smaller_cgroup_and_explicit_budgets_stay() {
+        let mut c = Config::default();
+        c.fit_memory_to_cgroup(Some(1 << 30));
+        assert_eq!(c.pipeline.memory_budget_bytes, (1u64 << 30) / 10 * 8);
+        let mut c = Config::default();
+        c.fit_memory_to_cgroup(None);
+        assert_eq!(c.pipeline.memory_budget_bytes, 2 << 30);
+        let mut c = Config::default();
+        c.fit_memory_to_cgroup(Some(64 << 30));
+        assert_eq!(c.pipeline.memory_budget_bytes, 2 << 30, "a larger cgroup does not raise the default");
+        let mut c = Config::default();
+        c.pipeline.memory_budget_bytes = 3 << 30;
+        c.fit_memory_to_cgroup(Some(1 << 30));
+        assert_eq!(c.pipeline.memory_budget_bytes, 3 << 30, "explicit budgets are the user's");
+    }
+}
