@@ -5,7 +5,7 @@
 use std::path::Path;
 
 use rayon::prelude::*;
-use rustc_hash::{FxHashMap, FxHashSet};
+use rustc_hash::FxHashMap;
 use serde::Serialize;
 
 use super::TriMesh;
@@ -142,129 +142,201 @@ pub fn validate(mesh: &TriMesh) -> Report {
     if !r.bad_indices.is_empty() {
         return r;
     }
-    // Degenerate and duplicate faces.
-    let mut seen: FxHashSet<[u32; 3]> = FxHashSet::default();
-    for (i, t) in mesh.triangles.iter().enumerate() {
-        let [a, b, c] = t.map(|v| mesh.positions[v as usize]);
-        let n = cross(sub(b, a), sub(c, a));
-        if t[0] == t[1] || t[1] == t[2] || t[0] == t[2] || dot(n, n) == 0.0 {
-            push(&mut r.degenerate_faces, i as u32);
+    // Degenerate and duplicate faces (duplicates: sorted vertex triples, the later face listed).
+    {
+        let mut keyed: Vec<([u32; 3], u32)> = Vec::with_capacity(mesh.triangles.len());
+        for (i, t) in mesh.triangles.iter().enumerate() {
+            let [a, b, c] = t.map(|v| mesh.positions[v as usize]);
+            let n = cross(sub(b, a), sub(c, a));
+            if t[0] == t[1] || t[1] == t[2] || t[0] == t[2] || dot(n, n) == 0.0 {
+                push(&mut r.degenerate_faces, i as u32);
+            }
+            let mut k = *t;
+            k.sort_unstable();
+            keyed.push((k, i as u32));
         }
-        let mut s = *t;
-        s.sort_unstable();
-        if !seen.insert(s) {
-            push(&mut r.duplicate_faces, i as u32);
+        keyed.par_sort_unstable();
+        let mut dups: Vec<u32> = keyed.windows(2).filter(|w| w[0].0 == w[1].0).map(|w| w[1].1).collect();
+        dups.sort_unstable();
+        for d in dups {
+            push(&mut r.duplicate_faces, d);
         }
     }
-    // Duplicate positions among referenced vertices.
+    // Duplicate positions among referenced vertices (the first index of each position kept).
     let mut used = vec![false; nv];
     for t in &mesh.triangles {
         for &v in t {
             used[v as usize] = true;
         }
     }
-    let mut at: FxHashMap<[u64; 3], u32> = FxHashMap::default();
-    for (i, p) in mesh.positions.iter().enumerate() {
-        if !used[i] {
-            continue;
-        }
-        let key = p.map(|c| if c == 0.0 { 0 } else { c.to_bits() });
-        if let Some(&j) = at.get(&key) {
-            push(&mut r.duplicate_vertices, [j, i as u32]);
-        } else {
-            at.insert(key, i as u32);
-        }
-    }
-    // Edges: undirected count and direction balance.
-    let mut edges: FxHashMap<(u32, u32), (u32, i32)> = FxHashMap::default();
-    for t in &mesh.triangles {
-        for k in 0..3 {
-            let (a, b) = (t[k], t[(k + 1) % 3]);
-            let key = (a.min(b), a.max(b));
-            let e = edges.entry(key).or_insert((0, 0));
-            e.0 += 1;
-            e.1 += if a < b { 1 } else { -1 };
-        }
-    }
-    let mut sorted_edges: Vec<_> = edges.iter().collect();
-    sorted_edges.sort_unstable_by_key(|(k, _)| **k);
-    for (&(a, b), &(count, bal)) in sorted_edges {
-        match count {
-            1 => {
-                r.num_boundary_edges += 1;
-                push(&mut r.boundary_edges, [a, b]);
+    {
+        let mut keyed: Vec<([u64; 3], u32)> =
+            (0..nv).filter(|&i| used[i]).map(|i| (mesh.positions[i].map(|c| if c == 0.0 { 0 } else { c.to_bits() }), i as u32)).collect();
+        keyed.par_sort_unstable();
+        let mut dups: Vec<[u32; 2]> = Vec::new();
+        let mut k = 0;
+        while k < keyed.len() {
+            let mut e = k + 1;
+            while e < keyed.len() && keyed[e].0 == keyed[k].0 {
+                dups.push([keyed[k].1, keyed[e].1]);
+                e += 1;
             }
-            2 if bal != 0 => push(&mut r.misoriented_edges, [a, b]),
-            2 => {}
-            _ => push(&mut r.non_manifold_edges, [a, b]),
+            k = e;
+        }
+        dups.sort_unstable_by_key(|d| d[1]);
+        for d in dups {
+            push(&mut r.duplicate_vertices, d);
+        }
+    }
+    // Components by shared vertices (needed for the per-component Euler characteristic).
+    let comps = components(mesh);
+    r.components = comps.iter().copied().max().map_or(0, |m| m as usize + 1);
+    let mut vcomp = vec![u32::MAX; nv];
+    for (i, t) in mesh.triangles.iter().enumerate() {
+        for &v in t {
+            vcomp[v as usize] = comps[i];
+        }
+    }
+    // Edges: undirected count and direction balance, from the sorted directed edges (8 bytes per
+    // half-edge instead of a hash map: this is the validator's largest structure).
+    let mut chi = vec![0i64; r.components];
+    let mut num_edges = 0i64;
+    {
+        let packed = nv < (1 << 31);
+        let mut half: Vec<u64> = Vec::with_capacity(if packed { mesh.triangles.len() * 3 } else { 0 });
+        let mut wide: Vec<(u32, u32, bool)> = Vec::new();
+        for t in &mesh.triangles {
+            for k in 0..3 {
+                let (a, b) = (t[k], t[(k + 1) % 3]);
+                let (lo, hi, fwd) = (a.min(b), a.max(b), a < b);
+                if packed {
+                    half.push((lo as u64) << 32 | (hi as u64) << 1 | fwd as u64);
+                } else {
+                    wide.push((lo, hi, fwd));
+                }
+            }
+        }
+        let mut groups: Vec<(u32, u32, u32, i32)> = Vec::new();
+        let mut visit = |lo: u32, hi: u32, count: u32, bal: i32, r: &mut Report| {
+            num_edges += 1;
+            if let Some(c) = chi.get_mut(vcomp[lo as usize] as usize) {
+                *c -= 1;
+            }
+            match count {
+                1 => {
+                    r.num_boundary_edges += 1;
+                    push(&mut r.boundary_edges, [lo, hi]);
+                }
+                2 if bal != 0 => push(&mut r.misoriented_edges, [lo, hi]),
+                2 => {}
+                _ => push(&mut r.non_manifold_edges, [lo, hi]),
+            }
+        };
+        if packed {
+            half.par_sort_unstable();
+            // Key: lo (bits 32..63), hi (bits 1..31), direction (bit 0), so both directions of an
+            // edge sort next to each other.
+            let mut k = 0;
+            while k < half.len() {
+                let key = half[k] >> 1;
+                let (mut count, mut bal) = (0u32, 0i32);
+                while k < half.len() && half[k] >> 1 == key {
+                    count += 1;
+                    bal += if half[k] & 1 == 1 { 1 } else { -1 };
+                    k += 1;
+                }
+                visit((key >> 31) as u32, (key & 0x7fff_ffff) as u32, count, bal, &mut r);
+            }
+        } else {
+            wide.par_sort_unstable();
+            for e in wide.chunk_by(|a, b| (a.0, a.1) == (b.0, b.1)) {
+                groups.push((e[0].0, e[0].1, e.len() as u32, e.iter().map(|x| if x.2 { 1 } else { -1 }).sum()));
+            }
+            for (lo, hi, count, bal) in groups {
+                visit(lo, hi, count, bal, &mut r);
+            }
         }
     }
     r.closed = r.num_boundary_edges == 0;
     r.edge_manifold = r.non_manifold_edges.is_empty();
     r.oriented = r.misoriented_edges.is_empty();
     // Vertex manifoldness: the link of each vertex is one cycle (or one path on a boundary).
-    let mut vf: Vec<Vec<u32>> = vec![Vec::new(); nv];
-    for (i, t) in mesh.triangles.iter().enumerate() {
-        for &v in t {
-            vf[v as usize].push(i as u32);
+    // Vertex → faces as compressed rows (no allocation per vertex).
+    {
+        let mut start = vec![0u32; nv + 1];
+        for t in &mesh.triangles {
+            for &v in t {
+                start[v as usize + 1] += 1;
+            }
         }
-    }
-    for v in 0..nv {
-        if vf[v].is_empty() {
-            continue;
+        for v in 0..nv {
+            start[v + 1] += start[v];
         }
-        // Link edges (a, b) opposite v; count components of the link graph.
-        let mut parent: FxHashMap<u32, u32> = FxHashMap::default();
-        fn find(p: &mut FxHashMap<u32, u32>, x: u32) -> u32 {
-            let mut x = x;
-            while let Some(&q) = p.get(&x) {
-                if q == x {
-                    break;
+        let mut fill = start.clone();
+        let mut vf = vec![0u32; mesh.triangles.len() * 3];
+        for (i, t) in mesh.triangles.iter().enumerate() {
+            for &v in t {
+                vf[fill[v as usize] as usize] = i as u32;
+                fill[v as usize] += 1;
+            }
+        }
+        drop(fill);
+        let bad: Vec<u32> = (0..nv)
+            .into_par_iter()
+            .filter(|&v| {
+                let faces = &vf[start[v] as usize..start[v + 1] as usize];
+                // Link edges (a, b) opposite v; the link is one component (union-find on the
+                // few link vertices).
+                let mut ids: Vec<u32> = Vec::with_capacity(2 * faces.len());
+                let mut links: Vec<(u32, u32)> = Vec::with_capacity(faces.len());
+                for &f in faces {
+                    let t = mesh.triangles[f as usize];
+                    let mut o = t.iter().copied().filter(|&u| u as usize != v);
+                    let (Some(a), Some(b), None) = (o.next(), o.next(), o.next()) else { continue };
+                    ids.push(a);
+                    ids.push(b);
+                    links.push((a, b));
                 }
-                x = q;
-            }
-            x
-        }
-        for &f in &vf[v] {
-            let t = mesh.triangles[f as usize];
-            let others: Vec<u32> = t.iter().copied().filter(|&u| u as usize != v).collect();
-            if others.len() != 2 {
-                continue;
-            }
-            for &o in &others {
-                parent.entry(o).or_insert(o);
-            }
-            let (ra, rb) = (find(&mut parent, others[0]), find(&mut parent, others[1]));
-            if ra != rb {
-                parent.insert(ra, rb);
-            }
-        }
-        let keys: Vec<u32> = parent.keys().copied().collect();
-        let roots: FxHashSet<u32> = keys.iter().map(|&k| find(&mut parent, k)).collect();
-        if roots.len() > 1 {
-            push(&mut r.non_manifold_vertices, v as u32);
+                ids.sort_unstable();
+                ids.dedup();
+                let mut parent: Vec<usize> = (0..ids.len()).collect();
+                fn find(p: &mut [usize], mut x: usize) -> usize {
+                    while p[x] != x {
+                        p[x] = p[p[x]];
+                        x = p[x];
+                    }
+                    x
+                }
+                let mut roots = ids.len();
+                for (a, b) in links {
+                    let ia = ids.binary_search(&a).expect("link vertex listed");
+                    let ib = ids.binary_search(&b).expect("link vertex listed");
+                    let (ra, rb) = (find(&mut parent, ia), find(&mut parent, ib));
+                    if ra != rb {
+                        parent[ra] = rb;
+                        roots -= 1;
+                    }
+                }
+                roots > 1
+            })
+            .map(|v| v as u32)
+            .collect();
+        for v in bad {
+            push(&mut r.non_manifold_vertices, v);
         }
     }
     r.vertex_manifold = r.non_manifold_vertices.is_empty();
-    // Components by shared edges, Euler characteristic, genus.
-    let comps = components(mesh);
-    r.components = comps.iter().copied().max().map_or(0, |m| m as usize + 1);
-    r.euler_characteristic = used.iter().filter(|&&u| u).count() as i64 - edges.len() as i64 + mesh.triangles.len() as i64;
+    // Euler characteristic, genus.
+    r.euler_characteristic = used.iter().filter(|&&u| u).count() as i64 - num_edges + mesh.triangles.len() as i64;
     r.volume = mesh.signed_volume();
     if r.closed && r.oriented && r.edge_manifold {
-        let mut chi = vec![0i64; r.components];
-        let mut vcomp: FxHashMap<u32, u32> = FxHashMap::default();
-        for (i, t) in mesh.triangles.iter().enumerate() {
-            chi[comps[i] as usize] += 1; // F
-            for &v in t {
-                vcomp.insert(v, comps[i]);
+        for c in &comps {
+            chi[*c as usize] += 1; // F
+        }
+        for v in 0..nv {
+            if used[v] {
+                chi[vcomp[v] as usize] += 1; // V
             }
-        }
-        for &c in vcomp.values() {
-            chi[c as usize] += 1; // V
-        }
-        for &(a, _) in edges.keys() {
-            chi[vcomp[&a] as usize] -= 1; // E
         }
         r.genus = Some(chi.iter().map(|c| (2 - c) / 2).sum());
         r.outward = outward(mesh, &comps, r.components);
@@ -659,5 +731,83 @@ impl<'a> InsideTester<'a> {
         let mut stack = Vec::new();
         let dirs = [[1.0, 0.000_123_7, 0.000_071_3], [0.000_091_1, 1.0, 0.000_057_9], [0.000_063_1, 0.000_113_3, 1.0]];
         dirs.iter().filter(|&&d| self.parity(p, d, &mut stack)).count() >= 2
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A closed, outward tetrahedron at `o` with edge `s`.
+    fn tetra(o: V3, s: f64) -> TriMesh {
+        let p = vec![o, [o[0] + s, o[1], o[2]], [o[0], o[1] + s, o[2]], [o[0], o[1], o[2] + s]];
+        TriMesh { positions: p, triangles: vec![[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]] }
+    }
+
+    fn join(a: &TriMesh, b: &TriMesh) -> TriMesh {
+        let mut m = a.clone();
+        let n = m.positions.len() as u32;
+        m.positions.extend_from_slice(&b.positions);
+        m.triangles.extend(b.triangles.iter().map(|t| t.map(|v| v + n)));
+        m
+    }
+
+    #[test]
+    fn a_tetrahedron_is_valid_genus_0_and_two_are_two_components() {
+        let r = validate(&tetra([0.0; 3], 1.0));
+        assert!(r.is_valid(), "{}", r.failures());
+        assert_eq!((r.components, r.genus, r.euler_characteristic), (1, Some(0), 2));
+        let r = validate(&join(&tetra([0.0; 3], 1.0), &tetra([5.0, 0.0, 0.0], 1.0)));
+        assert!(r.is_valid(), "{}", r.failures());
+        assert_eq!((r.components, r.genus), (2, Some(0)));
+    }
+
+    #[test]
+    fn each_defect_is_found() {
+        let mut open = tetra([0.0; 3], 1.0);
+        open.triangles.pop();
+        let r = validate(&open);
+        assert!(!r.closed && r.num_boundary_edges == 3, "{}", r.failures());
+
+        let mut flipped = tetra([0.0; 3], 1.0);
+        flipped.triangles[3] = [1, 3, 2];
+        let r = validate(&flipped);
+        assert!(!r.oriented && r.misoriented_edges.len() == 3, "{}", r.failures());
+
+        let mut inward = tetra([0.0; 3], 1.0);
+        for t in &mut inward.triangles {
+            t.swap(1, 2);
+        }
+        let r = validate(&inward);
+        assert!(r.oriented && !r.outward, "{}", r.failures());
+
+        let mut dup = tetra([0.0; 3], 1.0);
+        dup.triangles.push([2, 3, 1]);
+        let r = validate(&dup);
+        assert_eq!(r.duplicate_faces, vec![4]);
+        assert!(!r.edge_manifold);
+
+        let mut twin = tetra([0.0; 3], 1.0);
+        twin.positions.push([1.0, 0.0, 0.0]); // same position as vertex 1
+        twin.triangles.push([4, 2, 3]);
+        let r = validate(&twin);
+        assert_eq!(r.duplicate_vertices, vec![[1, 4]]);
+
+        // Two tetrahedra sharing one vertex: closed and edge-manifold, not vertex-manifold.
+        let mut bow = join(&tetra([0.0; 3], 1.0), &tetra([-1.0, -1.0, -1.0], 1.0));
+        for t in &mut bow.triangles {
+            for v in t.iter_mut() {
+                if *v == 7 {
+                    *v = 0; // the second tetra's apex (-1,-1,0)... moved onto the first's corner
+                }
+            }
+        }
+        bow.positions[7] = [9.0, 9.0, 9.0]; // now unreferenced
+        let r = validate(&bow);
+        assert!(r.edge_manifold && !r.vertex_manifold && r.non_manifold_vertices == vec![0], "{}", r.failures());
+
+        // Interpenetrating tetrahedra.
+        let r = validate(&join(&tetra([0.0; 3], 1.0), &tetra([0.2, 0.2, 0.2], 1.0)));
+        assert!(!r.self_intersections.is_empty(), "{}", r.failures());
     }
 }
