@@ -311,7 +311,7 @@ pub fn refine(
 /// refinement, or without a sign change in the bracket, the centroid stays.
 fn refine_centres(
     centres: &[(usize, [f64; 3], [f64; 3])],
-    _polys: &[Vec<u32>],
+    _polys: &Loops,
     cells: &[[i64; 3]],
     g: &GrownField,
     occ: &mut dyn Occupancy,
@@ -382,7 +382,7 @@ fn poly_tris(poly: &[u32], centre: Option<[f64; 3]>, pos: &[[f64; 3]]) -> Vec<[[
 fn accept_centres(
     centres: &[(usize, [f64; 3], [f64; 3])],
     moved: Vec<[f64; 3]>,
-    polys: &[Vec<u32>],
+    polys: &Loops,
     cells: &[[i64; 3]],
     pos: &[[f64; 3]],
 ) -> Vec<[f64; 3]> {
@@ -427,6 +427,46 @@ fn accept_centres(
     out
 }
 
+/// Polygon loops as one flat list of vertex ids with offsets (a `Vec` per loop costs three
+/// times the memory, and a big stitch holds tens of millions of loops).
+#[derive(Debug, Clone, Default)]
+pub struct Loops {
+    ids: Vec<u32>,
+    start: Vec<u32>,
+}
+
+impl Loops {
+    /// Number of loops.
+    pub fn len(&self) -> usize {
+        self.start.len()
+    }
+
+    /// Whether there are none.
+    pub fn is_empty(&self) -> bool {
+        self.start.is_empty()
+    }
+
+    /// Appends a loop.
+    pub fn push(&mut self, ids: &[u32]) {
+        self.start.push(self.ids.len() as u32);
+        self.ids.extend_from_slice(ids);
+    }
+
+    /// The loops in order.
+    pub fn iter(&self) -> impl Iterator<Item = &[u32]> + '_ {
+        (0..self.len()).map(|i| &self[i])
+    }
+}
+
+impl std::ops::Index<usize> for Loops {
+    type Output = [u32];
+    fn index(&self, i: usize) -> &[u32] {
+        let a = self.start[i] as usize;
+        let b = self.start.get(i + 1).map_or(self.ids.len(), |&e| e as usize);
+        &self.ids[a..b]
+    }
+}
+
 /// The marching-cubes polygons of a grown field before vertex placement.
 pub struct Polygons {
     /// One vertex per cut lattice edge, in first-use order.
@@ -434,7 +474,7 @@ pub struct Polygons {
     /// The lattice edge of each vertex.
     pub keys: Vec<EdgeKey>,
     /// Outward-oriented loops of vertex ids.
-    pub polys: Vec<Vec<u32>>,
+    pub polys: Loops,
     /// The cell of each loop.
     pub cells: Vec<[i64; 3]>,
 }
@@ -443,7 +483,8 @@ pub struct Polygons {
 pub fn polygonise(g: &GrownField) -> Result<Polygons, MeshError> {
     let table = cases();
     let mut edge_ids: FxHashMap<EdgeKey, u32> = FxHashMap::default();
-    let mut out = Polygons { verts: Vec::new(), keys: Vec::new(), polys: Vec::new(), cells: Vec::new() };
+    let mut out = Polygons { verts: Vec::new(), keys: Vec::new(), polys: Loops::default(), cells: Vec::new() };
+    let mut ids: Vec<u32> = Vec::with_capacity(12);
     for c in g.cells.sorted() {
         let mut f = [0f32; 8];
         let mut case = 0usize;
@@ -461,7 +502,7 @@ pub fn polygonise(g: &GrownField) -> Result<Polygons, MeshError> {
             continue;
         }
         for lp in &table[case].loops {
-            let mut ids = Vec::with_capacity(lp.len());
+            ids.clear();
             for &e in lp {
                 let (a, b) = EDGE_CORNERS[e as usize];
                 let lo = add(c, corner_offset(a));
@@ -474,7 +515,7 @@ pub fn polygonise(g: &GrownField) -> Result<Polygons, MeshError> {
                 });
                 ids.push(id);
             }
-            out.polys.push(ids);
+            out.polys.push(&ids);
             out.cells.push(c);
         }
     }
@@ -499,8 +540,11 @@ pub fn assemble(
     cfg: &GrowConfig,
     stats: &mut GrowStats,
 ) -> Result<TriMesh, MeshError> {
-    let Polygons { verts, polys, cells: cells_of_polys, .. } = p;
+    let Polygons { verts, polys, cells: cells_of_polys, keys } = p;
+    // Freed as soon as they are used: at a large stitch these are hundreds of MB each.
+    drop(keys);
     let mut positions: Vec<[f64; 3]> = verts.iter().zip(ts).map(|(v, &t)| lerp(v.a, v.b, t)).collect();
+    drop(verts);
     // Loops of more than 4 vertices get a centre vertex: fans from a loop vertex could put a
     // triangle into a cube face, a fan around an interior point cannot.
     let mut centres: Vec<(usize, [f64; 3], [f64; 3])> = Vec::new(); // (poly, centroid, unit normal)
@@ -542,7 +586,7 @@ pub fn assemble(
     };
     let mut triangles = Vec::new();
     let mut ci_iter = centre_pos.into_iter();
-    for poly in &polys {
+    for poly in polys.iter() {
         if poly.len() <= 4 {
             for i in 1..poly.len() - 1 {
                 triangles.push([poly[0], poly[i], poly[i + 1]]);

@@ -60,6 +60,17 @@ pub struct StageMetrics {
     pub busy_secs: f64,
     /// Seconds blocked sending downstream (back-pressure) or waiting for input.
     pub blocked_secs: f64,
+    /// The process's peak resident memory when the stage ended (VmHWM): the stage where it
+    /// jumps is the one that sets the run's peak.
+    pub peak_rss_bytes: u64,
+}
+
+/// The process's peak resident set so far (Linux `VmHWM`; 0 where unavailable).
+pub fn peak_rss_bytes() -> u64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)?.parse::<u64>().ok()))
+        .map_or(0, |kb| kb * 1024)
 }
 
 /// The run summary (`summary.json` in the work directory).
@@ -155,6 +166,12 @@ const MIN_POINTS: u64 = 10;
 
 /// Points per read batch.
 const READ_BATCH: usize = 1 << 18;
+
+/// Records a finished stage with the peak memory so far.
+fn push_stage(stages: &mut Vec<StageMetrics>, mut m: StageMetrics) {
+    m.peak_rss_bytes = peak_rss_bytes();
+    stages.push(m);
+}
 
 fn add_stats(a: &mut ReadStats, b: &ReadStats) {
     a.records_read += b.records_read;
@@ -282,8 +299,8 @@ fn bin(
         Ok((stats, read_m))
     });
     let (stats, read_m) = result?;
-    stages.push(read_m);
-    stages.push(bin_m);
+    push_stage(stages, read_m);
+    push_stage(stages, bin_m);
     let spill = writer.finish()?;
     Ok((spill, stats, crs))
 }
@@ -704,8 +721,8 @@ pub fn run(ri: &RunInputs<'_>, cfg: &Config) -> Result<RunSummary, Error> {
         let todo: Vec<usize> = manifest.unfinished();
         let reused = manifest.tiles.len() - todo.len();
         let (tile_m, infer_m) = run_tiles(&manifest, &spill, ri.field, &todo, &dir, threads, ri.progress)?;
-        stages.push(tile_m);
-        stages.push(infer_m);
+        push_stage(&mut stages, tile_m);
+        push_stage(&mut stages, infer_m);
         crate::signal::check()?;
         let mut s = stitch_in(&mut manifest, &spill, ri.field, &dir, stages, Some(reused), spill_reused, ri.progress, t0)?;
         s.spill_reused = spill_reused;
@@ -778,21 +795,27 @@ fn stitch_in(
     let ts = Instant::now();
     let state_of = |t: TileId| Some(state_file(dir, t));
     let (mesh, sstats, totals) = stitch::stitch(plan, spill, field, &done, &load_result, &scfg, &state_of)?;
-    stages.push(StageMetrics {
-        stage: "stitch".into(),
-        items: mesh.triangles.len() as u64,
-        busy_secs: ts.elapsed().as_secs_f64(),
-        ..Default::default()
-    });
+    push_stage(
+        &mut stages,
+        StageMetrics {
+            stage: "stitch".into(),
+            items: mesh.triangles.len() as u64,
+            busy_secs: ts.elapsed().as_secs_f64(),
+            ..Default::default()
+        },
+    );
     crate::signal::check()?;
     let tv = Instant::now();
     let report = crate::mesh::validate::validate(&mesh);
-    stages.push(StageMetrics {
-        stage: "validate".into(),
-        items: mesh.triangles.len() as u64,
-        busy_secs: tv.elapsed().as_secs_f64(),
-        ..Default::default()
-    });
+    push_stage(
+        &mut stages,
+        StageMetrics {
+            stage: "validate".into(),
+            items: mesh.triangles.len() as u64,
+            busy_secs: tv.elapsed().as_secs_f64(),
+            ..Default::default()
+        },
+    );
     if !report.is_valid() {
         if !cfg.mesh.allow_open {
             return Err(MeshError::Invalid { summary: report.failures() }.into());
@@ -804,12 +827,10 @@ fn stitch_in(
     let colors = if spill.has_rgb && spill.rgb_max > 0 && cfg.output.vertex_colors {
         let tc = Instant::now();
         let c = vertex_colors(&mesh, plan, spill)?;
-        stages.push(StageMetrics {
-            stage: "color".into(),
-            items: c.len() as u64,
-            busy_secs: tc.elapsed().as_secs_f64(),
-            ..Default::default()
-        });
+        push_stage(
+            &mut stages,
+            StageMetrics { stage: "color".into(), items: c.len() as u64, busy_secs: tc.elapsed().as_secs_f64(), ..Default::default() },
+        );
         Some(c)
     } else {
         None
@@ -817,13 +838,16 @@ fn stitch_in(
     progress.advance(1);
     let tw = Instant::now();
     write_mesh(&mesh, &m.output, &cfg, plan, m.crs.as_deref(), colors.as_deref())?;
-    stages.push(StageMetrics {
-        stage: "write".into(),
-        items: mesh.positions.len() as u64,
-        bytes: std::fs::metadata(&m.output).map(|x| x.len()).unwrap_or(0),
-        busy_secs: tw.elapsed().as_secs_f64(),
-        ..Default::default()
-    });
+    push_stage(
+        &mut stages,
+        StageMetrics {
+            stage: "write".into(),
+            items: mesh.positions.len() as u64,
+            bytes: std::fs::metadata(&m.output).map(|x| x.len()).unwrap_or(0),
+            busy_secs: tw.elapsed().as_secs_f64(),
+            ..Default::default()
+        },
+    );
     let summary = RunSummary {
         version: env!("CARGO_PKG_VERSION").into(),
         field: field.describe(),

@@ -140,6 +140,7 @@ pub fn stitch(
         totals.cells += s.cells;
         totals.secs += s.secs;
     }
+    tracing::debug!(peak_rss_mb = super::peak_rss_bytes() >> 20, "stitch: owner values merged");
     let mut st = StitchStats::default();
     // Seam sign agreement (DESIGN §3): where a tile's margin overlaps its neighbour's own points,
     // both evaluated the same lattice points; compare their inside/outside per tile pair. The
@@ -231,7 +232,9 @@ pub fn stitch(
         st.capped_after_repair = capped;
         st.failed_tile_points = failed_points;
     }
+    tracing::debug!(peak_rss_mb = super::peak_rss_bytes() >> 20, "stitch: margins and repairs done");
     let polys = polygonise(&g)?;
+    tracing::debug!(peak_rss_mb = super::peak_rss_bytes() >> 20, vertices = polys.verts.len(), "stitch: polygonised");
     let mut ts = vec![0.5; polys.verts.len()];
     let mut todo: BTreeMap<TileId, Vec<usize>> = BTreeMap::new();
     for (i, (k, v)) in polys.keys.iter().zip(&polys.verts).enumerate() {
@@ -248,6 +251,7 @@ pub fn stitch(
             None => todo.entry(plan.owner(k.0)).or_default().push(i),
         }
     }
+    drop(edge_t);
     for (t, idx) in todo {
         let verts: Vec<EdgeVertex> = idx.iter().map(|&i| polys.verts[i]).collect();
         let lt = owners.get(t)?;
@@ -261,7 +265,9 @@ pub fn stitch(
     drop(owners);
     st.lattice_points = g.field.len() as u64;
     st.cells = g.cells.len() as u64;
+    tracing::debug!(peak_rss_mb = super::peak_rss_bytes() >> 20, "stitch: edges refined");
     let mesh = assemble(&g, polys, &ts, None, &cfg.grow, &mut gs)?;
+    tracing::debug!(peak_rss_mb = super::peak_rss_bytes() >> 20, "stitch: assembled");
     st.removed_components = gs.removed_components;
     st.secs = t0.elapsed().as_secs_f64();
     Ok((mesh, st, totals))
