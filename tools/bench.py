@@ -281,8 +281,8 @@ def tables(results, cross, shadow, args, machine):
             )
     lines += [
         "",
-        "Metric cross-check (ours vs an independent numpy/scipy + Open3D ray-parity implementation; bars: Chamfer and normal error within 2 % "
-        "relative, IoU and F1 within 0.02):",
+        "Metric cross-check (ours vs an independent numpy/scipy + Open3D 5-ray-parity implementation; bars: Chamfer and normal error within 2 % "
+        "relative, IoU and F1 within 0.02; closed, manifold reconstructions only, since inside/outside is undefined for the others):",
         "",
         "| pair | Chamfer×100 ours / indep. | IoU | F1 | normal error | pass |",
         "|---|---|---|---|---|---|",
@@ -360,9 +360,15 @@ def main():
             (shadow if s == "shadow" else results).append(e)
             if s == "shadow" and e.get("metrics"):
                 results.append(e)
-    # Cross-check on up to 8 pairs: both methods on the ABC shapes and a few scanned meshes.
+    # Cross-check on up to 12 pairs: both methods on the ABC shapes and on medium- and high-noise
+    # scans of clean solids. Only closed, manifold reconstructions: inside/outside (IoU, F1) is
+    # undefined for a mesh that does not bound a solid, and two robust inside tests may then
+    # legitimately differ.
     cross = []
-    pairs = [e for e in results if e.get("metrics") and (e["set"] == "abc" or (e["set"] == "med" and e["shape"] in ("bunny", "fandisk", "knot1")))][:10]
+    solid = [e for e in results if e.get("metrics") and e["metrics"]["closed"] and e["metrics"]["manifold"]]
+    pairs = [e for e in solid if e["set"] == "abc"]
+    pairs += [e for e in solid if e["set"] in ("med", "high") and e["shape"] in ("bunny", "fandisk", "knot1", "eight")]
+    pairs = pairs[:12]
     for e in pairs:
         ours = e["metrics"]
         ind = metrics_independent(e["out"], e["gt"])
