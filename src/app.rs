@@ -171,6 +171,13 @@ fn partial_code(s: &crate::pipeline::RunSummary) -> ExitCode {
     ExitCode::Partial
 }
 
+/// `tile` and `stitch` run with the settings recorded by `plan` (every task must agree).
+fn plan_settings_notice(cli: &Cli) {
+    if cli.global.config.is_some() {
+        tracing::warn!("--config is ignored here: tile and stitch use the settings the plan recorded in manifest.json");
+    }
+}
+
 fn array_index() -> Option<(usize, &'static str)> {
     ["SLURM_ARRAY_TASK_ID", "JOB_COMPLETION_INDEX", "AWS_BATCH_JOB_ARRAY_INDEX"]
         .into_iter()
@@ -191,6 +198,7 @@ fn tile_cmd(cli: &Cli, args: &crate::cli::TileArgs) -> Result<ExitCode> {
     if cli.global.dump_config {
         return dump(&m.config);
     }
+    plan_settings_notice(cli);
     if index >= m.tiles.len() {
         // Array jobs are often sized generously; an index past the plan has nothing to do.
         tracing::warn!(index, tiles = m.tiles.len(), "index beyond the plan: nothing to do");
@@ -212,6 +220,7 @@ fn stitch_cmd(cli: &Cli, args: &crate::cli::StitchArgs) -> Result<ExitCode> {
     if cli.global.dump_config {
         return dump(&m.config);
     }
+    plan_settings_notice(cli);
     let (field, _) = field_for(&m.config)?;
     let progress = progress_for(cli, args.progress.as_deref())?;
     let ov = crate::pipeline::StitchOverrides {

@@ -25,7 +25,8 @@ pub trait TileField: Sync {
     ) -> Result<Box<dyn Occupancy + 'a>, Error>;
     /// A name for the manifest (changes invalidate finished tiles).
     fn describe(&self) -> String;
-    /// Rough CPU-core seconds per point a tile sees, for `--dry-run` estimates.
+    /// Rough CPU-core seconds per input point (core points of a tile, halo work included), for
+    /// `--dry-run` estimates.
     fn core_secs_per_point(&self) -> f64 {
         1e-5
     }

@@ -888,7 +888,7 @@ pub fn describe_plan(m: &Manifest, field: &dyn TileField) -> String {
     let threads = threads_of(&m.config);
     let spp = field.core_secs_per_point();
     let mut s = format!(
-        "plan: {} tiles, tile edge {} (requested {}), voxel h {} (median spacing {}), halo {}\n",
+        "plan: {} tiles, tile edge {:.6} (requested {}), voxel h {:.6} (median spacing {:.6}), halo {:.6}\n",
         m.tiles.len(),
         plan.tile_size(),
         m.config.tiling.tile_size,
@@ -899,8 +899,8 @@ pub fn describe_plan(m: &Manifest, field: &dyn TileField) -> String {
     s.push_str("index  tile                 core_points  state    est_secs  est_MB\n");
     let mut total_secs = 0.0;
     for t in &m.tiles {
-        let seen = tile_bytes(plan, t.core_points) / TILE_BYTES_PER_POINT;
-        let secs = seen as f64 * spp;
+        // The rates were measured per input point of whole runs (halos included).
+        let secs = t.core_points as f64 * spp;
         total_secs += if t.state == TileState::Done { 0.0 } else { secs };
         s.push_str(&format!(
             "{:<6} {:<20} {:>11}  {:<8} {:>8.1}  {:>6}\n",
