@@ -356,3 +356,34 @@ fn dry_run_prints_the_plan_and_runs_nothing() {
     assert!(lines.iter().any(|l| l["phase"] == "tiles" && l["done"] == l["of"]));
     assert_eq!(lines.last().unwrap()["phase"], "done");
 }
+
+#[test]
+fn sigterm_stops_a_tile_task_mid_tile_with_75() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("scene.xyz");
+    scene(&input);
+    let work = dir.path().join("w");
+    // One large tile on a fine lattice: seconds of growth.
+    let o = Command::new(BIN)
+        .args(["plan", "--stand-in", "balls", "--voxel-size", "0.008", "--tile", "100"])
+        .arg(&input)
+        .arg("-o")
+        .arg(dir.path().join("o.ply"))
+        .arg("--work-dir")
+        .arg(&work)
+        .output()
+        .unwrap();
+    ok(&o, "plan");
+    let t0 = Instant::now();
+    let child = Command::new(BIN).arg("tile").arg("--work-dir").arg(&work).args(["--index", "0"]).stderr(Stdio::piped()).spawn().unwrap();
+    std::thread::sleep(Duration::from_millis(400));
+    Command::new("kill").arg("-TERM").arg(child.id().to_string()).status().unwrap();
+    let o = child.wait_with_output().unwrap();
+    if o.status.success() {
+        eprintln!("notice: the tile finished before SIGTERM ({:.1} s)", t0.elapsed().as_secs_f64());
+        return;
+    }
+    assert_eq!(o.status.code(), Some(75), "{}", String::from_utf8_lossy(&o.stderr));
+    let tiles: Vec<_> = std::fs::read_dir(work.join("tiles")).unwrap().filter_map(|e| e.ok()).map(|e| e.file_name()).collect();
+    assert!(!tiles.iter().any(|n| n.to_string_lossy().ends_with(".bin")), "no tile file from a stopped task: {tiles:?}");
+}

@@ -619,7 +619,11 @@ fn run_tile(m: &Manifest, rec: &TileRecord, g: Gathered, field: &dyn TileField, 
             io::atomic_write(&status_file(dir, rec.id), &serde_json::to_vec(&st).unwrap_or_default())?;
             Ok((TileOutcome::Failed(msg), TileResult::default()))
         }
-        Err(e) => Err(e),
+        Err(e) => {
+            // An error while a signal is pending is the signal's (exit 75 / 130), not the tile's.
+            crate::signal::check()?;
+            Err(e)
+        }
     }
 }
 

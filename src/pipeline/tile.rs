@@ -168,6 +168,11 @@ pub fn run_gathered(
         let occ = &mut lt.occ;
         let mut world = Vec::new();
         let mut eval = |pts: &[[i64; 3]], out: &mut Vec<f32>| {
+            // SIGTERM / Ctrl-C stop a tile between batches (a pre-empted task must not run on
+            // past its grace period); the caller turns this into the signal's exit code.
+            if crate::signal::pending().is_some() {
+                return Err(MeshError::Occupancy("stopped by a signal".into()));
+            }
             world.clear();
             world.extend(pts.iter().map(|&p| lattice.world(p)));
             occ.eval_batch(&world, out)
