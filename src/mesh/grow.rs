@@ -469,21 +469,47 @@ impl std::ops::Index<usize> for Loops {
 
 /// The marching-cubes polygons of a grown field before vertex placement.
 pub struct Polygons {
-    /// One vertex per cut lattice edge, in first-use order.
-    pub verts: Vec<EdgeVertex>,
-    /// The lattice edge of each vertex.
+    /// The lattice edge of each vertex (one vertex per cut edge, in first-use order); the edge's
+    /// end points and values come from the field ([`Polygons::vertex`]), not stored twice.
     pub keys: Vec<EdgeKey>,
     /// Outward-oriented loops of vertex ids.
     pub polys: Loops,
-    /// The cell of each loop.
+    /// The cell of each loop (empty unless asked for: only centre refinement needs it).
     pub cells: Vec<[i64; 3]>,
 }
 
+impl Polygons {
+    /// Vertices.
+    pub fn len(&self) -> usize {
+        self.keys.len()
+    }
+
+    /// Whether there are none.
+    pub fn is_empty(&self) -> bool {
+        self.keys.is_empty()
+    }
+
+    /// Vertex `i`: its edge's end points and field values.
+    pub fn vertex(&self, g: &GrownField, i: usize) -> EdgeVertex {
+        let (lo, axis) = self.keys[i];
+        let mut hi = lo;
+        hi[axis as usize] += 1;
+        // Both ends are corners of a complete cell, so both are known.
+        EdgeVertex { a: g.lattice.world(lo), b: g.lattice.world(hi), fa: g.value(lo).unwrap_or(0.0), fb: g.value(hi).unwrap_or(0.0) }
+    }
+
+    /// All vertices.
+    pub fn vertices(&self, g: &GrownField) -> Vec<EdgeVertex> {
+        (0..self.len()).map(|i| self.vertex(g, i)).collect()
+    }
+}
+
 /// Marching cubes over the grown cells (sorted order, so the result is deterministic).
-pub fn polygonise(g: &GrownField) -> Result<Polygons, MeshError> {
+/// `with_cells` records each loop's cell (needed to refine loop centres).
+pub fn polygonise(g: &GrownField, with_cells: bool) -> Result<Polygons, MeshError> {
     let table = cases();
     let mut edge_ids: FxHashMap<EdgeKey, u32> = FxHashMap::default();
-    let mut out = Polygons { verts: Vec::new(), keys: Vec::new(), polys: Loops::default(), cells: Vec::new() };
+    let mut out = Polygons { keys: Vec::new(), polys: Loops::default(), cells: Vec::new() };
     let mut ids: Vec<u32> = Vec::with_capacity(12);
     for c in g.cells.sorted() {
         let mut f = [0f32; 8];
@@ -504,19 +530,19 @@ pub fn polygonise(g: &GrownField) -> Result<Polygons, MeshError> {
         for lp in &table[case].loops {
             ids.clear();
             for &e in lp {
-                let (a, b) = EDGE_CORNERS[e as usize];
+                let (a, _) = EDGE_CORNERS[e as usize];
                 let lo = add(c, corner_offset(a));
                 let key = (lo, edge_axis(e as usize) as u8);
                 let id = *edge_ids.entry(key).or_insert_with(|| {
-                    let hi = add(c, corner_offset(b));
-                    out.verts.push(EdgeVertex { a: g.lattice.world(lo), b: g.lattice.world(hi), fa: f[a as usize], fb: f[b as usize] });
                     out.keys.push(key);
-                    (out.verts.len() - 1) as u32
+                    (out.keys.len() - 1) as u32
                 });
                 ids.push(id);
             }
             out.polys.push(&ids);
-            out.cells.push(c);
+            if with_cells {
+                out.cells.push(c);
+            }
         }
     }
     Ok(out)
@@ -524,8 +550,8 @@ pub fn polygonise(g: &GrownField) -> Result<Polygons, MeshError> {
 
 /// Marching cubes over the grown cells, refinement, and removal of small components.
 pub fn extract(g: &GrownField, occ: &mut dyn Occupancy, cfg: &GrowConfig, stats: &mut GrowStats) -> Result<TriMesh, MeshError> {
-    let p = polygonise(g)?;
-    let ts = refine(&p.verts, cfg.refine_iterations, occ, cfg.batch_queries, stats)?;
+    let p = polygonise(g, true)?;
+    let ts = refine(&p.vertices(g), cfg.refine_iterations, occ, cfg.batch_queries, stats)?;
     assemble(g, p, &ts, Some(occ), cfg, stats)
 }
 
@@ -540,11 +566,16 @@ pub fn assemble(
     cfg: &GrowConfig,
     stats: &mut GrowStats,
 ) -> Result<TriMesh, MeshError> {
-    let Polygons { verts, polys, cells: cells_of_polys, keys } = p;
-    // Freed as soon as they are used: at a large stitch these are hundreds of MB each.
+    let mut positions: Vec<[f64; 3]> = (0..p.len())
+        .zip(ts)
+        .map(|(i, &t)| {
+            let v = p.vertex(g, i);
+            lerp(v.a, v.b, t)
+        })
+        .collect();
+    let Polygons { polys, cells: cells_of_polys, keys } = p;
+    // Freed as soon as used: at a large stitch this is hundreds of MB.
     drop(keys);
-    let mut positions: Vec<[f64; 3]> = verts.iter().zip(ts).map(|(v, &t)| lerp(v.a, v.b, t)).collect();
-    drop(verts);
     // Loops of more than 4 vertices get a centre vertex: fans from a loop vertex could put a
     // triangle into a cube face, a fan around an interior point cannot.
     let mut centres: Vec<(usize, [f64; 3], [f64; 3])> = Vec::new(); // (poly, centroid, unit normal)

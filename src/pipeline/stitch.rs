@@ -233,27 +233,27 @@ pub fn stitch(
         st.failed_tile_points = failed_points;
     }
     tracing::debug!(peak_rss_mb = super::peak_rss_bytes() >> 20, "stitch: margins and repairs done");
-    let polys = polygonise(&g)?;
-    tracing::debug!(peak_rss_mb = super::peak_rss_bytes() >> 20, vertices = polys.verts.len(), "stitch: polygonised");
-    let mut ts = vec![0.5; polys.verts.len()];
+    let polys = polygonise(&g, false)?;
+    tracing::debug!(peak_rss_mb = super::peak_rss_bytes() >> 20, vertices = polys.len(), "stitch: polygonised");
+    let mut ts = vec![0.5; polys.len()];
     let mut todo: BTreeMap<TileId, Vec<usize>> = BTreeMap::new();
-    for (i, (k, v)) in polys.keys.iter().zip(&polys.verts).enumerate() {
+    for (i, k) in polys.keys.iter().enumerate() {
         match edge_t.get(k) {
             Some(t) if t.is_nan() => {
                 st.linear_vertices += 1;
-                ts[i] = linear(v);
+                ts[i] = linear(&polys.vertex(&g, i));
             }
             Some(&t) => ts[i] = t,
             None if cfg.failed.contains(&plan.owner(k.0)) => {
                 st.linear_vertices += 1;
-                ts[i] = linear(v);
+                ts[i] = linear(&polys.vertex(&g, i));
             }
             None => todo.entry(plan.owner(k.0)).or_default().push(i),
         }
     }
     drop(edge_t);
     for (t, idx) in todo {
-        let verts: Vec<EdgeVertex> = idx.iter().map(|&i| polys.verts[i]).collect();
+        let verts: Vec<EdgeVertex> = idx.iter().map(|&i| polys.vertex(&g, i)).collect();
         let lt = owners.get(t)?;
         let r = refine(&verts, cfg.grow.refine_iterations, &mut lt.occ, cfg.grow.batch_queries, &mut gs)?;
         st.refined_at_stitch += idx.len() as u64;
