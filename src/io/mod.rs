@@ -307,6 +307,41 @@ fn append(all: &mut PointBatch, chunk: &PointBatch) {
     }
 }
 
+/// Little-endian reader over a byte slice for the work directory's binary files (tile results,
+/// the spill index): every read is bounds-checked and `None` past the end.
+pub(crate) struct ByteReader<'a> {
+    b: &'a [u8],
+    /// Bytes consumed.
+    pub(crate) pos: usize,
+}
+
+impl<'a> ByteReader<'a> {
+    pub(crate) fn new(b: &'a [u8]) -> Self {
+        ByteReader { b, pos: 0 }
+    }
+    pub(crate) fn take(&mut self, n: usize) -> Option<&'a [u8]> {
+        let s = self.b.get(self.pos..self.pos.checked_add(n)?)?;
+        self.pos += n;
+        Some(s)
+    }
+    pub(crate) fn u32(&mut self) -> Option<u32> {
+        Some(u32::from_le_bytes(self.take(4)?.try_into().ok()?))
+    }
+    pub(crate) fn u64(&mut self) -> Option<u64> {
+        Some(u64::from_le_bytes(self.take(8)?.try_into().ok()?))
+    }
+    pub(crate) fn i64(&mut self) -> Option<i64> {
+        Some(self.u64()? as i64)
+    }
+    pub(crate) fn f64(&mut self) -> Option<f64> {
+        Some(f64::from_bits(self.u64()?))
+    }
+    /// Whether everything was consumed.
+    pub(crate) fn at_end(&self) -> bool {
+        self.pos == self.b.len()
+    }
+}
+
 /// Writes `bytes` to `path` atomically: a temporary file in the same directory (named after the
 /// target and this process), fsync, rename. A reader never sees a partial file; a failure
 /// removes the temporary file and leaves any previous `path` untouched.

@@ -216,7 +216,6 @@ pub fn validate(mesh: &TriMesh) -> Report {
                 }
             }
         }
-        let mut groups: Vec<(u32, u32, u32, i32)> = Vec::new();
         let mut visit = |lo: u32, hi: u32, count: u32, bal: i32, r: &mut Report| {
             num_edges += 1;
             if let Some(c) = chi.get_mut(vcomp[lo as usize] as usize) {
@@ -250,10 +249,7 @@ pub fn validate(mesh: &TriMesh) -> Report {
         } else {
             wide.par_sort_unstable();
             for e in wide.chunk_by(|a, b| (a.0, a.1) == (b.0, b.1)) {
-                groups.push((e[0].0, e[0].1, e.len() as u32, e.iter().map(|x| if x.2 { 1 } else { -1 }).sum()));
-            }
-            for (lo, hi, count, bal) in groups {
-                visit(lo, hi, count, bal, &mut r);
+                visit(e[0].0, e[0].1, e.len() as u32, e.iter().map(|x| if x.2 { 1 } else { -1 }).sum(), &mut r);
             }
         }
     }

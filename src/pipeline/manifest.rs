@@ -127,14 +127,8 @@ pub fn input_record(path: &Path) -> Result<InputRecord, ReadError> {
     let mtime_ns = meta.modified().ok().and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok()).map_or(0, |d| d.as_nanos() as u64);
     const BLOCK: u64 = 64 << 10;
     const BLOCKS: u64 = 16;
-    let mut h = 0xcbf2_9ce4_8422_2325u64;
-    let mut mix = |bytes: &[u8]| {
-        for &b in bytes {
-            h ^= b as u64;
-            h = h.wrapping_mul(0x100_0000_01b3);
-        }
-    };
-    mix(&size.to_le_bytes());
+    // At most 8 + 16 × 64 KiB bytes, hashed once with the manifest's FNV.
+    let mut sampled = size.to_le_bytes().to_vec();
     let mut buf = vec![0u8; BLOCK as usize];
     for i in 0..BLOCKS {
         let off = if size > BLOCK { (size - BLOCK) * i / (BLOCKS - 1) } else { 0 };
@@ -147,12 +141,12 @@ pub fn input_record(path: &Path) -> Result<InputRecord, ReadError> {
             }
             n += r;
         }
-        mix(&buf[..n]);
+        sampled.extend_from_slice(&buf[..n]);
         if size <= BLOCK {
             break;
         }
     }
-    Ok(InputRecord { path: path.to_path_buf(), size, mtime_ns, fast_hash: format!("{h:016x}") })
+    Ok(InputRecord { path: path.to_path_buf(), size, mtime_ns, fast_hash: hex_hash(&sampled) })
 }
 
 /// Path of the manifest in a work directory.

@@ -167,6 +167,11 @@ const MIN_POINTS: u64 = 10;
 /// Points per read batch.
 const READ_BATCH: usize = 1 << 18;
 
+/// A stage measured as one busy stretch since `since`.
+fn timed_stage(stage: &str, items: u64, since: Instant) -> StageMetrics {
+    StageMetrics { stage: stage.into(), items, busy_secs: since.elapsed().as_secs_f64(), ..Default::default() }
+}
+
 /// Records a finished stage with the peak memory so far.
 fn push_stage(stages: &mut Vec<StageMetrics>, mut m: StageMetrics) {
     m.peak_rss_bytes = peak_rss_bytes();
@@ -799,27 +804,11 @@ fn stitch_in(
     let ts = Instant::now();
     let state_of = |t: TileId| Some(state_file(dir, t));
     let (mesh, sstats, totals) = stitch::stitch(plan, spill, field, &done, &load_result, &scfg, &state_of)?;
-    push_stage(
-        &mut stages,
-        StageMetrics {
-            stage: "stitch".into(),
-            items: mesh.triangles.len() as u64,
-            busy_secs: ts.elapsed().as_secs_f64(),
-            ..Default::default()
-        },
-    );
+    push_stage(&mut stages, timed_stage("stitch", mesh.triangles.len() as u64, ts));
     crate::signal::check()?;
     let tv = Instant::now();
     let report = crate::mesh::validate::validate(&mesh);
-    push_stage(
-        &mut stages,
-        StageMetrics {
-            stage: "validate".into(),
-            items: mesh.triangles.len() as u64,
-            busy_secs: tv.elapsed().as_secs_f64(),
-            ..Default::default()
-        },
-    );
+    push_stage(&mut stages, timed_stage("validate", mesh.triangles.len() as u64, tv));
     if !report.is_valid() {
         if !cfg.mesh.allow_open {
             return Err(MeshError::Invalid { summary: report.failures() }.into());
@@ -831,10 +820,7 @@ fn stitch_in(
     let colors = if spill.has_rgb && spill.rgb_max > 0 && cfg.output.vertex_colors {
         let tc = Instant::now();
         let c = vertex_colors(&mesh, plan, spill)?;
-        push_stage(
-            &mut stages,
-            StageMetrics { stage: "color".into(), items: c.len() as u64, busy_secs: tc.elapsed().as_secs_f64(), ..Default::default() },
-        );
+        push_stage(&mut stages, timed_stage("color", c.len() as u64, tc));
         Some(c)
     } else {
         None

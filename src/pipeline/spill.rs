@@ -403,7 +403,7 @@ impl Spill {
     pub fn open(spill: &Path, index: &Path) -> Option<Spill> {
         let comp = std::fs::read(index).ok()?;
         let raw = zstd::stream::decode_all(comp.as_slice()).ok()?;
-        let mut r = Rd { b: &raw, o: 0 };
+        let mut r = crate::io::ByteReader::new(&raw);
         if r.take(8)? != INDEX_MAGIC {
             return None;
         }
@@ -437,7 +437,7 @@ impl Spill {
             }
             index_map.insert(k, chunks);
         }
-        if r.o != raw.len() {
+        if !r.at_end() {
             return None;
         }
         let file = File::open(spill).ok()?;
@@ -467,28 +467,6 @@ impl Spill {
     /// The spill's path.
     pub fn path(&self) -> &Path {
         &self.path
-    }
-}
-
-struct Rd<'a> {
-    b: &'a [u8],
-    o: usize,
-}
-
-impl<'a> Rd<'a> {
-    fn take(&mut self, n: usize) -> Option<&'a [u8]> {
-        let s = self.b.get(self.o..self.o.checked_add(n)?)?;
-        self.o += n;
-        Some(s)
-    }
-    fn u64(&mut self) -> Option<u64> {
-        Some(u64::from_le_bytes(self.take(8)?.try_into().ok()?))
-    }
-    fn u32(&mut self) -> Option<u32> {
-        Some(u32::from_le_bytes(self.take(4)?.try_into().ok()?))
-    }
-    fn f64(&mut self) -> Option<f64> {
-        Some(f64::from_bits(self.u64()?))
     }
 }
 

@@ -333,7 +333,7 @@ impl TileResult {
     pub fn from_bytes(bytes: &[u8]) -> Option<TileResult> {
         let body = bytes.strip_prefix(MAGIC.as_slice())?;
         let raw = zstd::stream::decode_all(body).ok()?;
-        let mut r = Reader { b: &raw, o: 0 };
+        let mut r = crate::io::ByteReader::new(&raw);
         let id = [r.i64()?, r.i64()?, r.i64()?];
         let key = r.u64()?;
         let sl = r.u64()? as usize;
@@ -360,32 +360,13 @@ impl TileResult {
             let a = r.take(1)?[0];
             edges.push(((p, a), f64::from_le_bytes(r.take(8)?.try_into().ok()?)));
         }
-        (r.o == raw.len()).then_some(TileResult { id, key, values, margin_values, cells, edges, stats })
+        r.at_end().then_some(TileResult { id, key, values, margin_values, cells, edges, stats })
     }
 
     /// Writes the tile file atomically (temporary file, fsync, rename): a killed run leaves
     /// either the whole file or none.
     pub fn write(&self, path: &Path) -> Result<(), WriteError> {
         crate::io::atomic_write(path, &self.to_bytes())
-    }
-}
-
-struct Reader<'a> {
-    b: &'a [u8],
-    o: usize,
-}
-
-impl<'a> Reader<'a> {
-    fn take(&mut self, n: usize) -> Option<&'a [u8]> {
-        let s = self.b.get(self.o..self.o.checked_add(n)?)?;
-        self.o += n;
-        Some(s)
-    }
-    fn u64(&mut self) -> Option<u64> {
-        Some(u64::from_le_bytes(self.take(8)?.try_into().ok()?))
-    }
-    fn i64(&mut self) -> Option<i64> {
-        Some(i64::from_le_bytes(self.take(8)?.try_into().ok()?))
     }
 }
 
