@@ -264,18 +264,29 @@ fn model_info(args: &crate::cli::ModelInfoArgs) -> Result<ExitCode> {
             (name, cfg, String::new())
         }
     };
-    let counts = PpsurfNet::new(&cfg, &device).param_counts();
+    let net = PpsurfNet::new(&cfg, &device);
+    let counts = net.param_counts();
     let mflop = mflop_per_query(&cfg);
+    // What the fused CPU kernels execute after their exact rewrites (folds, pooled projections).
+    let fused = crate::model::fused::FusedNet::new(&net, &cfg);
+    let mflop_cpu = fused.mflop_per_query();
     if args.json {
         let v = serde_json::json!({
             "profile": name, "parameters": counts.total, "parameters_per_branch": counts,
-            "mflop_per_query": mflop, "config": cfg, "note": note,
+            "mflop_per_query": mflop, "mflop_per_query_cpu_kernels": mflop_cpu,
+            "cpu_kernels": fused.kernels(), "config": cfg, "note": note,
         });
         println!("{v}");
     } else {
         println!(
-            "profile {name}: {} parameters (encoder {}, decoder {}, local {}, head {}); {mflop:.2} MFLOP per query",
-            counts.total, counts.encoder, counts.decoder, counts.local, counts.head
+            "profile {name}: {} parameters (encoder {}, decoder {}, local {}, head {}); {mflop:.2} MFLOP per query \
+             ({mflop_cpu:.2} executed by the fused CPU kernels, {})",
+            counts.total,
+            counts.encoder,
+            counts.decoder,
+            counts.local,
+            counts.head,
+            fused.kernels()
         );
         println!("{}", serde_json::to_string_pretty(&cfg).unwrap_or_default());
     }

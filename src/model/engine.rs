@@ -9,6 +9,7 @@ use burn::module::Module;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
 use super::batch::{Knn, decoder_neighbours, encoder_batch, patches, prepare_encoder};
+use super::fused::FusedNet;
 use super::knn::Rng;
 use super::net::{NetConfig, PpsurfNet};
 
@@ -18,8 +19,9 @@ pub struct Engine {
     cfg: NetConfig,
     points: Vec<[f32; 3]>,
     tree: Knn,
-    /// `W_z·z_j + b` per point, `[N, L]`.
-    projected: Tensor<2>,
+    /// `W_z·z_j + b` per point, `[N × L]` row-major.
+    projected: Vec<f32>,
+    fused: FusedNet,
     device: Device,
     /// Queries evaluated so far.
     pub evaluations: u64,
@@ -79,8 +81,10 @@ impl Engine {
         if let Some(b) = &model.decoder.fc1.bias {
             projected = projected + b.val().reshape([1, l]);
         }
+        let projected = projected.into_data().try_to_vec::<f32>().unwrap_or_default();
         let tree = Knn::new(&points);
-        Engine { model, cfg: cfg.clone(), points, tree, projected, device, evaluations: 0 }
+        let fused = FusedNet::new(&model, cfg);
+        Engine { model, cfg: cfg.clone(), points, tree, projected, fused, device, evaluations: 0 }
     }
 
     /// An engine from stored `W_z·z + b` rows (see [`Engine::projected_rows`]): no encoding.
@@ -92,21 +96,43 @@ impl Engine {
         }
         let device = Device::flex();
         let model = model.valid().to_device(&device);
-        let projected = Tensor::<2>::from_data(TensorData::new(rows, [n, l]), &device);
         let tree = Knn::new(&points);
-        Some(Engine { model, cfg: cfg.clone(), points, tree, projected, device, evaluations: 0 })
+        let fused = FusedNet::new(&model, cfg);
+        Some(Engine { model, cfg: cfg.clone(), points, tree, projected: rows, fused, device, evaluations: 0 })
     }
 
     /// The stored `W_z·z + b` rows, `[N × L]` row-major: what a tile keeps so that reloading
     /// it (stitch repairs) skips the encoder.
     pub fn projected_rows(&self) -> Vec<f32> {
-        self.projected.clone().into_data().try_to_vec::<f32>().unwrap_or_default()
+        self.projected.clone()
     }
 
-    /// Field values at `queries` (model frame): `logit_out − logit_in`, appended to `out` after
-    /// clearing it. Memory is bounded by `batch` queries at a time.
+    /// Field values at `queries` (model frame): `logit_out − logit_in`, written to `out` after
+    /// clearing it. Memory is bounded by `batch` queries at a time. Runs the fused CPU kernels
+    /// ([`FusedNet`]); [`Engine::occupancy_reference`] is the same network through burn.
     pub fn occupancy(&mut self, queries: &[[f32; 3]], out: &mut Vec<f32>, batch: usize) {
         out.clear();
+        out.resize(queries.len(), 0.0);
+        let (kd, kp) = (self.cfg.k_decoder, self.cfg.k_patch);
+        let (mut idx, mut off, mut pat) = (Vec::new(), Vec::new(), Vec::new());
+        for (chunk, o) in queries.chunks(batch.max(1)).zip(out.chunks_mut(batch.max(1))) {
+            decoder_neighbours(&self.tree, &self.points, chunk, kd, &mut idx, &mut off);
+            patches(&self.tree, &self.points, chunk, kp, &mut pat);
+            self.fused.evaluate(&self.projected, &idx, &off, &pat, o);
+            self.evaluations += chunk.len() as u64;
+        }
+    }
+
+    /// The fused query-path kernels (kernel choice, FLOP count).
+    pub fn fused_mut(&mut self) -> &mut FusedNet {
+        &mut self.fused
+    }
+
+    /// [`Engine::occupancy`] through burn's modules, op by op (the reference the fused kernels
+    /// are tested against).
+    pub fn occupancy_reference(&mut self, queries: &[[f32; 3]], out: &mut Vec<f32>, batch: usize) {
+        out.clear();
+        let projected = Tensor::<2>::from_data(TensorData::new(self.projected.clone(), [self.points.len(), self.cfg.latent]), &self.device);
         let (kd, kp, l) = (self.cfg.k_decoder, self.cfg.k_patch, self.cfg.latent);
         let w_off = self.model.decoder.fc1.weight.val().slice([l..l + 3, 0..l]); // [3, L]
         let mut idx = Vec::new();
@@ -122,7 +148,7 @@ impl Engine {
                 TensorData::new(off.iter().flat_map(|p| p.iter().copied()).collect::<Vec<_>>(), [q * kd, 3]),
                 &self.device,
             );
-            let first = (self.projected.clone().select(0, idx_t) + off_t.matmul(w_off.clone())).reshape([q, kd, l]);
+            let first = (projected.clone().select(0, idx_t) + off_t.matmul(w_off.clone())).reshape([q, kd, l]);
             let global = self.model.decoder.forward_from_first(first);
             let pat_t = Tensor::<3>::from_data(
                 TensorData::new(pat.iter().flat_map(|p| p.iter().copied()).collect::<Vec<_>>(), [q, kp, 3]),

@@ -2,6 +2,7 @@
 
 pub mod batch;
 pub mod engine;
+pub mod fused;
 pub mod knn;
 pub mod net;
 pub mod train;

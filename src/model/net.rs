@@ -362,13 +362,13 @@ impl Encoder {
 pub struct Decoder {
     /// First layer; linear in cat(z, x − p), so inference can precompute `W_z·z + b` per point.
     pub fc1: Linear,
-    fc2: Linear,
-    fc3: Linear,
-    fc_query: Linear,
+    pub(crate) fc2: Linear,
+    pub(crate) fc3: Linear,
+    pub(crate) fc_query: Linear,
     /// Value projection; linear, so inference applies it once to the weighted sum.
     pub fc_value: Linear,
-    fc8: Linear,
-    heads: usize,
+    pub(crate) fc8: Linear,
+    pub(crate) heads: usize,
 }
 
 impl Decoder {
@@ -412,26 +412,26 @@ impl Decoder {
 /// The local PointNet with feature transform and attention pooling (reference §1.5).
 #[derive(Module, Debug)]
 pub struct LocalNet {
-    conv0a: Linear,
-    bn0a: BatchNorm,
-    conv0b: Linear,
-    bn0b: BatchNorm,
-    stn_c: Vec<Linear>,
-    stn_cbn: Vec<BatchNorm>,
-    stn_f1: Linear,
-    stn_f1bn: BatchNorm,
-    stn_f2: Linear,
-    stn_f2bn: BatchNorm,
-    stn_f3: Linear,
-    conv1: Linear,
-    bn1: BatchNorm,
-    conv2: Linear,
-    bn2: BatchNorm,
-    conv3: Linear,
-    bn3: BatchNorm,
-    att_query: Linear,
-    att_value: Linear,
-    width: usize,
+    pub(crate) conv0a: Linear,
+    pub(crate) bn0a: BatchNorm,
+    pub(crate) conv0b: Linear,
+    pub(crate) bn0b: BatchNorm,
+    pub(crate) stn_c: Vec<Linear>,
+    pub(crate) stn_cbn: Vec<BatchNorm>,
+    pub(crate) stn_f1: Linear,
+    pub(crate) stn_f1bn: BatchNorm,
+    pub(crate) stn_f2: Linear,
+    pub(crate) stn_f2bn: BatchNorm,
+    pub(crate) stn_f3: Linear,
+    pub(crate) conv1: Linear,
+    pub(crate) bn1: BatchNorm,
+    pub(crate) conv2: Linear,
+    pub(crate) bn2: BatchNorm,
+    pub(crate) conv3: Linear,
+    pub(crate) bn3: BatchNorm,
+    pub(crate) att_query: Linear,
+    pub(crate) att_value: Linear,
+    pub(crate) width: usize,
 }
 
 impl LocalNet {
@@ -493,10 +493,10 @@ impl LocalNet {
 /// The final MLP f_o.
 #[derive(Module, Debug)]
 pub struct Head {
-    fc: Vec<Linear>,
-    bn: Vec<BatchNorm>,
-    out: Linear,
-    dropout: Dropout,
+    pub(crate) fc: Vec<Linear>,
+    pub(crate) bn: Vec<BatchNorm>,
+    pub(crate) out: Linear,
+    pub(crate) dropout: Dropout,
 }
 
 impl Head {

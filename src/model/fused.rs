@@ -1,0 +1,619 @@
+//! Fused CPU kernels for the query path (decoder from stored `W_z·z + b` rows, local branch,
+//! head): the network's weights copied out of burn once, batch norms folded into the layers
+//! before them, and every query block run through cache-resident buffers with hand-blocked
+//! multiply-add kernels (AVX-512 / AVX2+FMA chosen at run time, portable fallback).
+//!
+//! Exact rewrites on top of the engine's (all linear algebra, equal up to rounding):
+//! - inference batch norm is affine, so it is folded into the preceding linear layer;
+//! - the local feature transform is followed by `conv1`, so `x·T·W₁ = x·(T·W₁)`: one `w×w`
+//!   product per query instead of one per patch point;
+//! - attention weights (local softmax, decoder head-averaged softmax) sum to one and the value
+//!   projections after them are linear, so `att_value` and `fc_value ∘ fc8` are applied once
+//!   per query to the weighted sum (the decoder's two are composed into one matrix).
+
+use burn::module::Module;
+use burn::nn::{BatchNorm, Linear};
+use burn::tensor::Tensor;
+use rayon::prelude::*;
+
+use super::net::{NetConfig, PpsurfNet};
+
+/// Columns per kernel block: one AVX-512 register, two AVX2 registers.
+const NC: usize = 16;
+
+fn vec1(t: Tensor<1>) -> Vec<f32> {
+    t.into_data().convert::<f32>().try_to_vec::<f32>().unwrap_or_default()
+}
+
+fn vec2(t: Tensor<2>) -> Vec<f32> {
+    t.into_data().convert::<f32>().try_to_vec::<f32>().unwrap_or_default()
+}
+
+/// A linear layer `y = x·W + b` with `W` stored for the kernel.
+#[derive(Debug, Clone)]
+pub struct Dense {
+    k: usize,
+    n: usize,
+    /// Row-major `[k, n]` (kept for the per-query product and the narrow path).
+    w: Vec<f32>,
+    /// `n` divisible by [`NC`]: `[n / NC][k][NC]`, so a column block's rows are contiguous.
+    packed: Vec<f32>,
+    b: Vec<f32>,
+}
+
+impl Dense {
+    fn new(k: usize, n: usize, w: Vec<f32>, b: Vec<f32>) -> Dense {
+        assert_eq!(w.len(), k * n, "weight shape");
+        assert_eq!(b.len(), n, "bias shape");
+        let packed = pack(&w, k, n);
+        Dense { k, n, w, packed, b }
+    }
+
+    /// A layer from row-major `w` (`[k, n]`) and bias `b` (`[n]`).
+    pub fn from_weights(k: usize, n: usize, w: Vec<f32>, b: Vec<f32>) -> Dense {
+        Dense::new(k, n, w, b)
+    }
+
+    /// `y = x·W + b` for `rows` rows of `x` (`[rows, k]` row-major) with the kernels the query
+    /// path uses, parallel over 64-row chunks: what `bench_model` compares with burn's matmul.
+    pub fn forward(&self, x: &[f32], rows: usize, y: &mut [f32]) {
+        let (k, n) = (self.k, self.n);
+        assert!(x.len() >= rows * k && y.len() >= rows * n, "dense buffers");
+        let isa = Isa::detect();
+        y[..rows * n].par_chunks_mut(64 * n).zip(x[..rows * k].par_chunks(64 * k)).for_each(|(yc, xc)| {
+            isa.dense(self, xc, xc.len() / k, false, yc);
+        });
+    }
+
+    /// From a burn `Linear` with an optional batch norm after it (inference statistics).
+    fn from_linear(lin: &Linear, bn: Option<&BatchNorm>) -> Dense {
+        let [k, n] = lin.weight.val().dims();
+        let mut w = vec2(lin.weight.val());
+        let mut b = lin.bias.as_ref().map_or_else(|| vec![0.0; n], |b| vec1(b.val()));
+        if let Some(bn) = bn {
+            let (g, beta) = (vec1(bn.gamma.val()), vec1(bn.beta.val()));
+            let (mean, var) = (vec1(bn.running_mean.value()), vec1(bn.running_var.value()));
+            for c in 0..n {
+                let s = g[c] / (var[c] + bn.epsilon as f32).sqrt();
+                for r in 0..k {
+                    w[r * n + c] *= s;
+                }
+                b[c] = (b[c] - mean[c]) * s + beta[c];
+            }
+        }
+        Dense::new(k, n, w, b)
+    }
+
+    /// `self` followed by `next` (no activation between): one layer.
+    fn then(&self, next: &Dense) -> Dense {
+        assert_eq!(self.n, next.k, "composed shapes");
+        let (k, m, n) = (self.k, self.n, next.n);
+        let mut w = vec![0f32; k * n];
+        for r in 0..k {
+            for j in 0..m {
+                let a = self.w[r * m + j];
+                for c in 0..n {
+                    w[r * n + c] += a * next.w[j * n + c];
+                }
+            }
+        }
+        let mut b = next.b.clone();
+        for j in 0..m {
+            for c in 0..n {
+                b[c] += self.b[j] * next.w[j * n + c];
+            }
+        }
+        Dense::new(k, n, w, b)
+    }
+
+    /// Multiply-adds per row.
+    fn macs(&self) -> usize {
+        self.k * self.n
+    }
+
+    fn view(&self) -> View<'_> {
+        View { k: self.k, n: self.n, w: &self.w, packed: &self.packed, b: &self.b }
+    }
+}
+
+/// What a kernel reads of a layer (a stored [`Dense`] or a per-query product).
+#[derive(Clone, Copy)]
+struct View<'a> {
+    k: usize,
+    n: usize,
+    w: &'a [f32],
+    packed: &'a [f32],
+    b: &'a [f32],
+}
+
+fn pack(w: &[f32], k: usize, n: usize) -> Vec<f32> {
+    let mut p = Vec::new();
+    pack_into(w, k, n, &mut p);
+    p
+}
+
+/// Column blocks of [`NC`], each `[k][NC]`; empty when `n` is not divisible by [`NC`].
+fn pack_into(w: &[f32], k: usize, n: usize, p: &mut Vec<f32>) {
+    p.clear();
+    if !n.is_multiple_of(NC) {
+        return;
+    }
+    for c0 in (0..n).step_by(NC) {
+        for r in 0..k {
+            p.extend_from_slice(&w[r * n + c0..r * n + c0 + NC]);
+        }
+    }
+}
+
+/// The query path's weights, folded and packed.
+#[derive(Debug, Clone)]
+pub struct FusedNet {
+    latent: usize,
+    heads: usize,
+    k_decoder: usize,
+    k_patch: usize,
+    width: usize,
+    /// Kernels forced to the portable path (tests compare it with the SIMD one).
+    portable: bool,
+    // Decoder.
+    dec_off: Dense, // rows 3 of fc1 (the query − neighbour offset), no bias
+    dec_fc2: Dense,
+    dec_fc3: Dense,
+    dec_query: Dense,
+    dec_value: Dense, // fc_value then fc8
+    // Local branch.
+    c0a: Dense,
+    c0b: Dense,
+    stn_c: Vec<Dense>,
+    stn_f1: Dense,
+    stn_f2: Dense,
+    stn_f3: Dense, // bias includes the identity
+    conv1: Dense,
+    conv2: Dense,
+    conv3: Dense,
+    att_query: Dense,
+    att_value: Dense,
+    // Head.
+    head: Vec<Dense>,
+    out: Dense,
+}
+
+impl FusedNet {
+    /// Copies and folds the weights of `net` (inference mode: running batch-norm statistics,
+    /// no dropout).
+    pub fn new(net: &PpsurfNet, cfg: &NetConfig) -> FusedNet {
+        let net = net.clone().valid();
+        let (l, w) = (cfg.latent, cfg.local_width);
+        let d = &net.decoder;
+        let fc1 = vec2(d.fc1.weight.val()); // [L + 3, L]
+        let dec_off = Dense::new(3, l, fc1[l * l..].to_vec(), vec![0.0; l]);
+        let dec_value = Dense::from_linear(&d.fc_value, None).then(&Dense::from_linear(&d.fc8, None));
+        let lo = &net.local;
+        let mut stn_f3 = Dense::from_linear(&lo.stn_f3, None);
+        for i in 0..w {
+            stn_f3.b[i * w + i] += 1.0;
+        }
+        stn_f3 = Dense::new(stn_f3.k, stn_f3.n, stn_f3.w, stn_f3.b);
+        let h = &net.head;
+        FusedNet {
+            latent: l,
+            heads: d.heads(),
+            k_decoder: cfg.k_decoder,
+            k_patch: cfg.k_patch,
+            width: w,
+            portable: false,
+            dec_off,
+            dec_fc2: Dense::from_linear(&d.fc2, None),
+            dec_fc3: Dense::from_linear(&d.fc3, None),
+            dec_query: Dense::from_linear(&d.fc_query, None),
+            dec_value,
+            c0a: Dense::from_linear(&lo.conv0a, Some(&lo.bn0a)),
+            c0b: Dense::from_linear(&lo.conv0b, Some(&lo.bn0b)),
+            stn_c: lo.stn_c.iter().zip(&lo.stn_cbn).map(|(c, n)| Dense::from_linear(c, Some(n))).collect(),
+            stn_f1: Dense::from_linear(&lo.stn_f1, Some(&lo.stn_f1bn)),
+            stn_f2: Dense::from_linear(&lo.stn_f2, Some(&lo.stn_f2bn)),
+            stn_f3,
+            conv1: Dense::from_linear(&lo.conv1, Some(&lo.bn1)),
+            conv2: Dense::from_linear(&lo.conv2, Some(&lo.bn2)),
+            conv3: Dense::from_linear(&lo.conv3, Some(&lo.bn3)),
+            att_query: Dense::from_linear(&lo.att_query, None),
+            att_value: Dense::from_linear(&lo.att_value, None),
+            head: h.fc.iter().zip(&h.bn).map(|(f, n)| Dense::from_linear(f, Some(n))).collect(),
+            out: Dense::from_linear(&h.out, None),
+        }
+    }
+
+    /// Uses the portable kernels even where the CPU has AVX2/AVX-512 (the environment variable
+    /// `PPSURF_PORTABLE_KERNELS` does the same for a whole run).
+    pub fn force_portable(&mut self, portable: bool) {
+        self.portable = portable;
+    }
+
+    /// Which kernels [`FusedNet::evaluate`] runs on this CPU: `avx512`, `avx2` or `portable`.
+    pub fn kernels(&self) -> &'static str {
+        self.isa().name()
+    }
+
+    fn isa(&self) -> Isa {
+        if self.portable { Isa::Portable } else { Isa::detect() }
+    }
+
+    /// Floating-point operations this path executes per query (multiply-add = 2), in MFLOP.
+    pub fn mflop_per_query(&self) -> f64 {
+        let (kd, p, l, w) = (self.k_decoder, self.k_patch, self.latent, self.width);
+        let dec =
+            kd * (self.dec_off.macs() + self.dec_fc2.macs() + self.dec_fc3.macs() + self.dec_query.macs() + l) + self.dec_value.macs();
+        let per_point = self.c0a.macs()
+            + self.c0b.macs()
+            + self.stn_c.iter().map(Dense::macs).sum::<usize>()
+            + w * w // x·(T·W₁)
+            + self.conv2.macs()
+            + self.conv3.macs()
+            + self.att_query.macs()
+            + l; // pooling
+        let per_query = self.stn_f1.macs() + self.stn_f2.macs() + self.stn_f3.macs() + w * w * w + self.att_value.macs();
+        let head = self.head.iter().map(Dense::macs).sum::<usize>() + self.out.macs();
+        2.0 * (dec + p * per_point + per_query + head) as f64 / 1e6
+    }
+
+    /// Field values `logit_out − logit_in` of `q` queries: `first_rows` are the stored
+    /// `W_z·z_j + b` rows of the encoded points, `dec_idx` / `dec_off` the decoder neighbours
+    /// (`[q · k_decoder]`), `patches` the normalised patches (`[q · k_patch]`). Parallel over
+    /// blocks of queries.
+    pub fn evaluate(&self, first_rows: &[f32], dec_idx: &[u32], dec_off: &[[f32; 3]], patches: &[[f32; 3]], out: &mut [f32]) {
+        let q = out.len();
+        assert_eq!(dec_idx.len(), q * self.k_decoder, "decoder neighbours");
+        assert_eq!(dec_off.len(), q * self.k_decoder, "decoder offsets");
+        assert_eq!(patches.len(), q * self.k_patch, "patches");
+        assert!(dec_idx.iter().all(|&i| (i as usize + 1) * self.latent <= first_rows.len()), "neighbour row out of range");
+        let isa = self.isa();
+        const BLOCK: usize = 16;
+        out.par_chunks_mut(BLOCK).enumerate().for_each_init(Scratch::default, |s, (bi, o)| {
+            let q0 = bi * BLOCK;
+            let nq = o.len();
+            let (kd, kp) = (self.k_decoder, self.k_patch);
+            let job = Job {
+                net: self,
+                rows: first_rows,
+                idx: &dec_idx[q0 * kd..(q0 + nq) * kd],
+                off: &dec_off[q0 * kd..(q0 + nq) * kd],
+                patches: &patches[q0 * kp..(q0 + nq) * kp],
+            };
+            isa.run(&job, s, o);
+        });
+    }
+}
+
+/// One block of queries.
+struct Job<'a> {
+    net: &'a FusedNet,
+    rows: &'a [f32],
+    idx: &'a [u32],
+    off: &'a [[f32; 3]],
+    patches: &'a [[f32; 3]],
+}
+
+/// Per-thread buffers, reused across blocks.
+#[derive(Default)]
+struct Scratch {
+    a: Vec<f32>,
+    b: Vec<f32>,
+    c: Vec<f32>,
+    x: Vec<f32>,
+    pq: Vec<f32>,
+    pq2: Vec<f32>,
+    m: Vec<f32>,
+    mp: Vec<f32>,
+    local: Vec<f32>,
+    global: Vec<f32>,
+}
+
+fn sized(v: &mut Vec<f32>, n: usize) -> &mut [f32] {
+    if v.len() < n {
+        v.resize(n, 0.0);
+    }
+    &mut v[..n]
+}
+
+#[derive(Clone, Copy)]
+enum Isa {
+    #[cfg(target_arch = "x86_64")]
+    Avx512,
+    #[cfg(target_arch = "x86_64")]
+    Avx2,
+    Portable,
+}
+
+impl Isa {
+    fn detect() -> Isa {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::env::var_os("PPSURF_PORTABLE_KERNELS").is_none() {
+                if is_x86_feature_detected!("avx512f") {
+                    return Isa::Avx512;
+                }
+                if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+                    return Isa::Avx2;
+                }
+            }
+        }
+        Isa::Portable
+    }
+
+    // See `run`.
+    #[allow(unsafe_code)]
+    fn dense(self, d: &Dense, x: &[f32], rows: usize, relu: bool, y: &mut [f32]) {
+        match self {
+            // SAFETY: the features were detected on this CPU.
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => unsafe { dense_avx512(d, x, rows, relu, y) },
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => unsafe { dense_avx2(d, x, rows, relu, y) },
+            Isa::Portable => dense::<4, false>(d, x, rows, relu, y),
+        }
+    }
+
+    fn name(self) -> &'static str {
+        match self {
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => "avx512",
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => "avx2",
+            Isa::Portable => "portable",
+        }
+    }
+
+    // Calling a `#[target_feature]` function is unsafe; `detect` checked the features.
+    #[allow(unsafe_code)]
+    fn run(self, job: &Job, s: &mut Scratch, out: &mut [f32]) {
+        match self {
+            // SAFETY: the features were detected on this CPU.
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => unsafe { run_avx512(job, s, out) },
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => unsafe { run_avx2(job, s, out) },
+            Isa::Portable => block::<4, false>(job, s, out),
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+fn run_avx512(job: &Job, s: &mut Scratch, out: &mut [f32]) {
+    block::<8, true>(job, s, out);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn run_avx2(job: &Job, s: &mut Scratch, out: &mut [f32]) {
+    block::<4, true>(job, s, out);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+fn dense_avx512(d: &Dense, x: &[f32], rows: usize, relu: bool, y: &mut [f32]) {
+    dense::<8, true>(d, x, rows, relu, y);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn dense_avx2(d: &Dense, x: &[f32], rows: usize, relu: bool, y: &mut [f32]) {
+    dense::<4, true>(d, x, rows, relu, y);
+}
+
+#[inline(always)]
+fn madd<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
+    if FMA { a.mul_add(b, c) } else { a * b + c }
+}
+
+/// `y[rows × n] = act(x[rows × k]·W + b)`. `R` rows share each loaded weight block.
+#[inline(always)]
+fn dense<const R: usize, const FMA: bool>(d: &Dense, x: &[f32], rows: usize, relu: bool, y: &mut [f32]) {
+    dense_view::<R, FMA>(d.view(), x, rows, relu, y);
+}
+
+#[inline(always)]
+fn dense_view<const R: usize, const FMA: bool>(d: View, x: &[f32], rows: usize, relu: bool, y: &mut [f32]) {
+    let (k, n) = (d.k, d.n);
+    assert!(x.len() >= rows * k && y.len() >= rows * n, "dense buffers");
+    if !n.is_multiple_of(NC) {
+        // Narrow outputs (attention scores, logits): dot products.
+        for r in 0..rows {
+            let xr = &x[r * k..(r + 1) * k];
+            for c in 0..n {
+                let mut acc = d.b[c];
+                for (kk, &xv) in xr.iter().enumerate() {
+                    acc = madd::<FMA>(xv, d.w[kk * n + c], acc);
+                }
+                y[r * n + c] = if relu { acc.max(0.0) } else { acc };
+            }
+        }
+        return;
+    }
+    let mut r0 = 0;
+    while r0 < rows {
+        if r0 + R <= rows {
+            rows_block::<R, FMA>(d, &x[r0 * k..(r0 + R) * k], relu, &mut y[r0 * n..(r0 + R) * n]);
+            r0 += R;
+        } else {
+            rows_block::<1, FMA>(d, &x[r0 * k..(r0 + 1) * k], relu, &mut y[r0 * n..(r0 + 1) * n]);
+            r0 += 1;
+        }
+    }
+}
+
+#[inline(always)]
+fn rows_block<const R: usize, const FMA: bool>(d: View, x: &[f32], relu: bool, y: &mut [f32]) {
+    let (k, n) = (d.k, d.n);
+    let x: [&[f32]; R] = std::array::from_fn(|r| &x[r * k..(r + 1) * k]);
+    for (cb, wblock) in d.packed.chunks_exact(k * NC).enumerate() {
+        let c0 = cb * NC;
+        let bias: &[f32; NC] = d.b[c0..c0 + NC].try_into().expect("bias block");
+        let mut acc = [*bias; R];
+        for (kk, wrow) in wblock.chunks_exact(NC).enumerate() {
+            let wrow: &[f32; NC] = wrow.try_into().expect("weight row");
+            for r in 0..R {
+                let xv = x[r][kk];
+                for c in 0..NC {
+                    acc[r][c] = madd::<FMA>(xv, wrow[c], acc[r][c]);
+                }
+            }
+        }
+        for r in 0..R {
+            let dst = &mut y[r * n + c0..r * n + c0 + NC];
+            for c in 0..NC {
+                dst[c] = if relu { acc[r][c].max(0.0) } else { acc[r][c] };
+            }
+        }
+    }
+}
+
+/// Softmax of `v` in place.
+#[inline(always)]
+fn softmax(v: &mut [f32]) {
+    let m = v.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let mut s = 0.0;
+    for x in v.iter_mut() {
+        *x = (*x - m).exp();
+        s += *x;
+    }
+    let inv = 1.0 / s;
+    for x in v.iter_mut() {
+        *x *= inv;
+    }
+}
+
+#[inline(always)]
+fn block<const R: usize, const FMA: bool>(job: &Job, s: &mut Scratch, out: &mut [f32]) {
+    let net = job.net;
+    let nq = out.len();
+    let (kd, kp, l, w, hd) = (net.k_decoder, net.k_patch, net.latent, net.width, net.heads);
+
+    // Global branch: first layer = stored row + offset·W_off, then fc2, fc3 (ReLU each).
+    let rows = nq * kd;
+    let first = sized(&mut s.a, rows * l);
+    for (j, (&i, o)) in job.idx.iter().zip(job.off).enumerate() {
+        let src = &job.rows[i as usize * l..(i as usize + 1) * l];
+        let dst = &mut first[j * l..(j + 1) * l];
+        let (w0, w1, w2) = (&net.dec_off.w[..l], &net.dec_off.w[l..2 * l], &net.dec_off.w[2 * l..3 * l]);
+        for c in 0..l {
+            let v = madd::<FMA>(o[2], w2[c], madd::<FMA>(o[1], w1[c], madd::<FMA>(o[0], w0[c], src[c])));
+            dst[c] = v.max(0.0);
+        }
+    }
+    let h2 = sized(&mut s.b, rows * l);
+    dense::<R, FMA>(&net.dec_fc2, &s.a, rows, true, h2);
+    let h3 = sized(&mut s.c, rows * l);
+    dense::<R, FMA>(&net.dec_fc3, &s.b, rows, true, h3);
+    let scores = sized(&mut s.x, rows * hd);
+    dense::<R, FMA>(&net.dec_query, &s.c, rows, false, scores);
+    let pooled = sized(&mut s.pq, nq * l);
+    pooled.fill(0.0);
+    let mut wts = vec![0f32; kd];
+    let mut col = vec![0f32; kd];
+    for q in 0..nq {
+        wts.fill(0.0);
+        for h in 0..hd {
+            for j in 0..kd {
+                col[j] = s.x[(q * kd + j) * hd + h];
+            }
+            softmax(&mut col);
+            for j in 0..kd {
+                wts[j] += col[j];
+            }
+        }
+        let dst = &mut pooled[q * l..(q + 1) * l];
+        for j in 0..kd {
+            let wj = wts[j] / hd as f32;
+            let src = &s.c[(q * kd + j) * l..(q * kd + j + 1) * l];
+            for c in 0..l {
+                dst[c] = madd::<FMA>(wj, src[c], dst[c]);
+            }
+        }
+    }
+    let global = sized(&mut s.global, nq * l);
+    dense::<R, FMA>(&net.dec_value, &s.pq, nq, false, global);
+
+    // Local branch.
+    let rows = nq * kp;
+    let pts = sized(&mut s.a, rows * 3);
+    for (d, p) in pts.chunks_exact_mut(3).zip(job.patches) {
+        d.copy_from_slice(p);
+    }
+    let a0 = sized(&mut s.b, rows * w);
+    dense::<R, FMA>(&net.c0a, &s.a, rows, true, a0);
+    let x = sized(&mut s.x, rows * w);
+    dense::<R, FMA>(&net.c0b, &s.b, rows, true, x);
+    // Feature transform: three point layers, max over the patch, three per-query layers.
+    let [t1, t2, t3] = &net.stn_c[..] else { unreachable!("the local branch has three transform layers") };
+    dense::<R, FMA>(t1, &s.x, rows, true, sized(&mut s.b, rows * t1.n));
+    dense::<R, FMA>(t2, &s.b, rows, true, sized(&mut s.c, rows * t2.n));
+    dense::<R, FMA>(t3, &s.c, rows, true, sized(&mut s.b, rows * t3.n));
+    let c4 = t3.n;
+    let tmax = sized(&mut s.pq, nq * c4);
+    for q in 0..nq {
+        let dst = &mut tmax[q * c4..(q + 1) * c4];
+        dst.copy_from_slice(&s.b[q * kp * c4..(q * kp + 1) * c4]);
+        for p in 1..kp {
+            let src = &s.b[(q * kp + p) * c4..(q * kp + p + 1) * c4];
+            for c in 0..c4 {
+                dst[c] = dst[c].max(src[c]);
+            }
+        }
+    }
+    dense::<R, FMA>(&net.stn_f1, &s.pq, nq, true, sized(&mut s.pq2, nq * net.stn_f1.n));
+    dense::<R, FMA>(&net.stn_f2, &s.pq2, nq, true, sized(&mut s.pq, nq * net.stn_f2.n));
+    dense::<R, FMA>(&net.stn_f3, &s.pq, nq, false, sized(&mut s.pq2, nq * w * w));
+    // Per query: M = T·W₁ (w×w), then x·M + b₁ for its patch rows.
+    let y1 = sized(&mut s.b, rows * w);
+    for q in 0..nq {
+        let t = &s.pq2[q * w * w..(q + 1) * w * w];
+        let m = sized(&mut s.m, w * w);
+        m.fill(0.0);
+        for r in 0..w {
+            for j in 0..w {
+                let a = t[r * w + j];
+                for c in 0..w {
+                    m[r * w + c] = madd::<FMA>(a, net.conv1.w[j * w + c], m[r * w + c]);
+                }
+            }
+        }
+        pack_into(&s.m[..w * w], w, w, &mut s.mp);
+        let view = View { k: w, n: w, w: &s.m[..w * w], packed: &s.mp, b: &net.conv1.b };
+        dense_view::<R, FMA>(view, &s.x[q * kp * w..(q + 1) * kp * w], kp, true, &mut y1[q * kp * w..(q + 1) * kp * w]);
+    }
+    dense::<R, FMA>(&net.conv2, &s.b, rows, true, sized(&mut s.c, rows * net.conv2.n));
+    dense::<R, FMA>(&net.conv3, &s.c, rows, false, sized(&mut s.x, rows * l));
+    dense::<R, FMA>(&net.att_query, &s.x, rows, false, sized(&mut s.b, rows));
+    let pooled = sized(&mut s.pq, nq * l);
+    pooled.fill(0.0);
+    for q in 0..nq {
+        let sq = &mut s.b[q * kp..(q + 1) * kp];
+        softmax(sq);
+        let dst = &mut pooled[q * l..(q + 1) * l];
+        for p in 0..kp {
+            let wp = sq[p];
+            let src = &s.x[(q * kp + p) * l..(q * kp + p + 1) * l];
+            for c in 0..l {
+                dst[c] = madd::<FMA>(wp, src[c], dst[c]);
+            }
+        }
+    }
+    dense::<R, FMA>(&net.att_value, &s.pq, nq, false, sized(&mut s.local, nq * l));
+
+    // Head on the sum of the branches.
+    let x = sized(&mut s.a, nq * l);
+    for ((d, g), lo) in x.iter_mut().zip(&s.global[..nq * l]).zip(&s.local[..nq * l]) {
+        *d = g + lo;
+    }
+    let (mut cur, mut nxt) = (&mut s.a, &mut s.b);
+    for layer in &net.head {
+        dense::<R, FMA>(layer, cur, nq, true, sized(nxt, nq * layer.n));
+        std::mem::swap(&mut cur, &mut nxt);
+    }
+    let logits = sized(nxt, nq * 2);
+    dense::<R, FMA>(&net.out, cur, nq, false, logits);
+    for (o, lg) in out.iter_mut().zip(logits.chunks_exact(2)) {
+        *o = lg[0] - lg[1];
+    }
+}

@@ -1,0 +1,95 @@
+//! The fused CPU query kernels against the same network run op by op through burn.
+
+use std::path::Path;
+
+use burn::tensor::Device;
+use ppsurf_stream::model::engine::Engine;
+use ppsurf_stream::model::knn::Rng;
+use ppsurf_stream::model::net::{NetConfig, PpsurfNet};
+use ppsurf_stream::model::weights;
+
+/// A noisy sphere of radius 0.4 and query points around it.
+fn sphere(n: usize, seed: u64) -> Vec<[f32; 3]> {
+    let mut r = Rng(seed);
+    (0..n)
+        .map(|_| {
+            let v = [r.f64() - 0.5, r.f64() - 0.5, r.f64() - 0.5];
+            let len = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt().max(1e-9);
+            let rad = 0.4 + (r.f64() - 0.5) * 0.01;
+            [(v[0] / len * rad) as f32, (v[1] / len * rad) as f32, (v[2] / len * rad) as f32]
+        })
+        .collect()
+}
+
+fn queries(n: usize, seed: u64) -> Vec<[f32; 3]> {
+    let mut r = Rng(seed);
+    (0..n).map(|_| [(r.f64() - 0.5) as f32, (r.f64() - 0.5) as f32, (r.f64() - 0.5) as f32]).collect()
+}
+
+/// Compares fused (SIMD where the CPU has it, and portable) with the burn reference.
+fn compare(engine: &mut Engine, qs: &[[f32; 3]], what: &str) {
+    let (mut fused, mut portable, mut reference) = (Vec::new(), Vec::new(), Vec::new());
+    engine.occupancy_reference(qs, &mut reference, 97);
+    engine.occupancy(qs, &mut fused, 97);
+    engine.fused_mut().force_portable(true);
+    engine.occupancy(qs, &mut portable, 1000);
+    engine.fused_mut().force_portable(false);
+    assert_eq!(fused.len(), qs.len());
+    assert_eq!(portable.len(), qs.len());
+    let spread = reference.iter().fold(0f32, |m, v| m.max(v.abs()));
+    assert!(spread > 1e-3, "{what}: reference field is flat ({spread}); the comparison would be empty");
+    let mut worst = 0f32;
+    for (i, ((f, p), r)) in fused.iter().zip(&portable).zip(&reference).enumerate() {
+        // Rounding differs (folded layers, summation order); a wrong fold is far larger.
+        let tol = 1e-5 * (r.abs() + spread);
+        assert!((f - r).abs() <= tol, "{what}: query {i}: fused {f} vs burn {r}");
+        assert!((p - r).abs() <= tol, "{what}: query {i}: portable {p} vs burn {r}");
+        worst = worst.max((f - r).abs());
+    }
+    eprintln!("{what}: worst |fused − burn| {worst:.3e}, field spread {spread:.3e}");
+    // Same sign wherever the reference is clearly away from the surface.
+    let flips = fused.iter().zip(&reference).filter(|(f, r)| r.abs() > 1e-2 && f.signum() != r.signum()).count();
+    assert_eq!(flips, 0, "{what}: inside/outside flips (worst difference {worst})");
+}
+
+#[test]
+fn fused_kernels_match_burn_on_the_shipped_model() {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/default.ppsw");
+    let (net, header) = weights::load(&path, None, &Device::flex()).expect("shipped model");
+    // Trained batch-norm statistics and real weights: the folds are exercised for real.
+    let cfg = header.net;
+    let pts = sphere(3000, 1);
+    let mut e = Engine::new(&net, &cfg, pts, 1, 7);
+    compare(&mut e, &queries(300, 2), "shipped");
+}
+
+#[test]
+fn fused_kernels_match_burn_on_random_weights_of_every_profile() {
+    for name in ["tiny", "cpu", "paper"] {
+        let cfg = NetConfig::by_name(name).unwrap();
+        let net = PpsurfNet::new(&cfg, &Device::flex());
+        let pts = sphere(1500, 3);
+        // Stored rows of a plausible scale stand in for the encoder (not what is tested here).
+        let mut r = Rng(5);
+        let rows: Vec<f32> = (0..pts.len() * cfg.latent).map(|_| (r.f64() as f32 - 0.5) * 2.0).collect();
+        let mut e = Engine::from_projected(&net, &cfg, pts, rows).expect("rows fit");
+        // 37 queries: a partial last block of 16 and of the row-blocking.
+        compare(&mut e, &queries(37, 4), name);
+    }
+}
+
+#[test]
+fn fused_output_is_independent_of_the_batch_split() {
+    let cfg = NetConfig::by_name("tiny").unwrap();
+    let net = PpsurfNet::new(&cfg, &Device::flex());
+    let pts = sphere(800, 8);
+    let mut r = Rng(9);
+    let rows: Vec<f32> = (0..pts.len() * cfg.latent).map(|_| r.f64() as f32 - 0.5).collect();
+    let mut e = Engine::from_projected(&net, &cfg, pts, rows).unwrap();
+    let qs = queries(101, 10);
+    let (mut a, mut b) = (Vec::new(), Vec::new());
+    e.occupancy(&qs, &mut a, 7);
+    e.occupancy(&qs, &mut b, 1000);
+    // Each query's result depends on its own neighbourhood only: bit-identical.
+    assert_eq!(a, b);
+}
