@@ -51,7 +51,30 @@ fn sphere_shape() -> Shape {
     (points, queries, labels)
 }
 
+/// A uniformly random rotation (unit quaternion from four normals).
+fn rotation(rng: &mut Rng) -> [[f32; 3]; 3] {
+    let q = [rng.normal(), rng.normal(), rng.normal(), rng.normal()];
+    let n = q.iter().map(|v| v * v).sum::<f64>().sqrt();
+    let [w, x, y, z] = q.map(|v| v / n);
+    [
+        [1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y)],
+        [2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x)],
+        [2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)],
+    ]
+    .map(|r| r.map(|v| v as f32))
+}
+
+fn rotate(r: &[[f32; 3]; 3], p: [f32; 3]) -> [f32; 3] {
+    r.map(|row| row[0] * p[0] + row[1] * p[1] + row[2] * p[2])
+}
+
 fn run(branches: Branches, steps: usize) -> f32 {
+    run_with(branches, steps, false)
+}
+
+/// `augment`: every step sees the training shape under a fresh random rotation (cloud and
+/// queries together, labels unchanged); the held-out queries are evaluated unrotated.
+fn run_with(branches: Branches, steps: usize, augment: bool) -> f32 {
     let (points, queries, labels) = abc_shape().unwrap_or_else(sphere_shape);
     // Even queries train, odd queries test; both halves hold uniform and near-surface points.
     let split = |odd: usize| -> Sample {
@@ -63,19 +86,33 @@ fn run(branches: Branches, steps: usize) -> f32 {
         }
     };
     let (train, test) = (split(0), split(1));
-    let cfg = NetConfig { subsample: 2000, ..NetConfig::cpu() };
+    // Experiment knobs (the asserted tests use the defaults).
+    let subsample = std::env::var("OVERFIT_SUBSAMPLE").ok().and_then(|v| v.parse().ok()).unwrap_or(2000);
+    let lr0: f64 = std::env::var("OVERFIT_LR").ok().and_then(|v| v.parse().ok()).unwrap_or(1e-3);
+    let cfg = NetConfig { subsample, ..NetConfig::cpu() };
     let mut t = Trainer::new(cfg, 42);
     t.branches = branches;
     let start = std::time::Instant::now();
     let mut last = None;
+    let mut aug = Rng(17);
     for step in 0..steps {
-        let lr = if step < steps * 3 / 4 { 1e-3 } else { 1e-4 };
-        last = Some(t.step(std::slice::from_ref(&train), &[step as u64], lr));
+        let lr = if step < steps * 3 / 4 { lr0 } else { lr0 / 10.0 };
+        let sample = if augment {
+            let r = rotation(&mut aug);
+            Sample {
+                points: train.points.iter().map(|&p| rotate(&r, p)).collect(),
+                queries: train.queries.iter().map(|&p| rotate(&r, p)).collect(),
+                labels: train.labels.clone(),
+            }
+        } else {
+            train.clone()
+        };
+        last = Some(t.step(std::slice::from_ref(&sample), &[step as u64], lr));
     }
     t.calibrate_batch_norm(std::slice::from_ref(&train), 30);
     let acc = t.evaluate(std::slice::from_ref(&test), &[999]);
     eprintln!(
-        "overfit {branches:?}: {steps} steps in {:.1} s, last train {last:?}, held-out accuracy {acc:.3}",
+        "overfit {branches:?} (augment {augment}): {steps} steps in {:.1} s, last train {last:?}, held-out accuracy {acc:.3}",
         start.elapsed().as_secs_f64()
     );
     acc
@@ -96,5 +133,18 @@ fn global_branch_generalises_on_one_shape() {
 #[ignore = "known failing: local-branch shortcut on a single shape"]
 fn small_profile_overfits_one_shape() {
     let acc = run(Branches::Both, 250);
+    assert!(acc >= 0.90, "held-out accuracy {acc}");
+}
+
+/// Both branches with a fresh random rotation per step: the local branch can no longer memorise
+/// the training patches (held-out 0.588 → 0.84–0.885), but within a few hundred steps it stays
+/// below the 0.90 bar and over the 2-minute budget (BENCHMARKS.md, overfit table). Run with
+/// `OVERFIT_SUBSAMPLE=1000 OVERFIT_LR=3e-3 OVERFIT_STEPS=300 cargo test --test overfit --
+/// --ignored small_profile_with_rotations --nocapture`.
+#[test]
+#[ignore = "known failing: 0.88 after 300-500 steps"]
+fn small_profile_with_rotations_generalises_on_one_shape() {
+    let steps = std::env::var("OVERFIT_STEPS").ok().and_then(|v| v.parse().ok()).unwrap_or(250);
+    let acc = run_with(Branches::Both, steps, true);
     assert!(acc >= 0.90, "held-out accuracy {acc}");
 }
