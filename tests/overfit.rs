@@ -64,6 +64,13 @@ fn rotation(rng: &mut Rng) -> [[f32; 3]; 3] {
     .map(|r| r.map(|v| v as f32))
 }
 
+/// A uniformly random rotation about the z axis.
+fn z_rotation(rng: &mut Rng) -> [[f32; 3]; 3] {
+    let a = rng.f64() * std::f64::consts::TAU;
+    let (s, c) = (a.sin() as f32, a.cos() as f32);
+    [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
+}
+
 fn rotate(r: &[[f32; 3]; 3], p: [f32; 3]) -> [f32; 3] {
     r.map(|row| row[0] * p[0] + row[1] * p[1] + row[2] * p[2])
 }
@@ -89,7 +96,8 @@ fn run_with(branches: Branches, steps: usize, augment: bool) -> f32 {
     // Experiment knobs (the asserted tests use the defaults).
     let subsample = std::env::var("OVERFIT_SUBSAMPLE").ok().and_then(|v| v.parse().ok()).unwrap_or(2000);
     let lr0: f64 = std::env::var("OVERFIT_LR").ok().and_then(|v| v.parse().ok()).unwrap_or(1e-3);
-    let cfg = NetConfig { subsample, ..NetConfig::cpu() };
+    let profile = std::env::var("OVERFIT_PROFILE").unwrap_or_else(|_| "cpu".into());
+    let cfg = NetConfig { subsample, ..NetConfig::by_name(&profile).expect("profile") };
     let mut t = Trainer::new(cfg, 42);
     t.branches = branches;
     let start = std::time::Instant::now();
@@ -98,7 +106,7 @@ fn run_with(branches: Branches, steps: usize, augment: bool) -> f32 {
     for step in 0..steps {
         let lr = if step < steps * 3 / 4 { lr0 } else { lr0 / 10.0 };
         let sample = if augment {
-            let r = rotation(&mut aug);
+            let r = if std::env::var_os("OVERFIT_ZROT").is_some() { z_rotation(&mut aug) } else { rotation(&mut aug) };
             Sample {
                 points: train.points.iter().map(|&p| rotate(&r, p)).collect(),
                 queries: train.queries.iter().map(|&p| rotate(&r, p)).collect(),
@@ -110,12 +118,28 @@ fn run_with(branches: Branches, steps: usize, augment: bool) -> f32 {
         last = Some(t.step(std::slice::from_ref(&sample), &[step as u64], lr));
     }
     t.calibrate_batch_norm(std::slice::from_ref(&train), 30);
+    let train_secs = start.elapsed().as_secs_f64();
     let acc = t.evaluate(std::slice::from_ref(&test), &[999]);
+    // Batch statistics instead of the calibrated running ones: tells a batch-norm mismatch apart
+    // from memorisation.
+    let acc_batch_stats = t.evaluate_train_mode(std::slice::from_ref(&test), &[999]);
+    // The inference path users get (10 TTA rounds, decoder over the whole cloud); with one
+    // branch untrained it would mean nothing.
+    let engine_acc = (branches == Branches::Both).then(|| {
+        let net = ppsurf_stream::model::train::inference_model(&t.model);
+        let mut e = ppsurf_stream::model::engine::Engine::new(&net, &t.cfg, test.points.clone(), 10, 5);
+        let mut out = Vec::new();
+        e.occupancy(&test.queries, &mut out, 4096);
+        // Field = logit_out − logit_in: negative inside (label 1).
+        let right = out.iter().zip(&test.labels).filter(|&(v, &l)| u8::from(*v < 0.0) == l).count();
+        right as f32 / test.labels.len() as f32
+    });
     eprintln!(
-        "overfit {branches:?} (augment {augment}): {steps} steps in {:.1} s, last train {last:?}, held-out accuracy {acc:.3}",
+        "overfit {branches:?} (augment {augment}): {steps} steps in {train_secs:.1} s, last train {last:?}, held-out accuracy {acc:.3} \
+         (one subsample; {acc_batch_stats:.3} with batch statistics), {engine_acc:?} (inference engine, 10 TTA rounds), total {:.1} s",
         start.elapsed().as_secs_f64()
     );
-    acc
+    engine_acc.unwrap_or(acc)
 }
 
 /// The global branch alone generalises across one shape's queries (a few minutes of CPU).
