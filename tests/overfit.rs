@@ -99,6 +99,11 @@ fn run_with(branches: Branches, steps: usize, augment: bool) -> f32 {
     let profile = std::env::var("OVERFIT_PROFILE").unwrap_or_else(|_| "cpu".into());
     let cfg = NetConfig { subsample, ..NetConfig::by_name(&profile).expect("profile") };
     let mut t = Trainer::new(cfg, 42);
+    let branches = match std::env::var("OVERFIT_BRANCHES").as_deref() {
+        Ok("local") => Branches::LocalOnly,
+        Ok("global") => Branches::GlobalOnly,
+        _ => branches,
+    };
     t.branches = branches;
     let start = std::time::Instant::now();
     let mut last = None;
