@@ -45,7 +45,7 @@ fn main() {
     );
     let mut rng = Rng(2);
     let x: Vec<f32> = (0..m * k).map(|_| rng.f64() as f32).collect();
-    let dense = Dense::from_weights(k, n, (0..k * n).map(|_| rng.f64() as f32).collect(), vec![0.0; n]);
+    let dense = Dense::new(k, n, (0..k * n).map(|_| rng.f64() as f32).collect(), vec![0.0; n]);
     let mut y = vec![0f32; m * n];
     let own_s = median(
         (0..11)

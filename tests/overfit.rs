@@ -75,6 +75,11 @@ fn rotate(r: &[[f32; 3]; 3], p: [f32; 3]) -> [f32; 3] {
     r.map(|row| row[0] * p[0] + row[1] * p[1] + row[2] * p[2])
 }
 
+/// An experiment knob from the environment, `default` when unset or unparsable.
+fn knob<T: std::str::FromStr>(name: &str, default: T) -> T {
+    std::env::var(name).ok().and_then(|v| v.parse().ok()).unwrap_or(default)
+}
+
 fn run(branches: Branches, steps: usize) -> f32 {
     run_with(branches, steps, false)
 }
@@ -94,8 +99,8 @@ fn run_with(branches: Branches, steps: usize, augment: bool) -> f32 {
     };
     let (train, test) = (split(0), split(1));
     // Experiment knobs (the asserted tests use the defaults).
-    let subsample = std::env::var("OVERFIT_SUBSAMPLE").ok().and_then(|v| v.parse().ok()).unwrap_or(2000);
-    let lr0: f64 = std::env::var("OVERFIT_LR").ok().and_then(|v| v.parse().ok()).unwrap_or(1e-3);
+    let subsample = knob("OVERFIT_SUBSAMPLE", 2000);
+    let lr0 = knob("OVERFIT_LR", 1e-3);
     let profile = std::env::var("OVERFIT_PROFILE").unwrap_or_else(|_| "cpu".into());
     let cfg = NetConfig { subsample, ..NetConfig::by_name(&profile).expect("profile") };
     let mut t = Trainer::new(cfg, 42);
@@ -173,7 +178,7 @@ fn small_profile_overfits_one_shape() {
 #[test]
 #[ignore = "known failing: 0.88 after 300-500 steps"]
 fn small_profile_with_rotations_generalises_on_one_shape() {
-    let steps = std::env::var("OVERFIT_STEPS").ok().and_then(|v| v.parse().ok()).unwrap_or(250);
+    let steps = knob("OVERFIT_STEPS", 250);
     let acc = run_with(Branches::Both, steps, true);
     assert!(acc >= 0.90, "held-out accuracy {acc}");
 }

@@ -42,16 +42,12 @@ pub struct Dense {
 }
 
 impl Dense {
-    fn new(k: usize, n: usize, w: Vec<f32>, b: Vec<f32>) -> Dense {
+    /// A layer from row-major `w` (`[k, n]`) and bias `b` (`[n]`).
+    pub fn new(k: usize, n: usize, w: Vec<f32>, b: Vec<f32>) -> Dense {
         assert_eq!(w.len(), k * n, "weight shape");
         assert_eq!(b.len(), n, "bias shape");
         let packed = pack(&w, k, n);
         Dense { k, n, w, packed, b }
-    }
-
-    /// A layer from row-major `w` (`[k, n]`) and bias `b` (`[n]`).
-    pub fn from_weights(k: usize, n: usize, w: Vec<f32>, b: Vec<f32>) -> Dense {
-        Dense::new(k, n, w, b)
     }
 
     /// `y = x·W + b` for `rows` rows of `x` (`[rows, k]` row-major) with the kernels the query
@@ -190,10 +186,10 @@ impl FusedNet {
         let dec_value = Dense::from_linear(&d.fc_value, None).then(&Dense::from_linear(&d.fc8, None));
         let lo = &net.local;
         let mut stn_f3 = Dense::from_linear(&lo.stn_f3, None);
+        // The bias is not part of the packed weights: no repacking.
         for i in 0..w {
             stn_f3.b[i * w + i] += 1.0;
         }
-        stn_f3 = Dense::new(stn_f3.k, stn_f3.n, stn_f3.w, stn_f3.b);
         let h = &net.head;
         FusedNet {
             latent: l,
@@ -306,6 +302,8 @@ struct Scratch {
     mp: Vec<f32>,
     local: Vec<f32>,
     global: Vec<f32>,
+    wts: Vec<f32>,
+    col: Vec<f32>,
 }
 
 fn sized(v: &mut Vec<f32>, n: usize) -> &mut [f32] {
@@ -509,15 +507,15 @@ fn block<const R: usize, const FMA: bool>(job: &Job, s: &mut Scratch, out: &mut 
     dense::<R, FMA>(&net.dec_query, &s.c, rows, false, scores);
     let pooled = sized(&mut s.pq, nq * l);
     pooled.fill(0.0);
-    let mut wts = vec![0f32; kd];
-    let mut col = vec![0f32; kd];
+    let wts = sized(&mut s.wts, kd);
+    let col = sized(&mut s.col, kd);
     for q in 0..nq {
         wts.fill(0.0);
         for h in 0..hd {
             for j in 0..kd {
                 col[j] = s.x[(q * kd + j) * hd + h];
             }
-            softmax(&mut col);
+            softmax(col);
             for j in 0..kd {
                 wts[j] += col[j];
             }
