@@ -93,3 +93,47 @@ fn fused_output_is_independent_of_the_batch_split() {
     // Each query's result depends on its own neighbourhood only: bit-identical.
     assert_eq!(a, b);
 }
+
+/// The fused encoder against burn's on one prepared input; returns the worst difference.
+fn compare_encoder(net: &PpsurfNet, cfg: &NetConfig, n: usize, what: &str) {
+    use ppsurf_stream::model::batch::{encoder_batch, prepare_encoder};
+    use ppsurf_stream::model::fused_encoder::FusedEncoder;
+    let device = Device::flex();
+    let net = burn::module::Module::valid(net);
+    let mut rng = Rng(9);
+    let prep = prepare_encoder(sphere(n, 11), cfg, &mut rng);
+    let reference: Vec<f32> = net.encoder.forward(&encoder_batch(&[&prep], &device)).into_data().try_to_vec::<f32>().unwrap();
+    let mut fe = FusedEncoder::new(&net, cfg);
+    let fused = fe.forward(&prep);
+    fe.force_portable(true);
+    let portable = fe.forward(&prep);
+    assert_eq!(fused.len(), reference.len(), "{what}: latent shape");
+    let spread = reference.iter().fold(0f32, |m, v| m.max(v.abs()));
+    assert!(spread > 1e-3, "{what}: reference latents are flat ({spread})");
+    let mut worst = 0f32;
+    for (i, ((f, p), r)) in fused.iter().zip(&portable).zip(&reference).enumerate() {
+        let tol = 3e-5 * (r.abs() + spread);
+        assert!((f - r).abs() <= tol, "{what}: latent {i}: fused {f} vs burn {r} (spread {spread})");
+        assert!((p - r).abs() <= tol, "{what}: latent {i}: portable {p} vs burn {r}");
+        worst = worst.max((f - r).abs());
+    }
+    eprintln!("{what}: encoder worst |fused − burn| {worst:.3e}, latent spread {spread:.3e}");
+}
+
+#[test]
+fn fused_encoder_matches_burn_on_the_shipped_model() {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/default.ppsw");
+    let (net, header) = weights::load(&path, None, &Device::flex()).expect("shipped model");
+    compare_encoder(&net, &header.net, header.net.subsample, "shipped");
+}
+
+#[test]
+fn fused_encoder_matches_burn_on_random_weights_of_every_profile() {
+    for name in ["tiny", "cpu", "paper"] {
+        let cfg = NetConfig::by_name(name).unwrap();
+        let net = PpsurfNet::new(&cfg, &Device::flex());
+        // 1,000 points: small enough for burn's paper encoder in the suite, and the paper's
+        // coarsest level (3 points) has fewer points than neighbours.
+        compare_encoder(&net, &cfg, 1000, name);
+    }
+}

@@ -8,8 +8,9 @@
 use burn::module::Module;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
-use super::batch::{Knn, decoder_neighbours, encoder_batch, patches, prepare_encoder};
+use super::batch::{Knn, decoder_neighbours, patches, prepare_encoder};
 use super::fused::FusedNet;
+use super::fused_encoder::FusedEncoder;
 use super::knn::Rng;
 use super::net::{NetConfig, PpsurfNet};
 
@@ -38,6 +39,8 @@ impl Engine {
         let mut sum = vec![0f32; n * l];
         let mut count = vec![0u32; n];
         let mut rng = Rng(seed);
+        // The fused CPU encoder (tests/fused.rs compares it with burn's).
+        let encoder = FusedEncoder::new(&model, cfg);
         for r in 0..rounds.max(1) as u32 {
             loop {
                 let mut pool: Vec<u32> = (0..n as u32).filter(|&i| count[i as usize] == r).collect();
@@ -52,8 +55,7 @@ impl Engine {
                 // Encoder levels keep the subsample's order at level 0, so row k is pool[k].
                 let sub: Vec<[f32; 3]> = pool.iter().map(|&i| points[i as usize]).collect();
                 let prep = prepare_encoder(sub, cfg, &mut rng);
-                let lat = model.encoder.forward(&encoder_batch(&[&prep], &device));
-                let v: Vec<f32> = lat.into_data().try_to_vec::<f32>().unwrap_or_default();
+                let v = encoder.forward(&prep);
                 let mut seen = rustc_hash::FxHashSet::default();
                 for (k, &i) in pool.iter().enumerate() {
                     // A point drawn twice as padding counts once per pass.

@@ -62,7 +62,7 @@ impl Dense {
     }
 
     /// From a burn `Linear` with an optional batch norm after it (inference statistics).
-    fn from_linear(lin: &Linear, bn: Option<&BatchNorm>) -> Dense {
+    pub(crate) fn from_linear(lin: &Linear, bn: Option<&BatchNorm>) -> Dense {
         let [k, n] = lin.weight.val().dims();
         let mut w = vec2(lin.weight.val());
         let mut b = lin.bias.as_ref().map_or_else(|| vec![0.0; n], |b| vec1(b.val()));
@@ -78,6 +78,17 @@ impl Dense {
             }
         }
         Dense::new(k, n, w, b)
+    }
+
+    /// Rows `r0..r1` of the weights as a layer of their own, without bias: the part of a layer
+    /// that acts on one block of a concatenated input.
+    pub(crate) fn row_block(&self, r0: usize, r1: usize) -> Dense {
+        Dense::new(r1 - r0, self.n, self.w[r0 * self.n..r1 * self.n].to_vec(), vec![0.0; self.n])
+    }
+
+    /// Input and output widths.
+    pub(crate) fn dims(&self) -> (usize, usize) {
+        (self.k, self.n)
     }
 
     /// `self` followed by `next` (no activation between): one layer.
@@ -314,7 +325,7 @@ fn sized(v: &mut Vec<f32>, n: usize) -> &mut [f32] {
 }
 
 #[derive(Clone, Copy)]
-enum Isa {
+pub(crate) enum Isa {
     #[cfg(target_arch = "x86_64")]
     Avx512,
     #[cfg(target_arch = "x86_64")]
@@ -323,7 +334,7 @@ enum Isa {
 }
 
 impl Isa {
-    fn detect() -> Isa {
+    pub(crate) fn detect() -> Isa {
         #[cfg(target_arch = "x86_64")]
         {
             if std::env::var_os("PPSURF_PORTABLE_KERNELS").is_none() {
@@ -340,7 +351,7 @@ impl Isa {
 
     // See `run`.
     #[allow(unsafe_code)]
-    fn dense(self, d: &Dense, x: &[f32], rows: usize, relu: bool, y: &mut [f32]) {
+    pub(crate) fn dense(self, d: &Dense, x: &[f32], rows: usize, relu: bool, y: &mut [f32]) {
         match self {
             // SAFETY: the features were detected on this CPU.
             #[cfg(target_arch = "x86_64")]
@@ -351,7 +362,7 @@ impl Isa {
         }
     }
 
-    fn name(self) -> &'static str {
+    pub(crate) fn name(self) -> &'static str {
         match self {
             #[cfg(target_arch = "x86_64")]
             Isa::Avx512 => "avx512",

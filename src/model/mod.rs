@@ -3,6 +3,7 @@
 pub mod batch;
 pub mod engine;
 pub mod fused;
+pub mod fused_encoder;
 pub mod knn;
 pub mod net;
 pub mod train;

@@ -128,8 +128,8 @@ fn bn3(norm: &BatchNorm, x: Tensor<3>) -> Tensor<3> {
 /// Instance norm over (M, K) per sample and channel, affine.
 #[derive(Module, Debug)]
 pub struct InstanceNorm {
-    gamma: Param<Tensor<1>>,
-    beta: Param<Tensor<1>>,
+    pub(crate) gamma: Param<Tensor<1>>,
+    pub(crate) beta: Param<Tensor<1>>,
 }
 
 impl InstanceNorm {
@@ -167,16 +167,16 @@ pub struct Neigh {
 /// One FKAConv point convolution (reference §1.1).
 #[derive(Module, Debug)]
 pub struct FkaConv {
-    fc1: Linear,
-    fc2: Linear,
-    fc3: Linear,
-    in1: InstanceNorm,
-    in2: InstanceNorm,
-    alpha: Param<Tensor<1>>,
-    beta: Param<Tensor<1>>,
-    cv: Linear,
-    norm_radius: RunningState<Tensor<1>>,
-    kernel: usize,
+    pub(crate) fc1: Linear,
+    pub(crate) fc2: Linear,
+    pub(crate) fc3: Linear,
+    pub(crate) in1: InstanceNorm,
+    pub(crate) in2: InstanceNorm,
+    pub(crate) alpha: Param<Tensor<1>>,
+    pub(crate) beta: Param<Tensor<1>>,
+    pub(crate) cv: Linear,
+    pub(crate) norm_radius: RunningState<Tensor<1>>,
+    pub(crate) kernel: usize,
 }
 
 impl FkaConv {
@@ -235,14 +235,14 @@ impl FkaConv {
 /// Bottleneck residual block with an FKAConv in the middle (reference §1.2).
 #[derive(Module, Debug)]
 pub struct ResBlock {
-    cv0: Linear,
-    bn0: BatchNorm,
-    conv: FkaConv,
-    bn1: BatchNorm,
-    cv2: Linear,
-    bn2: BatchNorm,
-    shortcut: Option<Linear>,
-    bn_short: Option<BatchNorm>,
+    pub(crate) cv0: Linear,
+    pub(crate) bn0: BatchNorm,
+    pub(crate) conv: FkaConv,
+    pub(crate) bn1: BatchNorm,
+    pub(crate) cv2: Linear,
+    pub(crate) bn2: BatchNorm,
+    pub(crate) shortcut: Option<Linear>,
+    pub(crate) bn_short: Option<BatchNorm>,
 }
 
 impl ResBlock {
@@ -296,16 +296,16 @@ pub struct EncoderInput {
 /// The FKAConv U-Net encoder (reference §1.3), with the global-max fusion enabled.
 #[derive(Module, Debug)]
 pub struct Encoder {
-    cv0: FkaConv,
-    bn0: BatchNorm,
-    res_same0: ResBlock,
-    res_down: Vec<ResBlock>,
-    res_same: Vec<ResBlock>,
-    cv5: Linear,
-    bn5: BatchNorm,
-    up: Vec<Linear>,
-    up_bn: Vec<BatchNorm>,
-    fcout: Linear,
+    pub(crate) cv0: FkaConv,
+    pub(crate) bn0: BatchNorm,
+    pub(crate) res_same0: ResBlock,
+    pub(crate) res_down: Vec<ResBlock>,
+    pub(crate) res_same: Vec<ResBlock>,
+    pub(crate) cv5: Linear,
+    pub(crate) bn5: BatchNorm,
+    pub(crate) up: Vec<Linear>,
+    pub(crate) up_bn: Vec<BatchNorm>,
+    pub(crate) fcout: Linear,
 }
 
 impl Encoder {

@@ -1,0 +1,494 @@
+//! Fused CPU inference of the FKAConv U-Net encoder: the weights copied out of burn once, batch
+//! norms folded into the layers before them, and each point convolution run as three passes
+//! over its `[M·K]` neighbour rows (the two instance norms need whole-layer statistics) with the
+//! query path's multiply-add kernels — instead of ~40 burn ops on `[M, K, 16]` tensors per conv.
+//!
+//! Exact rewrites (equal up to rounding): folded inference batch norms; `fc2`/`fc3` act on
+//! `cat(a, max_j a)`, so each is split into the part on `a` (per neighbour row) and the part on
+//! the max (once per support point); instance-norm variance from f64 sums in a fixed chunk order
+//! (deterministic for any thread count).
+
+use burn::module::Module;
+use rayon::prelude::*;
+
+use super::batch::EncoderPrep;
+use super::fused::{Dense, Isa};
+use super::net::{Encoder, FkaConv, InstanceNorm, NetConfig, PpsurfNet, ResBlock};
+
+/// Support points per parallel chunk.
+const CHUNK: usize = 64;
+
+fn vec1(t: burn::tensor::Tensor<1>) -> Vec<f32> {
+    t.into_data().convert::<f32>().try_to_vec::<f32>().unwrap_or_default()
+}
+
+/// `eˣ` to ~2e-7 relative error without a libm call, so that loops over it vectorise:
+/// `2ⁿ·2ᶠ` with `n` rounded by the 1.5·2²³ trick and a degree-6 Taylor polynomial of `2ᶠ` on
+/// `|f| ≤ ½`.
+#[inline(always)]
+fn exp_fast(x: f32) -> f32 {
+    const MAGIC: f32 = 12_582_912.0;
+    let t = x.clamp(-87.0, 88.0) * std::f32::consts::LOG2_E;
+    let n = (t + MAGIC) - MAGIC;
+    let f = t - n;
+    let p = 1.0
+        + f * (0.693_147_2 + f * (0.240_226_5 + f * (0.055_504_11 + f * (0.009_618_129 + f * (0.001_333_355_8 + f * 0.000_154_035_3)))));
+    p * f32::from_bits(((n as i32 + 127) << 23) as u32)
+}
+
+#[inline(always)]
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + exp_fast(-x))
+}
+
+#[inline(always)]
+fn silu(x: f32) -> f32 {
+    x * sigmoid(x)
+}
+
+/// Affine instance norm parameters.
+struct Norm {
+    gamma: Vec<f32>,
+    beta: Vec<f32>,
+}
+
+impl Norm {
+    fn new(n: &InstanceNorm) -> Norm {
+        Norm { gamma: vec1(n.gamma.val()), beta: vec1(n.beta.val()) }
+    }
+
+    /// Per-channel `(scale, shift)` from the chunks' `(Σx, Σx²)` and the row count.
+    fn affine(&self, partials: &[Vec<f64>], rows: usize) -> (Vec<f32>, Vec<f32>) {
+        let c = self.gamma.len();
+        let mut s = vec![0f64; 2 * c];
+        for p in partials {
+            for (a, b) in s.iter_mut().zip(p) {
+                *a += b;
+            }
+        }
+        let n = rows.max(1) as f64;
+        let mut scale = vec![0f32; c];
+        let mut shift = vec![0f32; c];
+        for ch in 0..c {
+            let mean = s[ch] / n;
+            let var = (s[c + ch] / n - mean * mean).max(0.0);
+            let sc = self.gamma[ch] as f64 / (var + 1e-5).sqrt();
+            scale[ch] = sc as f32;
+            shift[ch] = (self.beta[ch] as f64 - mean * sc) as f32;
+        }
+        (scale, shift)
+    }
+}
+
+/// `(Σx, Σx²)` per channel of `rows × c` values, in f64.
+fn moments(v: &[f32], c: usize) -> Vec<f64> {
+    let mut s = vec![0f64; 2 * c];
+    for row in v.chunks_exact(c) {
+        for (ch, &x) in row.iter().enumerate() {
+            let x = x as f64;
+            s[ch] += x;
+            s[c + ch] += x * x;
+        }
+    }
+    s
+}
+
+/// One FKAConv (reference §1.1), inference mode.
+struct Conv {
+    ks: usize,
+    cin: usize,
+    fc1: Dense,
+    fc2_a: Dense,
+    fc2_g: Dense,
+    fc3_a: Dense,
+    fc3_g: Dense,
+    in1: Norm,
+    in2: Norm,
+    alpha: f32,
+    beta: f32,
+    radius: f32,
+    /// `cv` with the batch norm after the conv folded in.
+    cv: Dense,
+}
+
+impl Conv {
+    fn new(c: &FkaConv, bn: &burn::nn::BatchNorm) -> Conv {
+        let ks = c.kernel;
+        let fc2 = Dense::from_linear(&c.fc2, None);
+        let fc3 = Dense::from_linear(&c.fc3, None);
+        let cv = Dense::from_linear(&c.cv, Some(bn));
+        Conv {
+            ks,
+            cin: cv.dims().0 / ks,
+            fc1: Dense::from_linear(&c.fc1, None),
+            fc2_a: fc2.row_block(0, ks),
+            fc2_g: fc2.row_block(ks, 2 * ks),
+            fc3_a: fc3.row_block(0, ks),
+            fc3_g: fc3.row_block(ks, 2 * ks),
+            in1: Norm::new(&c.in1),
+            in2: Norm::new(&c.in2),
+            alpha: vec1(c.alpha.val())[0],
+            beta: vec1(c.beta.val())[0],
+            radius: vec1(c.norm_radius.value())[0],
+            cv,
+        }
+    }
+
+    /// `x`: `[Nsrc × cin]` at `src`; `idx`: `[M·k]` rows of `src` around each `support` point
+    /// → `[M × cout]` (batch norm applied, no activation).
+    fn forward(&self, isa: Isa, x: &[f32], src: &[[f32; 3]], support: &[[f32; 3]], idx: &[u32], k: usize) -> Vec<f32> {
+        let (ks, cin, m) = (self.ks, self.cin, support.len());
+        assert_eq!(idx.len(), m * k, "neighbour rows");
+        let rows = m * k;
+        let mut w = vec![0f32; rows];
+        let mut a = vec![0f32; rows * ks];
+        // Pass 1: normalised offsets, distance weights, fc1; moments for the first norm.
+        let p1: Vec<Vec<f64>> = a
+            .par_chunks_mut(CHUNK * k * ks)
+            .zip(w.par_chunks_mut(CHUNK * k))
+            .enumerate()
+            .map(|(ci, (ac, wc))| {
+                let m0 = ci * CHUNK;
+                let n = wc.len() / k;
+                let c = Chunk { src, support: &support[m0..m0 + n], idx: &idx[m0 * k..(m0 + n) * k], k };
+                offsets_weights(isa, self, &c, wc, ac)
+            })
+            .collect();
+        let (sc1, sh1) = self.in1.affine(&p1, rows);
+        // Pass 2: silu(norm), max over the weighted neighbours, fc2 on cat(a, g).
+        let mut b = vec![0f32; rows * ks];
+        let p2: Vec<Vec<f64>> = a
+            .par_chunks_mut(CHUNK * k * ks)
+            .zip(b.par_chunks_mut(CHUNK * k * ks))
+            .zip(w.par_chunks(CHUNK * k))
+            .map(|((ac, bc), wc)| {
+                let n = wc.len() / k;
+                let mix = Mix { k, ks, scale: &sc1, shift: &sh1, wa: &self.fc2_a, wg: &self.fc2_g };
+                activate_and_mix(isa, &mix, ac, wc, n, bc);
+                moments(bc, ks)
+            })
+            .collect();
+        let (sc2, sh2) = self.in2.affine(&p2, rows);
+        // Pass 3: silu(norm), fc3 on cat(b, g), kernel weights, aggregation of the features.
+        let mut agg = vec![0f32; m * cin * ks];
+        agg.par_chunks_mut(CHUNK * cin * ks).zip(b.par_chunks_mut(CHUNK * k * ks)).zip(w.par_chunks(CHUNK * k)).enumerate().for_each(
+            |(ci, ((gc, bc), wc))| {
+                let m0 = ci * CHUNK;
+                let n = wc.len() / k;
+                let mix = Mix { k, ks, scale: &sc2, shift: &sh2, wa: &self.fc3_a, wg: &self.fc3_g };
+                let c = Chunk { src, support: &support[m0..m0 + n], idx: &idx[m0 * k..(m0 + n) * k], k };
+                kernel_and_aggregate(isa, &mix, &c, bc, wc, x, cin, gc);
+            },
+        );
+        dense_par(isa, &self.cv, &agg, m)
+    }
+}
+
+/// The support points of one parallel chunk and their neighbour rows.
+struct Chunk<'a> {
+    src: &'a [[f32; 3]],
+    support: &'a [[f32; 3]],
+    idx: &'a [u32],
+    k: usize,
+}
+
+/// One `silu(norm(·))` then `cat(a, max_j a·w)·W` step.
+struct Mix<'a> {
+    k: usize,
+    ks: usize,
+    scale: &'a [f32],
+    shift: &'a [f32],
+    wa: &'a Dense,
+    wg: &'a Dense,
+}
+
+/// Generates the run-time dispatch of a chunk function to copies compiled with AVX-512 or
+/// AVX2+FMA enabled (so that its loops vectorise), like the dense kernels of [`super::fused`].
+macro_rules! dispatched {
+    ($name:ident, $body:ident, $avx512:ident, $avx2:ident, ($($arg:ident: $ty:ty),*) -> $ret:ty) => {
+        // Calling a `#[target_feature]` function is unsafe; `Isa::detect` checked the features.
+        #[allow(unsafe_code, clippy::too_many_arguments)]
+        fn $name(isa: Isa, $($arg: $ty),*) -> $ret {
+            match isa {
+                // SAFETY: the features were detected on this CPU.
+                #[cfg(target_arch = "x86_64")]
+                Isa::Avx512 => unsafe { $avx512(isa, $($arg),*) },
+                // SAFETY: as above.
+                #[cfg(target_arch = "x86_64")]
+                Isa::Avx2 => unsafe { $avx2(isa, $($arg),*) },
+                Isa::Portable => $body(isa, $($arg),*),
+            }
+        }
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx512f,avx2,fma")]
+        #[allow(clippy::too_many_arguments)]
+        fn $avx512(isa: Isa, $($arg: $ty),*) -> $ret {
+            $body(isa, $($arg),*)
+        }
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx2,fma")]
+        #[allow(clippy::too_many_arguments)]
+        fn $avx2(isa: Isa, $($arg: $ty),*) -> $ret {
+            $body(isa, $($arg),*)
+        }
+    };
+}
+
+dispatched!(offsets_weights, offsets_weights_body, offsets_weights_avx512, offsets_weights_avx2,
+    (conv: &Conv, c: &Chunk<'_>, wc: &mut [f32], ac: &mut [f32]) -> Vec<f64>);
+dispatched!(activate_and_mix, activate_and_mix_body, activate_and_mix_avx512, activate_and_mix_avx2,
+    (mix: &Mix<'_>, a: &mut [f32], w: &[f32], n: usize, out: &mut [f32]) -> ());
+dispatched!(kernel_and_aggregate, kernel_and_aggregate_body, kernel_and_aggregate_avx512, kernel_and_aggregate_avx2,
+    (mix: &Mix<'_>, c: &Chunk<'_>, b: &mut [f32], w: &[f32], x: &[f32], cin: usize, agg: &mut [f32]) -> ());
+
+/// Normalised offsets and distance weights of a chunk's neighbour rows, then `fc1`; returns
+/// the chunk's moments of the `fc1` output.
+#[inline(always)]
+fn offsets_weights_body(isa: Isa, conv: &Conv, c: &Chunk<'_>, wc: &mut [f32], ac: &mut [f32]) -> Vec<f64> {
+    let k = c.k;
+    let n = c.support.len();
+    let mut local = vec![0f32; n * k * 3];
+    for (i, s) in c.support.iter().enumerate() {
+        let mut wsum = 0f32;
+        for j in 0..k {
+            let p = c.src[c.idx[i * k + j] as usize];
+            let d = [p[0] - s[0], p[1] - s[1], p[2] - s[2]];
+            let dist = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+            let l = &mut local[(i * k + j) * 3..(i * k + j) * 3 + 3];
+            // Division, not multiplication by the inverse: what burn computes.
+            l[0] = d[0] / conv.radius;
+            l[1] = d[1] / conv.radius;
+            l[2] = d[2] / conv.radius;
+            let wv = sigmoid(-dist * conv.alpha + conv.beta);
+            wc[i * k + j] = wv;
+            wsum += wv;
+        }
+        let zero = if wsum == 0.0 { 1.0 } else { 0.0 };
+        for v in &mut wc[i * k..(i + 1) * k] {
+            *v = *v / (wsum + zero + 1e-6) * k as f32;
+        }
+    }
+    isa.dense(&conv.fc1, &local, n * k, false, ac);
+    moments(ac, conv.ks)
+}
+
+/// `a ← silu(a·scale + shift)`; `g_i = max_j a_ij·w_ij`; `out_ij = a_ij·Wa + g_i·Wg` for `n`
+/// support points of `k` neighbour rows each.
+#[inline(always)]
+fn activate_and_mix_body(isa: Isa, mix: &Mix<'_>, a: &mut [f32], w: &[f32], n: usize, out: &mut [f32]) {
+    let (k, ks) = (mix.k, mix.ks);
+    for row in a.chunks_exact_mut(ks) {
+        for ((v, &sc), &sh) in row.iter_mut().zip(mix.scale).zip(mix.shift) {
+            *v = silu(*v * sc + sh);
+        }
+    }
+    let mut g = vec![f32::NEG_INFINITY; n * ks];
+    for ((gi, ai), wi) in g.chunks_exact_mut(ks).zip(a.chunks_exact(k * ks)).zip(w.chunks_exact(k)) {
+        for (row, &wr) in ai.chunks_exact(ks).zip(wi) {
+            for (gv, &v) in gi.iter_mut().zip(row) {
+                *gv = gv.max(v * wr);
+            }
+        }
+    }
+    isa.dense(mix.wa, a, n * k, false, out);
+    let mut gw = vec![0f32; n * ks];
+    isa.dense(mix.wg, &g, n, false, &mut gw);
+    for (oi, gwi) in out.chunks_exact_mut(k * ks).zip(gw.chunks_exact(ks)) {
+        for row in oi.chunks_exact_mut(ks) {
+            for (o, &v) in row.iter_mut().zip(gwi) {
+                *o += v;
+            }
+        }
+    }
+}
+
+/// `kern = silu(mix(b))·w`, then `agg_i[c·ks + s] = Σ_j x[idx_ij][c] · kern_ij[s]`.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn kernel_and_aggregate_body(isa: Isa, mix: &Mix<'_>, c: &Chunk<'_>, b: &mut [f32], w: &[f32], x: &[f32], cin: usize, agg: &mut [f32]) {
+    let (k, ks) = (mix.k, mix.ks);
+    let n = c.support.len();
+    let mut kern = vec![0f32; n * k * ks];
+    activate_and_mix_body(isa, mix, b, w, n, &mut kern);
+    for (v, &wr) in kern.chunks_exact_mut(ks).zip(w) {
+        for e in v {
+            *e = silu(*e) * wr;
+        }
+    }
+    // Channel-outer, so each output row accumulates in registers over the k neighbours.
+    let mut xs = vec![0f32; k * cin];
+    for (i, out) in agg.chunks_exact_mut(cin * ks).enumerate() {
+        for (j, xj) in xs.chunks_exact_mut(cin).enumerate() {
+            xj.copy_from_slice(&x[c.idx[i * k + j] as usize * cin..][..cin]);
+        }
+        let ki = &kern[i * k * ks..(i + 1) * k * ks];
+        if ks == 16 {
+            for (ch, oc) in out.chunks_exact_mut(16).enumerate() {
+                let mut acc = [0f32; 16];
+                for (j, kr) in ki.chunks_exact(16).enumerate() {
+                    let xv = xs[j * cin + ch];
+                    for (a, &kv) in acc.iter_mut().zip(kr) {
+                        *a += xv * kv;
+                    }
+                }
+                oc.copy_from_slice(&acc);
+            }
+        } else {
+            for (ch, oc) in out.chunks_exact_mut(ks).enumerate() {
+                for (j, kr) in ki.chunks_exact(ks).enumerate() {
+                    let xv = xs[j * cin + ch];
+                    for (o, &kv) in oc.iter_mut().zip(kr) {
+                        *o += xv * kv;
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// `y = x·W + b` over `rows` rows, parallel over row chunks.
+fn dense_par(isa: Isa, d: &Dense, x: &[f32], rows: usize) -> Vec<f32> {
+    let (k, n) = d.dims();
+    let mut y = vec![0f32; rows * n];
+    y.par_chunks_mut(CHUNK * n).zip(x[..rows * k].par_chunks(CHUNK * k)).for_each(|(yc, xc)| isa.dense(d, xc, xc.len() / k, false, yc));
+    y
+}
+
+fn relu_in_place(v: &mut [f32]) {
+    for x in v {
+        *x = x.max(0.0);
+    }
+}
+
+/// Bottleneck residual block (reference §1.2).
+struct Res {
+    cv0: Dense,
+    conv: Conv,
+    cv2: Dense,
+    short: Option<Dense>,
+}
+
+impl Res {
+    fn new(r: &ResBlock) -> Res {
+        Res {
+            cv0: Dense::from_linear(&r.cv0, Some(&r.bn0)),
+            conv: Conv::new(&r.conv, &r.bn1),
+            cv2: Dense::from_linear(&r.cv2, Some(&r.bn2)),
+            short: r.shortcut.as_ref().map(|l| Dense::from_linear(l, r.bn_short.as_ref())),
+        }
+    }
+
+    fn forward(&self, isa: Isa, x: &[f32], src: &[[f32; 3]], support: &[[f32; 3]], idx: &[u32], k: usize, downsample: bool) -> Vec<f32> {
+        let nsrc = src.len();
+        let mut h = dense_par(isa, &self.cv0, x, nsrc);
+        relu_in_place(&mut h);
+        let mut h = self.conv.forward(isa, &h, src, support, idx, k);
+        relu_in_place(&mut h);
+        let mut out = dense_par(isa, &self.cv2, &h, support.len());
+        let cout = self.cv2.dims().1;
+        let s = match &self.short {
+            Some(d) => dense_par(isa, d, x, nsrc),
+            None => x.to_vec(),
+        };
+        if downsample {
+            for (i, o) in out.chunks_exact_mut(cout).enumerate() {
+                let mut mx = vec![f32::NEG_INFINITY; cout];
+                for j in 0..k {
+                    let r = &s[idx[i * k + j] as usize * cout..][..cout];
+                    for (m, &v) in mx.iter_mut().zip(r) {
+                        *m = m.max(v);
+                    }
+                }
+                for (v, m) in o.iter_mut().zip(mx) {
+                    *v = (*v + m).max(0.0);
+                }
+            }
+        } else {
+            for (v, sv) in out.iter_mut().zip(&s) {
+                *v = (*v + sv).max(0.0);
+            }
+        }
+        out
+    }
+}
+
+/// The encoder's weights, folded for CPU inference.
+pub struct FusedEncoder {
+    latent: usize,
+    cv0: Conv,
+    res_same0: Res,
+    res_down: Vec<Res>,
+    res_same: Vec<Res>,
+    cv5: Dense,
+    up: Vec<Dense>,
+    fcout: Dense,
+    portable: bool,
+}
+
+impl FusedEncoder {
+    /// Copies and folds the encoder of `net` (inference statistics).
+    pub fn new(net: &PpsurfNet, cfg: &NetConfig) -> FusedEncoder {
+        let net = net.clone().valid();
+        let e: &Encoder = &net.encoder;
+        FusedEncoder {
+            latent: cfg.latent,
+            cv0: Conv::new(&e.cv0, &e.bn0),
+            res_same0: Res::new(&e.res_same0),
+            res_down: e.res_down.iter().map(Res::new).collect(),
+            res_same: e.res_same.iter().map(Res::new).collect(),
+            cv5: Dense::from_linear(&e.cv5, Some(&e.bn5)),
+            up: e.up.iter().zip(&e.up_bn).map(|(l, b)| Dense::from_linear(l, Some(b))).collect(),
+            fcout: Dense::from_linear(&e.fcout, None),
+            portable: false,
+        }
+    }
+
+    /// Uses the portable kernels (tests compare them with the SIMD ones).
+    pub fn force_portable(&mut self, portable: bool) {
+        self.portable = portable;
+    }
+
+    /// Latents `[N0 × latent]` of one prepared input (the rows follow level 0's order).
+    pub fn forward(&self, prep: &EncoderPrep) -> Vec<f32> {
+        let isa = if self.portable { Isa::Portable } else { Isa::detect() };
+        let lv = &prep.levels;
+        let k = |l: usize| prep.same[l].len() / lv[l].len().max(1);
+        let p0 = &lv[0];
+        let ones = vec![1f32; p0.len() * 3];
+        let mut x0 = self.cv0.forward(isa, &ones, p0, p0, &prep.same[0], k(0));
+        relu_in_place(&mut x0);
+        let mut skips = vec![self.res_same0.forward(isa, &x0, p0, p0, &prep.same[0], k(0), false)];
+        for l in 1..lv.len() {
+            let kd = prep.down[l - 1].len() / lv[l].len().max(1);
+            let x = self.res_down[l - 1].forward(isa, &skips[l - 1], &lv[l - 1], &lv[l], &prep.down[l - 1], kd, true);
+            let x = self.res_same[l - 1].forward(isa, &x, &lv[l], &lv[l], &prep.same[l], k(l), false);
+            skips.push(x);
+        }
+        let top = skips.pop().expect("levels >= 1");
+        let ct = self.cv5.dims().1;
+        let nt = top.len() / ct;
+        let mut gmax = vec![f32::NEG_INFINITY; ct];
+        for row in top.chunks_exact(ct) {
+            for (g, &v) in gmax.iter_mut().zip(row) {
+                *g = g.max(v);
+            }
+        }
+        let cat: Vec<f32> = top.chunks_exact(ct).flat_map(|r| r.iter().chain(&gmax).copied()).collect();
+        let mut x = dense_par(isa, &self.cv5, &cat, nt);
+        relu_in_place(&mut x);
+        for (step, l) in (0..lv.len() - 1).rev().enumerate() {
+            let c = x.len() / lv[l + 1].len().max(1);
+            let skip = &skips[l];
+            let cs = skip.len() / lv[l].len().max(1);
+            let up = &prep.up[l];
+            let cat: Vec<f32> = (0..lv[l].len())
+                .flat_map(|i| x[up[i] as usize * c..(up[i] as usize + 1) * c].iter().chain(&skip[i * cs..(i + 1) * cs]).copied())
+                .collect();
+            x = dense_par(isa, &self.up[step], &cat, lv[l].len());
+            relu_in_place(&mut x);
+        }
+        let out = dense_par(isa, &self.fcout, &x, p0.len());
+        debug_assert_eq!(out.len(), p0.len() * self.latent);
+        out
+    }
+}
