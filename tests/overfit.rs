@@ -175,19 +175,21 @@ fn run(r: Recipe) -> f32 {
     engine_acc.unwrap_or(acc)
 }
 
-/// 00010074: the shape the both-branch test trains on (0.914–0.918 over three seeds; every
-/// abc_minimal shape under the same recipe is in BENCHMARKS.md).
+/// 00010074: the shape the both-branch test trains on (0.909–0.927 over seeds). Under the same
+/// recipe it is the one abc_minimal shape of ten at ≥ 0.90 (the others 0.71–0.895; all in
+/// BENCHMARKS.md), so this shows both branches learning together on one shape, not that every
+/// shape is learnable from 1000 queries in two minutes.
 const SHAPE: &str = "00010074_493cf58028d24a5b97528c11_trimesh_004";
 /// 00010009: the first abc_minimal shape, used by the experiments without augmentation.
 const SHAPE_0: &str = "00010009_d97409455fa543b3a224250f_trimesh_000";
 
-/// The acceptance: the cpu profile, both branches, 150 steps under random rotations,
-/// reaches ≥ 90 % on the 1000 held-out GT queries of one shape (about 2 min on 2 cores). Without
-/// the rotations the local branch memorises the 1000 training patches (train 1.0, held-out
-/// ≈ 0.6; see `without_augmentation_the_local_branch_memorises`).
+/// The acceptance: the cpu profile, both branches, 120 steps under random rotations,
+/// reaches ≥ 90 % on the 1000 held-out GT queries of one shape (112 s on 2 cores in the test
+/// profile). Without the rotations the local branch memorises the 1000 training patches
+/// (train 1.0, held-out ≈ 0.6; see `without_augmentation_the_local_branch_memorises`).
 #[test]
 fn small_profile_overfits_one_shape() {
-    let acc = run(Recipe { branches: Branches::Both, shape: SHAPE, steps: 150, subsample: 1000, lr: 3e-3, augment: true });
+    let acc = run(Recipe { branches: Branches::Both, shape: SHAPE, steps: 120, subsample: 1000, lr: 3e-3, augment: true });
     assert!(acc >= 0.90, "held-out accuracy {acc}");
 }
 
