@@ -192,6 +192,11 @@ pub struct TrainConfig {
     pub output: String,
     /// Most scans per generated object (the fewest is 5).
     pub scans_max: usize,
+    /// Fraction of the generated samples that are tile crops (`synth::generate_with`).
+    pub crop_fraction: f64,
+    /// Weights to start from when the checkpoint directory is empty ("" = random init): a
+    /// fine-tuning run.
+    pub init_from: String,
 }
 
 impl Default for TrainConfig {
@@ -209,6 +214,8 @@ impl Default for TrainConfig {
             validation_dir: String::new(),
             output: "models/default.ppsw".into(),
             scans_max: 30,
+            crop_fraction: 0.0,
+            init_from: String::new(),
         }
     }
 }

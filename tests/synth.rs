@@ -2,7 +2,7 @@
 //! with the solid, queries half uniform and half near the surface.
 
 use ppsurf_stream::synth::scanner::ScanConfig;
-use ppsurf_stream::synth::{NEAR_BAND, generate};
+use ppsurf_stream::synth::{NEAR_BAND, generate, generate_with};
 
 /// Near-surface queries lie within the band of the surface: their labels flip under a small
 /// move along some axis far more often than uniform ones.
@@ -46,4 +46,36 @@ fn synth_command_writes_the_same_bytes_twice() {
     }
     let q = std::fs::read_to_string(a.join("sample_000000_queries.txt")).unwrap();
     assert_eq!(q.lines().count(), 100);
+}
+
+/// Tile crops: the cloud is cut to a box plus a halo and the queries lie in the box; a fraction
+/// of 0 leaves the whole-object stream untouched.
+#[test]
+fn crops_cut_the_cloud_and_keep_queries_in_the_box() {
+    let cfg = ScanConfig { scans: (3, 5), ..ScanConfig::default() };
+    let mut cropped = 0;
+    for index in 0..8u64 {
+        let whole = generate(7, index, &cfg, 400);
+        assert_eq!(generate_with(7, index, &cfg, 400, 0.0).sample.points, whole.sample.points, "index {index}");
+        let c = generate_with(7, index, &cfg, 400, 1.0);
+        assert_eq!(c.sample.queries.len(), 400);
+        if c.sample.points.len() == whole.sample.points.len() {
+            continue; // the crop missed the surface: the whole object was kept
+        }
+        cropped += 1;
+        assert!(c.sample.points.len() < whole.sample.points.len());
+        // Rotation keeps distances: the query box (half-size ≤ 0.4) is centred where the
+        // queries' extent is, and the kept points lie within the box plus the 0.1 halo.
+        let q = &c.sample.queries;
+        let centre: [f32; 3] = std::array::from_fn(|a| {
+            let (lo, hi) = q.iter().fold((f32::MAX, f32::MIN), |(l, h), p| (l.min(p[a]), h.max(p[a])));
+            0.5 * (lo + hi)
+        });
+        let dist = |p: &[f32; 3]| ((p[0] - centre[0]).powi(2) + (p[1] - centre[1]).powi(2) + (p[2] - centre[2]).powi(2)).sqrt();
+        let qmax = q.iter().map(dist).fold(0f32, f32::max);
+        let pmax = c.sample.points.iter().map(dist).fold(0f32, f32::max);
+        assert!(qmax <= 0.4 * 3f32.sqrt() + 0.05, "index {index}: query radius {qmax}");
+        assert!(pmax <= 0.5 * 3f32.sqrt() + 0.1, "index {index}: point radius {pmax}");
+    }
+    assert!(cropped >= 4, "only {cropped} of 8 samples were cropped");
 }

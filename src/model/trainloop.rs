@@ -16,7 +16,7 @@ use super::train::Trainer;
 use super::weights::{self, WeightsHeader};
 use crate::config::TrainConfig;
 use crate::error::{ConfigError, Error, ModelError};
-use crate::synth::{generate, scanner::ScanConfig};
+use crate::synth::{generate_with, scanner::ScanConfig};
 
 /// Progress stored with each checkpoint.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -178,6 +178,12 @@ pub fn run(cfg: &TrainConfig, max_steps_this_run: Option<u64>) -> Result<Option<
             atomic_write(&p.log, kept.as_bytes())?;
         }
     }
+    if start == 0 && !cfg.init_from.is_empty() {
+        let path = Path::new(&cfg.init_from);
+        let (model, _) = weights::load(path, Some(&net), &trainer.device)?;
+        trainer.model = model;
+        tracing::info!("starting from the weights of {}", path.display());
+    }
     let val_dir =
         if cfg.validation_dir.is_empty() { PathBuf::from("../shared/data/abc_minimal") } else { PathBuf::from(&cfg.validation_dir) };
     let validation =
@@ -190,7 +196,8 @@ pub fn run(cfg: &TrainConfig, max_steps_this_run: Option<u64>) -> Result<Option<
     let mut log = std::fs::OpenOptions::new().create(true).append(true).open(&p.log).map_err(|e| io_err(&p.log, e))?;
     for step in start..end {
         let ids: Vec<u64> = (0..cfg.batch_shapes as u64).map(|i| step * cfg.batch_shapes as u64 + i).collect();
-        let samples: Vec<Sample> = ids.par_iter().map(|&i| generate(cfg.seed, i, &scan, cfg.queries_per_shape).sample).collect();
+        let samples: Vec<Sample> =
+            ids.par_iter().map(|&i| generate_with(cfg.seed, i, &scan, cfg.queries_per_shape, cfg.crop_fraction).sample).collect();
         let seeds: Vec<u64> = ids.iter().map(|&i| mix_seed(cfg.seed ^ 0x5eed, i)).collect();
         // Dropout draws from burn's generator: reseed per step so a resumed run repeats it.
         trainer.device.seed(mix_seed(cfg.seed, step));

@@ -36,6 +36,19 @@ impl Normalised<'_> {
 
 /// The sample for `index` of a run with `seed` (depends on nothing else).
 pub fn generate(seed: u64, index: u64, scan_cfg: &ScanConfig, num_queries: usize) -> Generated {
+    generate_with(seed, index, scan_cfg, num_queries, 0.0)
+}
+
+/// Tile crops (what a tile of the pipeline sees): the query box's half-size range, and the
+/// halo of points kept around it — all in the normalised frame (object = unit cube).
+const CROP_HALF: (f64, f64) = (0.15, 0.4);
+const CROP_HALO: f64 = 0.1;
+
+/// Like [`generate`], but with probability `crop_fraction` the sample is a tile crop: the cloud
+/// is cut to a random axis-aligned box plus a halo and the queries lie inside the box, in the
+/// same frame and scale (the pipeline keeps one scale and only recentres; the network is
+/// translation-invariant). The whole-object stream is unchanged when `crop_fraction` is 0.
+pub fn generate_with(seed: u64, index: u64, scan_cfg: &ScanConfig, num_queries: usize, crop_fraction: f64) -> Generated {
     let mut rng = Rng(mix_seed(seed, index));
     let mut solid = random_shape(&mut rng);
     let (mut noisy, mut clean) = scan(&solid, 0.9, scan_cfg, &mut rng);
@@ -59,14 +72,35 @@ pub fn generate(seed: u64, index: u64, scan_cfg: &ScanConfig, num_queries: usize
     let scale = (0..3).map(|a| hi[a] - lo[a]).fold(1e-9, f64::max);
     let ns = Normalised { inner: &solid, centre, scale };
     let to_model = |p: &[f64; 3]| [0, 1, 2].map(|a| ((p[a] - centre[a]) / scale) as f32);
-    let points: Vec<[f32; 3]> = noisy.iter().map(to_model).collect();
-    // Queries: half uniform in the cube, half within ±NEAR_BAND of the surface.
+    let mut points: Vec<[f32; 3]> = noisy.iter().map(to_model).collect();
+    let mut clean_m: Vec<[f64; 3]> = clean.iter().map(|p| [0, 1, 2].map(|a| (p[a] - centre[a]) / scale)).collect();
+    // Query box: the unit cube, or a crop of it.
+    let (mut qlo, mut qhi) = ([-0.5; 3], [0.5; 3]);
+    let mut cropped = false;
+    if crop_fraction > 0.0 && rng.f64() < crop_fraction {
+        let half = CROP_HALF.0 + rng.f64() * (CROP_HALF.1 - CROP_HALF.0);
+        let c: [f64; 3] = std::array::from_fn(|_| (rng.f64() - 0.5) * 0.7);
+        let (blo, bhi) = (c.map(|v| v - half), c.map(|v| v + half));
+        let inside = |p: [f64; 3], m: f64| (0..3).all(|a| p[a] >= blo[a] - m && p[a] <= bhi[a] + m);
+        let kept: Vec<[f32; 3]> = points.iter().copied().filter(|p| inside(p.map(f64::from), CROP_HALO)).collect();
+        let hits: Vec<[f64; 3]> = clean_m.iter().copied().filter(|&p| inside(p, 0.0)).collect();
+        // A crop that misses the surface teaches nothing: keep the whole object then.
+        if kept.len() >= 200 && hits.len() >= 50 {
+            points = kept;
+            clean_m = hits;
+            (qlo, qhi) = (blo, bhi);
+            cropped = true;
+        }
+    }
+    // Whole objects keep near-surface queries that poke out of the cube (as before crops).
+    let in_box = |p: [f64; 3]| !cropped || (0..3).all(|a| p[a] >= qlo[a] && p[a] <= qhi[a]);
+    let uniform = |rng: &mut Rng| -> [f64; 3] { std::array::from_fn(|a| qlo[a] + rng.f64() * (qhi[a] - qlo[a])) };
+    // Queries: half uniform in the box, half within ±NEAR_BAND of the surface.
     let mut queries = Vec::with_capacity(num_queries);
     let half = num_queries / 2;
     for _ in 0..half {
-        queries.push([rng.f64() - 0.5, rng.f64() - 0.5, rng.f64() - 0.5]);
+        queries.push(uniform(&mut rng));
     }
-    let clean_m: Vec<[f64; 3]> = clean.iter().map(|p| [0, 1, 2].map(|a| (p[a] - centre[a]) / scale)).collect();
     let mut tries = 0;
     while queries.len() < num_queries && tries < 50 * num_queries {
         tries += 1;
@@ -83,10 +117,13 @@ pub fn generate(seed: u64, index: u64, scan_cfg: &ScanConfig, num_queries: usize
         }
         let n = normal(&ns, p);
         let off = (2.0 * rng.f64() - 1.0) * NEAR_BAND;
-        queries.push([p[0] + off * n[0], p[1] + off * n[1], p[2] + off * n[2]]);
+        let q = [p[0] + off * n[0], p[1] + off * n[1], p[2] + off * n[2]];
+        if in_box(q) {
+            queries.push(q);
+        }
     }
     while queries.len() < num_queries {
-        queries.push([rng.f64() - 0.5, rng.f64() - 0.5, rng.f64() - 0.5]);
+        queries.push(uniform(&mut rng));
     }
     let labels = queries.iter().map(|&q| u8::from(ns.sdf(q) < 0.0)).collect();
     // One random rotation for cloud, queries (and so patches) alike.
