@@ -231,9 +231,9 @@ impl TileField for Learned {
     }
 
     fn core_secs_per_point(&self) -> f64 {
-        // cpu profile, 10 TTA rounds: ~850 input points/s on 2 cores (BENCHMARKS.md, README
-        // sample), scaled by the TTA rounds that dominate.
-        2.4e-3 * (self.tta_rounds.max(1) as f64 / 10.0).max(0.3)
+        // cpu profile, 10 TTA rounds, fused kernels: 36.2 s of tile busy time for the README
+        // sample's 78,448 points (BENCHMARKS.md), scaled by the TTA rounds that dominate.
+        4.6e-4 * (self.tta_rounds.max(1) as f64 / 10.0).max(0.4)
     }
 }
 
