@@ -32,7 +32,8 @@ fn exp_fast(x: f32) -> f32 {
     let n = (t + MAGIC) - MAGIC;
     let f = t - n;
     let p = 1.0
-        + f * (0.693_147_2 + f * (0.240_226_5 + f * (0.055_504_11 + f * (0.009_618_129 + f * (0.001_333_355_8 + f * 0.000_154_035_3)))));
+        + f * (std::f32::consts::LN_2
+            + f * (0.240_226_5 + f * (0.055_504_11 + f * (0.009_618_129 + f * (0.001_333_355_8 + f * 0.000_154_035_3)))));
     p * f32::from_bits(((n as i32 + 127) << 23) as u32)
 }
 
@@ -136,7 +137,8 @@ impl Conv {
 
     /// `x`: `[Nsrc × cin]` at `src`; `idx`: `[M·k]` rows of `src` around each `support` point
     /// → `[M × cout]` (batch norm applied, no activation).
-    fn forward(&self, isa: Isa, x: &[f32], src: &[[f32; 3]], support: &[[f32; 3]], idx: &[u32], k: usize) -> Vec<f32> {
+    fn forward(&self, isa: Isa, x: &[f32], nb: &Nbhd<'_>) -> Vec<f32> {
+        let Nbhd { src, support, idx, k } = *nb;
         let (ks, cin, m) = (self.ks, self.cin, support.len());
         assert_eq!(idx.len(), m * k, "neighbour rows");
         let rows = m * k;
@@ -150,7 +152,7 @@ impl Conv {
             .map(|(ci, (ac, wc))| {
                 let m0 = ci * CHUNK;
                 let n = wc.len() / k;
-                let c = Chunk { src, support: &support[m0..m0 + n], idx: &idx[m0 * k..(m0 + n) * k], k };
+                let c = Nbhd { src, support: &support[m0..m0 + n], idx: &idx[m0 * k..(m0 + n) * k], k };
                 offsets_weights(isa, self, &c, wc, ac)
             })
             .collect();
@@ -176,7 +178,7 @@ impl Conv {
                 let m0 = ci * CHUNK;
                 let n = wc.len() / k;
                 let mix = Mix { k, ks, scale: &sc2, shift: &sh2, wa: &self.fc3_a, wg: &self.fc3_g };
-                let c = Chunk { src, support: &support[m0..m0 + n], idx: &idx[m0 * k..(m0 + n) * k], k };
+                let c = Nbhd { src, support: &support[m0..m0 + n], idx: &idx[m0 * k..(m0 + n) * k], k };
                 kernel_and_aggregate(isa, &mix, &c, bc, wc, x, cin, gc);
             },
         );
@@ -184,8 +186,9 @@ impl Conv {
     }
 }
 
-/// The support points of one parallel chunk and their neighbour rows.
-struct Chunk<'a> {
+/// Support points, their neighbour rows (`k` per point) and the source points the rows index.
+#[derive(Clone, Copy)]
+struct Nbhd<'a> {
     src: &'a [[f32; 3]],
     support: &'a [[f32; 3]],
     idx: &'a [u32],
@@ -235,16 +238,16 @@ macro_rules! dispatched {
 }
 
 dispatched!(offsets_weights, offsets_weights_body, offsets_weights_avx512, offsets_weights_avx2,
-    (conv: &Conv, c: &Chunk<'_>, wc: &mut [f32], ac: &mut [f32]) -> Vec<f64>);
+    (conv: &Conv, c: &Nbhd<'_>, wc: &mut [f32], ac: &mut [f32]) -> Vec<f64>);
 dispatched!(activate_and_mix, activate_and_mix_body, activate_and_mix_avx512, activate_and_mix_avx2,
     (mix: &Mix<'_>, a: &mut [f32], w: &[f32], n: usize, out: &mut [f32]) -> ());
 dispatched!(kernel_and_aggregate, kernel_and_aggregate_body, kernel_and_aggregate_avx512, kernel_and_aggregate_avx2,
-    (mix: &Mix<'_>, c: &Chunk<'_>, b: &mut [f32], w: &[f32], x: &[f32], cin: usize, agg: &mut [f32]) -> ());
+    (mix: &Mix<'_>, c: &Nbhd<'_>, b: &mut [f32], w: &[f32], x: &[f32], cin: usize, agg: &mut [f32]) -> ());
 
 /// Normalised offsets and distance weights of a chunk's neighbour rows, then `fc1`; returns
 /// the chunk's moments of the `fc1` output.
 #[inline(always)]
-fn offsets_weights_body(isa: Isa, conv: &Conv, c: &Chunk<'_>, wc: &mut [f32], ac: &mut [f32]) -> Vec<f64> {
+fn offsets_weights_body(isa: Isa, conv: &Conv, c: &Nbhd<'_>, wc: &mut [f32], ac: &mut [f32]) -> Vec<f64> {
     let k = c.k;
     let n = c.support.len();
     let mut local = vec![0f32; n * k * 3];
@@ -305,7 +308,7 @@ fn activate_and_mix_body(isa: Isa, mix: &Mix<'_>, a: &mut [f32], w: &[f32], n: u
 /// `kern = silu(mix(b))·w`, then `agg_i[c·ks + s] = Σ_j x[idx_ij][c] · kern_ij[s]`.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn kernel_and_aggregate_body(isa: Isa, mix: &Mix<'_>, c: &Chunk<'_>, b: &mut [f32], w: &[f32], x: &[f32], cin: usize, agg: &mut [f32]) {
+fn kernel_and_aggregate_body(isa: Isa, mix: &Mix<'_>, c: &Nbhd<'_>, b: &mut [f32], w: &[f32], x: &[f32], cin: usize, agg: &mut [f32]) {
     let (k, ks) = (mix.k, mix.ks);
     let n = c.support.len();
     let mut kern = vec![0f32; n * k * ks];
@@ -378,11 +381,12 @@ impl Res {
         }
     }
 
-    fn forward(&self, isa: Isa, x: &[f32], src: &[[f32; 3]], support: &[[f32; 3]], idx: &[u32], k: usize, downsample: bool) -> Vec<f32> {
+    fn forward(&self, isa: Isa, x: &[f32], nb: &Nbhd<'_>, downsample: bool) -> Vec<f32> {
+        let Nbhd { src, support, idx, k } = *nb;
         let nsrc = src.len();
         let mut h = dense_par(isa, &self.cv0, x, nsrc);
         relu_in_place(&mut h);
-        let mut h = self.conv.forward(isa, &h, src, support, idx, k);
+        let mut h = self.conv.forward(isa, &h, nb);
         relu_in_place(&mut h);
         let mut out = dense_par(isa, &self.cv2, &h, support.len());
         let cout = self.cv2.dims().1;
@@ -455,13 +459,15 @@ impl FusedEncoder {
         let k = |l: usize| prep.same[l].len() / lv[l].len().max(1);
         let p0 = &lv[0];
         let ones = vec![1f32; p0.len() * 3];
-        let mut x0 = self.cv0.forward(isa, &ones, p0, p0, &prep.same[0], k(0));
+        let same = |l: usize| Nbhd { src: &lv[l], support: &lv[l], idx: &prep.same[l], k: k(l) };
+        let mut x0 = self.cv0.forward(isa, &ones, &same(0));
         relu_in_place(&mut x0);
-        let mut skips = vec![self.res_same0.forward(isa, &x0, p0, p0, &prep.same[0], k(0), false)];
+        let mut skips = vec![self.res_same0.forward(isa, &x0, &same(0), false)];
         for l in 1..lv.len() {
             let kd = prep.down[l - 1].len() / lv[l].len().max(1);
-            let x = self.res_down[l - 1].forward(isa, &skips[l - 1], &lv[l - 1], &lv[l], &prep.down[l - 1], kd, true);
-            let x = self.res_same[l - 1].forward(isa, &x, &lv[l], &lv[l], &prep.same[l], k(l), false);
+            let down = Nbhd { src: &lv[l - 1], support: &lv[l], idx: &prep.down[l - 1], k: kd };
+            let x = self.res_down[l - 1].forward(isa, &skips[l - 1], &down, true);
+            let x = self.res_same[l - 1].forward(isa, &x, &same(l), false);
             skips.push(x);
         }
         let top = skips.pop().expect("levels >= 1");
