@@ -26,6 +26,23 @@ fn queries(n: usize, seed: u64) -> Vec<[f32; 3]> {
     (0..n).map(|_| [(r.f64() - 0.5) as f32, (r.f64() - 0.5) as f32, (r.f64() - 0.5) as f32]).collect()
 }
 
+/// Asserts that the fused values (SIMD where the CPU has it, and portable) equal burn's within
+/// `rel · (|v| + spread)`: rounding differs (folded layers, summation order), a wrong fold is far
+/// larger. Returns the worst SIMD difference.
+fn assert_close(fused: &[f32], portable: &[f32], reference: &[f32], rel: f32, what: &str) -> f32 {
+    let spread = reference.iter().fold(0f32, |m, v| m.max(v.abs()));
+    assert!(spread > 1e-3, "{what}: reference is flat ({spread}); the comparison would be empty");
+    let mut worst = 0f32;
+    for (i, ((f, p), r)) in fused.iter().zip(portable).zip(reference).enumerate() {
+        let tol = rel * (r.abs() + spread);
+        assert!((f - r).abs() <= tol, "{what} {i}: fused {f} vs burn {r} (spread {spread})");
+        assert!((p - r).abs() <= tol, "{what} {i}: portable {p} vs burn {r}");
+        worst = worst.max((f - r).abs());
+    }
+    eprintln!("{what}: worst |fused − burn| {worst:.3e}, spread {spread:.3e}");
+    worst
+}
+
 /// Compares fused (SIMD where the CPU has it, and portable) with the burn reference.
 fn compare(engine: &mut Engine, qs: &[[f32; 3]], what: &str) {
     let (mut fused, mut portable, mut reference) = (Vec::new(), Vec::new(), Vec::new());
@@ -36,17 +53,7 @@ fn compare(engine: &mut Engine, qs: &[[f32; 3]], what: &str) {
     engine.fused_mut().force_portable(false);
     assert_eq!(fused.len(), qs.len());
     assert_eq!(portable.len(), qs.len());
-    let spread = reference.iter().fold(0f32, |m, v| m.max(v.abs()));
-    assert!(spread > 1e-3, "{what}: reference field is flat ({spread}); the comparison would be empty");
-    let mut worst = 0f32;
-    for (i, ((f, p), r)) in fused.iter().zip(&portable).zip(&reference).enumerate() {
-        // Rounding differs (folded layers, summation order); a wrong fold is far larger.
-        let tol = 1e-5 * (r.abs() + spread);
-        assert!((f - r).abs() <= tol, "{what}: query {i}: fused {f} vs burn {r}");
-        assert!((p - r).abs() <= tol, "{what}: query {i}: portable {p} vs burn {r}");
-        worst = worst.max((f - r).abs());
-    }
-    eprintln!("{what}: worst |fused − burn| {worst:.3e}, field spread {spread:.3e}");
+    let worst = assert_close(&fused, &portable, &reference, 1e-5, &format!("{what}: query"));
     // Same sign wherever the reference is clearly away from the surface.
     let flips = fused.iter().zip(&reference).filter(|(f, r)| r.abs() > 1e-2 && f.signum() != r.signum()).count();
     assert_eq!(flips, 0, "{what}: inside/outside flips (worst difference {worst})");
@@ -94,7 +101,7 @@ fn fused_output_is_independent_of_the_batch_split() {
     assert_eq!(a, b);
 }
 
-/// The fused encoder against burn's on one prepared input; returns the worst difference.
+/// The fused encoder against burn's on one prepared input.
 fn compare_encoder(net: &PpsurfNet, cfg: &NetConfig, n: usize, what: &str) {
     use ppsurf_stream::model::batch::{encoder_batch, prepare_encoder};
     use ppsurf_stream::model::fused_encoder::FusedEncoder;
@@ -108,16 +115,7 @@ fn compare_encoder(net: &PpsurfNet, cfg: &NetConfig, n: usize, what: &str) {
     fe.force_portable(true);
     let portable = fe.forward(&prep);
     assert_eq!(fused.len(), reference.len(), "{what}: latent shape");
-    let spread = reference.iter().fold(0f32, |m, v| m.max(v.abs()));
-    assert!(spread > 1e-3, "{what}: reference latents are flat ({spread})");
-    let mut worst = 0f32;
-    for (i, ((f, p), r)) in fused.iter().zip(&portable).zip(&reference).enumerate() {
-        let tol = 3e-5 * (r.abs() + spread);
-        assert!((f - r).abs() <= tol, "{what}: latent {i}: fused {f} vs burn {r} (spread {spread})");
-        assert!((p - r).abs() <= tol, "{what}: latent {i}: portable {p} vs burn {r}");
-        worst = worst.max((f - r).abs());
-    }
-    eprintln!("{what}: encoder worst |fused − burn| {worst:.3e}, latent spread {spread:.3e}");
+    assert_close(&fused, &portable, &reference, 3e-5, &format!("{what}: encoder latent"));
 }
 
 #[test]

@@ -131,12 +131,14 @@ fn run(r: Recipe) -> f32 {
     let start = std::time::Instant::now();
     let mut last = None;
     let mut aug = Rng(17 + seed);
+    let copies = if augment { batch } else { 1 };
+    let z_only = std::env::var_os("OVERFIT_ZROT").is_some();
     for step in 0..steps {
         let lr = if step < steps * 3 / 4 { lr0 } else { lr0 / 10.0 };
-        let batch: Vec<Sample> = (0..if augment { batch } else { 1 })
+        let batch: Vec<Sample> = (0..copies)
             .map(|_| {
                 if augment {
-                    let r = if std::env::var_os("OVERFIT_ZROT").is_some() { z_rotation(&mut aug) } else { rotation(&mut aug) };
+                    let r = if z_only { z_rotation(&mut aug) } else { rotation(&mut aug) };
                     Sample {
                         points: train.points.iter().map(|&p| rotate(&r, p)).collect(),
                         queries: train.queries.iter().map(|&p| rotate(&r, p)).collect(),

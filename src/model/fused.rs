@@ -21,7 +21,8 @@ use super::net::{NetConfig, PpsurfNet};
 /// Columns per kernel block: one AVX-512 register, two AVX2 registers.
 const NC: usize = 16;
 
-fn vec1(t: Tensor<1>) -> Vec<f32> {
+/// A 1-D burn tensor as `f32`s (also what the fused encoder copies its scalars with).
+pub(crate) fn vec1(t: Tensor<1>) -> Vec<f32> {
     t.into_data().convert::<f32>().try_to_vec::<f32>().unwrap_or_default()
 }
 
@@ -53,9 +54,14 @@ impl Dense {
     /// `y = x·W + b` for `rows` rows of `x` (`[rows, k]` row-major) with the kernels the query
     /// path uses, parallel over 64-row chunks: what `bench_model` compares with burn's matmul.
     pub fn forward(&self, x: &[f32], rows: usize, y: &mut [f32]) {
+        self.forward_with(Isa::detect(), x, rows, y);
+    }
+
+    /// [`Dense::forward`] with the kernels of `isa` (the fused encoder passes its own, so that
+    /// tests can force the portable ones).
+    pub(crate) fn forward_with(&self, isa: Isa, x: &[f32], rows: usize, y: &mut [f32]) {
         let (k, n) = (self.k, self.n);
         assert!(x.len() >= rows * k && y.len() >= rows * n, "dense buffers");
-        let isa = Isa::detect();
         y[..rows * n].par_chunks_mut(64 * n).zip(x[..rows * k].par_chunks(64 * k)).for_each(|(yc, xc)| {
             isa.dense(self, xc, xc.len() / k, false, yc);
         });

@@ -1,7 +1,8 @@
 //! Fused CPU inference of the FKAConv U-Net encoder: the weights copied out of burn once, batch
 //! norms folded into the layers before them, and each point convolution run as three passes
 //! over its `[M·K]` neighbour rows (the two instance norms need whole-layer statistics) with the
-//! query path's multiply-add kernels — instead of ~40 burn ops on `[M, K, 16]` tensors per conv.
+//! query path's multiply-add kernels, instead of dozens of burn ops on `[M, K, 16]` tensors per
+//! conv.
 //!
 //! Exact rewrites (equal up to rounding): folded inference batch norms; `fc2`/`fc3` act on
 //! `cat(a, max_j a)`, so each is split into the part on `a` (per neighbour row) and the part on
@@ -12,15 +13,11 @@ use burn::module::Module;
 use rayon::prelude::*;
 
 use super::batch::EncoderPrep;
-use super::fused::{Dense, Isa};
+use super::fused::{Dense, Isa, vec1};
 use super::net::{Encoder, FkaConv, InstanceNorm, NetConfig, PpsurfNet, ResBlock};
 
 /// Support points per parallel chunk.
 const CHUNK: usize = 64;
-
-fn vec1(t: burn::tensor::Tensor<1>) -> Vec<f32> {
-    t.into_data().convert::<f32>().try_to_vec::<f32>().unwrap_or_default()
-}
 
 /// `eˣ` to ~2e-7 relative error without a libm call, so that loops over it vectorise:
 /// `2ⁿ·2ᶠ` with `n` rounded by the 1.5·2²³ trick and a degree-6 Taylor polynomial of `2ᶠ` on
@@ -351,9 +348,8 @@ fn kernel_and_aggregate_body(isa: Isa, mix: &Mix<'_>, c: &Nbhd<'_>, b: &mut [f32
 
 /// `y = x·W + b` over `rows` rows, parallel over row chunks.
 fn dense_par(isa: Isa, d: &Dense, x: &[f32], rows: usize) -> Vec<f32> {
-    let (k, n) = d.dims();
-    let mut y = vec![0f32; rows * n];
-    y.par_chunks_mut(CHUNK * n).zip(x[..rows * k].par_chunks(CHUNK * k)).for_each(|(yc, xc)| isa.dense(d, xc, xc.len() / k, false, yc));
+    let mut y = vec![0f32; rows * d.dims().1];
+    d.forward_with(isa, x, rows, &mut y);
     y
 }
 
