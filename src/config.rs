@@ -118,7 +118,7 @@ impl Default for PipelineConfig {
             threads: 0,
             memory_budget_bytes: 2 << 30,
             work_dir: String::new(),
-            max_repair_waves: 2,
+            max_repair_waves: 64,
             remove_work_dir: false,
             keep_spill: false,
             max_tile_evaluations: 200_000_000,
@@ -153,6 +153,12 @@ pub struct ModelConfig {
     pub tta_rounds: u32,
     /// Seed of the subsampling.
     pub seed: u64,
+    /// Tiled runs: edge of the encoder blocks in model units (the latents of a point come from
+    /// the block of a fixed world grid that owns it, whatever the tiling; 0 = encode each tile
+    /// on its own points, as before).
+    pub block_units: f64,
+    /// Context around each encoder block, in model units.
+    pub block_halo_units: f64,
     /// Replace the network by an analytic stand-in (testing): "" = the network, "balls" = the
     /// distance to the union of balls of radius 1.5 h around each tile's points.
     pub stand_in: String,
@@ -160,7 +166,7 @@ pub struct ModelConfig {
 
 impl Default for ModelConfig {
     fn default() -> Self {
-        ModelConfig { weights: String::new(), tta_rounds: 10, seed: 42, stand_in: String::new() }
+        ModelConfig { weights: String::new(), tta_rounds: 10, seed: 42, block_units: 3.0, block_halo_units: 1.0, stand_in: String::new() }
     }
 }
 
@@ -293,6 +299,12 @@ impl Config {
         }
         if self.tiling.seed_dilation_cells > 8 {
             return inv("tiling.seed_dilation_cells", self.tiling.seed_dilation_cells.to_string(), "must be at most 8");
+        }
+        if !(self.model.block_units >= 0.0 && self.model.block_units.is_finite()) {
+            return inv("model.block_units", self.model.block_units.to_string(), "must be a finite number ≥ 0");
+        }
+        if self.model.block_units > 0.0 && !(self.model.block_halo_units >= 0.0 && self.model.block_halo_units.is_finite()) {
+            return inv("model.block_halo_units", self.model.block_halo_units.to_string(), "must be a finite number ≥ 0");
         }
         if !["", "balls"].contains(&self.model.stand_in.as_str()) {
             return inv("model.stand_in", self.model.stand_in.clone(), "must be \"\" (the network) or \"balls\"");

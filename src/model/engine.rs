@@ -14,6 +14,15 @@ use super::fused_encoder::FusedEncoder;
 use super::knn::Rng;
 use super::net::{NetConfig, PpsurfNet};
 
+/// How the points are split into encoder passes.
+#[derive(Clone, Copy)]
+enum Passes<'a> {
+    /// Random subsamples of `cfg.subsample` points.
+    Random,
+    /// Per round, `classes` passes by a salted hash of each point's key.
+    Keyed { keys: &'a [u64], classes: usize },
+}
+
 /// Inference state of one point set in the model frame.
 pub struct Engine {
     model: PpsurfNet,
@@ -30,8 +39,30 @@ pub struct Engine {
 
 impl Engine {
     /// Encodes `points` with test-time augmentation: every point is in ≥ `rounds` random
-    /// subsamples; latents are averaged per point.
+    /// subsamples of `cfg.subsample` points; latents are averaged per point. This is the
+    /// regime of training (one object, a fixed-size subsample): `recon` uses it.
     pub fn new(model: &PpsurfNet, cfg: &NetConfig, points: Vec<[f32; 3]>, rounds: usize, seed: u64) -> Engine {
+        Engine::encode(model, cfg, points, Passes::Random, rounds, seed)
+    }
+
+    /// Encodes a region of a scan of any size: each round splits the points into `classes`
+    /// passes by a hash of their stable `keys` (world positions) salted per round, and every
+    /// point is encoded once per round. A pass is a fixed fraction of the points, so the
+    /// density the encoder sees does not fall as a region fills up (the fixed-size subsamples of
+    /// [`Engine::new`] thin a region of 100k points to 4 %).
+    pub fn new_keyed(
+        model: &PpsurfNet,
+        cfg: &NetConfig,
+        points: Vec<[f32; 3]>,
+        keys: &[u64],
+        classes: usize,
+        rounds: usize,
+        seed: u64,
+    ) -> Engine {
+        Engine::encode(model, cfg, points, Passes::Keyed { keys, classes: classes.max(1) }, rounds, seed)
+    }
+
+    fn encode(model: &PpsurfNet, cfg: &NetConfig, points: Vec<[f32; 3]>, passes: Passes<'_>, rounds: usize, seed: u64) -> Engine {
         let device = Device::flex();
         let model = model.valid().to_device(&device);
         let n = points.len();
@@ -41,32 +72,56 @@ impl Engine {
         let mut rng = Rng(seed);
         // The fused CPU encoder (tests/fused.rs compares it with burn's).
         let encoder = FusedEncoder::new(&model, cfg);
+        let mut run = |pool: &[u32], rng: &mut Rng, count: &mut [u32]| {
+            // Encoder levels keep the subsample's order at level 0, so row k is pool[k].
+            let sub: Vec<[f32; 3]> = pool.iter().map(|&i| points[i as usize]).collect();
+            let prep = prepare_encoder(sub, cfg, rng);
+            let v = encoder.forward(&prep);
+            let mut seen = rustc_hash::FxHashSet::default();
+            for (k, &i) in pool.iter().enumerate() {
+                // A point drawn twice as padding counts once per pass.
+                if !seen.insert(i) {
+                    continue;
+                }
+                let i = i as usize;
+                for c in 0..l {
+                    sum[i * l + c] += v[k * l + c];
+                }
+                count[i] += 1;
+            }
+        };
         for r in 0..rounds.max(1) as u32 {
-            loop {
-                let mut pool: Vec<u32> = (0..n as u32).filter(|&i| count[i as usize] == r).collect();
-                if pool.is_empty() {
-                    break;
-                }
-                rng.shuffle(&mut pool);
-                pool.truncate(cfg.subsample);
-                while pool.len() < cfg.subsample {
-                    pool.push(rng.below(n) as u32);
-                }
-                // Encoder levels keep the subsample's order at level 0, so row k is pool[k].
-                let sub: Vec<[f32; 3]> = pool.iter().map(|&i| points[i as usize]).collect();
-                let prep = prepare_encoder(sub, cfg, &mut rng);
-                let v = encoder.forward(&prep);
-                let mut seen = rustc_hash::FxHashSet::default();
-                for (k, &i) in pool.iter().enumerate() {
-                    // A point drawn twice as padding counts once per pass.
-                    if !seen.insert(i) {
-                        continue;
+            match passes {
+                Passes::Random => loop {
+                    let mut pool: Vec<u32> = (0..n as u32).filter(|&i| count[i as usize] == r).collect();
+                    if pool.is_empty() {
+                        break;
                     }
-                    let i = i as usize;
-                    for c in 0..l {
-                        sum[i * l + c] += v[k * l + c];
+                    rng.shuffle(&mut pool);
+                    pool.truncate(cfg.subsample);
+                    while pool.len() < cfg.subsample {
+                        pool.push(rng.below(n) as u32);
                     }
-                    count[i] += 1;
+                    run(&pool, &mut rng, &mut count);
+                },
+                Passes::Keyed { keys, classes } => {
+                    let salt = super::knn::mix_seed(seed, u64::from(r));
+                    let mut by_class: Vec<Vec<u32>> = vec![Vec::new(); classes];
+                    for (i, &k) in keys.iter().enumerate().take(n) {
+                        by_class[(super::knn::mix_seed(salt, k) % classes as u64) as usize].push(i as u32);
+                    }
+                    for mut pool in by_class {
+                        if pool.is_empty() {
+                            continue;
+                        }
+                        // Small passes are padded with repeats, as training pads small clouds.
+                        let (m, min) = (pool.len(), cfg.subsample / 2);
+                        let mut pad = Rng(super::knn::mix_seed(salt, m as u64));
+                        while pool.len() < min {
+                            pool.push(pool[pad.below(m)]);
+                        }
+                        run(&pool, &mut rng, &mut count);
+                    }
                 }
             }
         }

@@ -25,6 +25,11 @@ pub trait TileField: Sync {
     ) -> Result<Box<dyn Occupancy + 'a>, Error>;
     /// A name for the manifest (changes invalidate finished tiles).
     fn describe(&self) -> String;
+    /// Binds the field to a work directory before tiles are built there (the learned model
+    /// keeps its encoder blocks in it and gathers their points from its spill).
+    fn attach(&self, _dir: &std::path::Path) -> Result<(), Error> {
+        Ok(())
+    }
     /// Rough CPU-core seconds per input point (core points of a tile, halo work included), for
     /// `--dry-run` estimates.
     fn core_secs_per_point(&self) -> f64 {
@@ -148,6 +153,11 @@ pub struct Learned {
     tta_rounds: usize,
     seed: u64,
     batch: usize,
+    /// Encoder block edge and context halo in model units (edge 0: one encoding per tile,
+    /// the tile's own points as context).
+    block_units: f64,
+    block_halo_units: f64,
+    store: std::sync::Mutex<Option<std::sync::Arc<super::blocks::BlockStore>>>,
     /// Content hash of the weights file (manifest).
     pub weights_hash: String,
 }
@@ -158,7 +168,71 @@ impl Learned {
     pub fn load(path: &std::path::Path, tta_rounds: usize, seed: u64, batch: usize) -> Result<Learned, Error> {
         let (model, header) = crate::model::weights::load(path, None, &burn::tensor::Device::flex())?;
         let bytes = std::fs::read(path).map_err(|e| crate::error::ModelError::Other(format!("cannot read {}: {e}", path.display())))?;
-        Ok(Learned { model, net: header.net, tta_rounds, seed, batch, weights_hash: format!("{:016x}", super::fnv64(&bytes)) })
+        Ok(Learned {
+            model,
+            net: header.net,
+            tta_rounds,
+            seed,
+            batch,
+            block_units: 0.0,
+            block_halo_units: 0.0,
+            store: Default::default(),
+            weights_hash: format!("{:016x}", super::fnv64(&bytes)),
+        })
+    }
+
+    /// Encodes in shared blocks of `edge` model units with `halo` units of context
+    /// ([`super::blocks`]); an edge of 0 encodes each tile on its own points.
+    pub fn with_blocks(mut self, edge: f64, halo: f64) -> Learned {
+        self.block_units = edge.max(0.0);
+        self.block_halo_units = halo.max(0.0);
+        self
+    }
+
+    /// Encoder passes per round of a block: the training clouds' median size over the
+    /// subsample, so that a pass thins a block (already at the training clouds' spacing) as
+    /// training thinned a cloud.
+    fn classes(&self) -> usize {
+        ((super::plan::TRAIN_MEDIAN_POINTS / self.net.subsample as f64).round() as usize).max(1)
+    }
+
+    fn block_store(&self) -> Option<std::sync::Arc<super::blocks::BlockStore>> {
+        self.store.lock().unwrap_or_else(|e| e.into_inner()).clone()
+    }
+
+    /// The block of a world point.
+    fn block_of(&self, plan: &Plan, p: [f64; 3]) -> super::blocks::BlockId {
+        let edge = self.block_units * plan.model_unit;
+        let o = plan.lattice.origin;
+        [0, 1, 2].map(|a| ((p[a] - o[a]) / edge).floor() as i64)
+    }
+
+    /// Encodes block `b`: its core plus halo from the spill, thinned as tiles are, in keyed
+    /// passes; keeps the rows of the core's points.
+    fn encode_block(&self, plan: &Plan, spill: &super::spill::Spill, b: super::blocks::BlockId) -> Result<super::blocks::BlockRows, Error> {
+        use crate::model::engine::Engine;
+        let edge = self.block_units * plan.model_unit;
+        let halo = self.block_halo_units * plan.model_unit;
+        let o = plan.lattice.origin;
+        let lo = [0, 1, 2].map(|a| o[a] + b[a] as f64 * edge);
+        let g = spill
+            .gather(lo.map(|v| v - halo), lo.map(|v| v + edge + halo))
+            .map_err(|e| crate::error::WriteError::Io { path: spill.path().to_path_buf(), source: e })?;
+        let used = super::tile::thin(&g.positions, plan.thin_spacing);
+        let own: Vec<usize> = (0..used.len()).filter(|&i| self.block_of(plan, used[i]) == b).collect();
+        if own.is_empty() {
+            return Ok(super::blocks::BlockRows::new(&[], Vec::new(), self.net.latent));
+        }
+        let centre = lo.map(|v| v + 0.5 * edge);
+        let pts: Vec<[f32; 3]> = used.iter().map(|p| to_model(*p, centre, plan.model_unit)).collect();
+        let keys: Vec<u64> = used.iter().map(|p| point_key(*p)).collect();
+        let seed = crate::model::knn::mix_seed(self.seed, tile_hash(b));
+        let e = Engine::new_keyed(&self.model, &self.net, pts, &keys, self.classes(), self.tta_rounds, seed);
+        let all = e.projected_rows();
+        let l = self.net.latent;
+        let rows: Vec<f32> = own.iter().flat_map(|&i| all[i * l..(i + 1) * l].iter().copied()).collect();
+        let positions: Vec<[f64; 3]> = own.iter().map(|&i| used[i]).collect();
+        Ok(super::blocks::BlockRows::new(&positions, rows, l))
     }
 
     /// The network's largest neighbourhood (points).
@@ -205,6 +279,30 @@ impl TileField for Learned {
         use crate::model::engine::Engine;
         let centre = plan.centre(tile);
         let unit = plan.model_unit;
+        if self.block_units > 0.0 {
+            let store = self
+                .block_store()
+                .ok_or_else(|| MeshError::Occupancy("encoder blocks need a work directory (TileField::attach)".into()))?;
+            // Each point takes its row from the block that owns it; a point the block thinned
+            // differently (one at the very edge of this tile's gather box, whose thinning cell
+            // the tile saw only in part) is left out.
+            let mut blocks: rustc_hash::FxHashMap<super::blocks::BlockId, std::sync::Arc<super::blocks::BlockRows>> = Default::default();
+            let (mut pts, mut rows) = (Vec::with_capacity(points.len()), Vec::with_capacity(points.len() * self.net.latent));
+            for p in points {
+                let b = self.block_of(plan, *p);
+                let block = match blocks.entry(b) {
+                    std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
+                    std::collections::hash_map::Entry::Vacant(e) => e.insert(store.get(b, || self.encode_block(plan, &store.spill, b))?),
+                };
+                if let Some(r) = block.row(*p) {
+                    pts.push(to_model(*p, centre, unit));
+                    rows.extend_from_slice(r);
+                }
+            }
+            let engine = Engine::from_projected(&self.model, &self.net, pts, rows)
+                .ok_or_else(|| MeshError::Occupancy("encoder block rows do not fit the network".into()))?;
+            return Ok(Box::new(LearnedField { engine, centre, unit, batch: self.batch, buf: Vec::new() }));
+        }
         let pts: Vec<[f32; 3]> = points.iter().map(|p| to_model(*p, centre, unit)).collect();
         let cached = cache
             .and_then(|c| std::fs::read(c).ok())
@@ -227,7 +325,26 @@ impl TileField for Learned {
     }
 
     fn describe(&self) -> String {
-        format!("ppsurf(weights={}, tta={}, seed={})", self.weights_hash, self.tta_rounds, self.seed)
+        let blocks =
+            if self.block_units > 0.0 { format!(", blocks={}+{}", self.block_units, self.block_halo_units) } else { String::new() };
+        format!("ppsurf(weights={}, tta={}, seed={}{blocks})", self.weights_hash, self.tta_rounds, self.seed)
+    }
+
+    fn attach(&self, dir: &std::path::Path) -> Result<(), Error> {
+        if self.block_units <= 0.0 {
+            return Ok(());
+        }
+        let spill = super::spill::Spill::open(&super::spill_path(dir), &super::spill_index_path(dir)).ok_or_else(|| {
+            crate::error::ReadError::BadData {
+                path: super::spill_path(dir),
+                what: "the spill is missing or incomplete; rerun `plan`".into(),
+            }
+        })?;
+        // One directory per field description: blocks of other weights or settings are not reused.
+        let sub = format!("blocks_{:016x}", super::fnv64(self.describe().as_bytes()));
+        let store = super::blocks::BlockStore::new(spill, dir.join(sub), 64);
+        *self.store.lock().unwrap_or_else(|e| e.into_inner()) = Some(std::sync::Arc::new(store));
+        Ok(())
     }
 
     fn core_secs_per_point(&self) -> f64 {
@@ -235,6 +352,12 @@ impl TileField for Learned {
         // sample's 78,448 points (BENCHMARKS.md), scaled by the TTA rounds that dominate.
         4.6e-4 * (self.tta_rounds.max(1) as f64 / 10.0).max(0.4)
     }
+}
+
+/// A stable 64-bit key of a world point (its coordinates' bits): the same in every gather.
+pub fn point_key(p: [f64; 3]) -> u64 {
+    let bytes: Vec<u8> = p.iter().flat_map(|v| v.to_bits().to_le_bytes()).collect();
+    super::fnv64(&bytes)
 }
 
 /// A stable 64-bit id of a tile (seeds its encoder subsampling).

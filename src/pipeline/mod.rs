@@ -8,6 +8,7 @@
 //! the work directory; running an index twice is harmless), [`stitch_dir`] merges the tiles and
 //! writes the mesh. [`run`] does all three in one process.
 
+pub mod blocks;
 pub mod field;
 pub mod lock;
 pub mod manifest;
@@ -153,11 +154,11 @@ fn state_file(dir: &Path, t: TileId) -> PathBuf {
     dir.join("tiles").join(format!("state_{}_{}_{}.zst", t[0], t[1], t[2]))
 }
 
-fn spill_path(dir: &Path) -> PathBuf {
+pub(crate) fn spill_path(dir: &Path) -> PathBuf {
     dir.join("points.spill")
 }
 
-fn spill_index_path(dir: &Path) -> PathBuf {
+pub(crate) fn spill_index_path(dir: &Path) -> PathBuf {
     dir.join("points.spill.idx")
 }
 
@@ -674,6 +675,7 @@ pub fn tile_index(dir: &Path, index: usize, field: &dyn TileField, threads: u32)
     let spill = Spill::open(&spill_path(dir), &spill_index_path(dir))
         .ok_or_else(|| ReadError::BadData { path: spill_path(dir), what: "the spill is missing or incomplete; rerun `plan`".into() })?;
     let cfg = m.config.clone();
+    field.attach(dir)?;
     in_pool(&cfg, |_| {
         let (lo, hi) = m.plan.gather_box(rec.id);
         let g = spill.gather(lo, hi).map_err(|e| WriteError::Io { path: spill.path().to_path_buf(), source: e })?;
@@ -803,6 +805,7 @@ fn stitch_in(
     let scfg = StitchConfig { grow, max_repair_waves: cfg.pipeline.max_repair_waves, cached_tiles, failed: failed_ids };
     let ts = Instant::now();
     let state_of = |t: TileId| Some(state_file(dir, t));
+    field.attach(dir)?;
     let (mesh, sstats, totals) = stitch::stitch(plan, spill, field, &done, &load_result, &scfg, &state_of)?;
     push_stage(&mut stages, timed_stage("stitch", mesh.triangles.len() as u64, ts));
     crate::signal::check()?;
@@ -934,6 +937,7 @@ fn run_tiles(
     if todo.is_empty() {
         return Ok((StageMetrics { stage: "tile_load".into(), ..Default::default() }, infer_m));
     }
+    field.attach(dir)?;
     let plan = &m.plan;
     let (tx, rx) = bounded::<(usize, Gathered)>(2);
     let load_m = std::thread::scope(|s| -> Result<StageMetrics, Error> {

@@ -17,6 +17,11 @@ pub type TileId = [i64; 3];
 /// scale-invariant.
 pub const TRAIN_MEDIAN_SPACING: f64 = 0.0136;
 
+/// Median point count of the training clouds (same measurement). Training encodes a fixed-size
+/// subsample of each cloud, so this over the profile's subsample size is how much training
+/// thinned a cloud at that spacing.
+pub const TRAIN_MEDIAN_POINTS: f64 = 10_581.0;
+
 /// Everything the tiles, the stitch and the manifest agree on.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Plan {
@@ -108,12 +113,14 @@ impl Plan {
         let knn_radius = 1.5 * thin_spacing.max(spacing) * (p.max_neighbours as f64 / std::f64::consts::PI).sqrt();
         let margin = p.margin_voxels as f64;
         // The halo covers what the tile evaluates (core + margin + one probe cell) plus the
-        // network's neighbourhoods there. The distance cap needs no halo of its own: growth
-        // follows surfaces, which stay far closer to the points than the cap.
+        // network's neighbourhoods there. A point the tile evaluates may lie up to the distance
+        // cap from every input point (a filled scan shadow), and its neighbourhood then reaches
+        // that far before it starts: with the cap in the halo, a tile sees every neighbour of
+        // every point it evaluates, so neighbouring tiles compute the same value there.
         let growth = (margin + p.seed_dilation_cells as f64 + 3.0) * h;
         let reach = (p.max_distance_voxels.ceil() as i64) + 2;
         let grid_start = bounds.0.map(|v| ((v - origin_of(v, h)) / h).floor() as i64 - reach);
-        let halo = (growth + knn_radius).max(p.halo_fraction * tile_cells as f64 * h);
+        let halo = (growth + p.max_distance_voxels * h + knn_radius).max(p.halo_fraction * tile_cells as f64 * h);
         Plan {
             lattice: Lattice { origin, h },
             spacing,

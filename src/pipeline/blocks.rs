@@ -1,0 +1,177 @@
+//! Encoder blocks: the learned model's latents computed once per block of a fixed world grid
+//! (its edge and context halo set in model units, independent of `--tile`) and shared by every
+//! tile that sees the block's points. A point's latent then depends on the point alone, not on
+//! which tile asks, so neighbouring tiles evaluate the same field wherever they overlap and the
+//! mesh does not depend on the tiling (DESIGN.md §3 "seamless"; the per-tile encoder gave each
+//! tile its own crop as context, and tiles disagreed on inside/outside at 10–27 % of seam
+//! samples).
+//!
+//! Blocks are computed on first use by whichever tile needs them, stored in the work directory
+//! (one zstd file per block, written atomically, so concurrent array jobs at worst compute one
+//! twice) and kept in a small in-memory cache.
+
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex, OnceLock};
+
+use rustc_hash::FxHashMap;
+
+use super::spill::Spill;
+use crate::error::{Error, MeshError, WriteError};
+
+/// A block of the encoder grid.
+pub type BlockId = [i64; 3];
+
+/// The encoded points of one block's core: position bits → row.
+#[derive(Debug, Default)]
+pub struct BlockRows {
+    /// Row index of each point, by the bits of its world position.
+    index: FxHashMap<[u64; 3], u32>,
+    /// `[n × width]` rows (the decoder's `W_z·z + b`).
+    rows: Vec<f32>,
+    width: usize,
+}
+
+impl BlockRows {
+    /// Rows of `positions` (`[n × width]` row-major).
+    pub fn new(positions: &[[f64; 3]], rows: Vec<f32>, width: usize) -> BlockRows {
+        let index = positions.iter().enumerate().map(|(i, p)| (bits(*p), i as u32)).collect();
+        BlockRows { index, rows, width }
+    }
+
+    /// The row of the point at exactly `p`, if the block encoded it.
+    pub fn row(&self, p: [f64; 3]) -> Option<&[f32]> {
+        let i = *self.index.get(&bits(p))? as usize;
+        Some(&self.rows[i * self.width..(i + 1) * self.width])
+    }
+
+    /// Points.
+    pub fn len(&self) -> usize {
+        self.index.len()
+    }
+
+    /// Whether the block holds no point.
+    pub fn is_empty(&self) -> bool {
+        self.index.is_empty()
+    }
+
+    fn to_bytes(&self) -> Vec<u8> {
+        let mut pts: Vec<(&[u64; 3], &u32)> = self.index.iter().collect();
+        pts.sort_unstable_by_key(|e| *e.1);
+        let mut out = Vec::with_capacity(16 + pts.len() * (24 + 4 * self.width));
+        out.extend_from_slice(&(pts.len() as u64).to_le_bytes());
+        out.extend_from_slice(&(self.width as u64).to_le_bytes());
+        for (b, _) in &pts {
+            for v in b.iter() {
+                out.extend_from_slice(&v.to_le_bytes());
+            }
+        }
+        for v in &self.rows {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+        out
+    }
+
+    fn from_bytes(b: &[u8]) -> Option<BlockRows> {
+        let u = |i: usize| -> Option<u64> { Some(u64::from_le_bytes(b.get(i..i + 8)?.try_into().ok()?)) };
+        let (n, width) = (u(0)? as usize, u(8)? as usize);
+        let rows_at = 16 + n * 24;
+        if b.len() != rows_at + n * width * 4 {
+            return None;
+        }
+        let mut index = FxHashMap::default();
+        for i in 0..n {
+            let o = 16 + i * 24;
+            index.insert([u(o)?, u(o + 8)?, u(o + 16)?], i as u32);
+        }
+        let rows = b[rows_at..].chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes"))).collect();
+        Some(BlockRows { index, rows, width })
+    }
+}
+
+fn bits(p: [f64; 3]) -> [u64; 3] {
+    p.map(f64::to_bits)
+}
+
+type Slot = Arc<OnceLock<Result<Arc<BlockRows>, String>>>;
+
+/// The blocks of one work directory: the spill they gather from, their files, a cache.
+pub struct BlockStore {
+    /// The run's point spill.
+    pub spill: Spill,
+    dir: PathBuf,
+    slots: Mutex<(FxHashMap<BlockId, Slot>, VecDeque<BlockId>)>,
+    capacity: usize,
+}
+
+impl BlockStore {
+    /// The store under `dir` (created on first write), keeping `capacity` blocks in memory.
+    pub fn new(spill: Spill, dir: PathBuf, capacity: usize) -> BlockStore {
+        BlockStore { spill, dir, slots: Mutex::new((FxHashMap::default(), VecDeque::new())), capacity: capacity.max(1) }
+    }
+
+    fn path(&self, b: BlockId) -> PathBuf {
+        self.dir.join(format!("block_{}_{}_{}.zst", b[0], b[1], b[2]))
+    }
+
+    /// Block `b`: from memory, else its file, else `compute` (then written). Threads asking
+    /// for a block being computed wait for it instead of computing it again.
+    pub fn get(&self, b: BlockId, compute: impl FnOnce() -> Result<BlockRows, Error>) -> Result<Arc<BlockRows>, Error> {
+        let slot = {
+            let mut g = self.slots.lock().unwrap_or_else(|e| e.into_inner());
+            match g.0.get(&b) {
+                Some(s) => s.clone(),
+                None => {
+                    let s: Slot = Arc::default();
+                    g.0.insert(b, s.clone());
+                    g.1.push_back(b);
+                    while g.1.len() > self.capacity {
+                        if let Some(old) = g.1.pop_front() {
+                            g.0.remove(&old);
+                        }
+                    }
+                    s
+                }
+            }
+        };
+        let r = slot.get_or_init(|| {
+            let path = self.path(b);
+            if let Some(rows) = read(&path) {
+                return Ok(Arc::new(rows));
+            }
+            let rows = compute().map_err(|e| e.to_string())?;
+            write(&self.dir, &path, &rows).map_err(|e| e.to_string())?;
+            Ok(Arc::new(rows))
+        });
+        r.clone().map_err(|e| MeshError::Occupancy(format!("encoder block {b:?}: {e}")).into())
+    }
+}
+
+fn read(path: &Path) -> Option<BlockRows> {
+    let raw = zstd::decode_all(&std::fs::read(path).ok()?[..]).ok()?;
+    BlockRows::from_bytes(&raw)
+}
+
+fn write(dir: &Path, path: &Path, rows: &BlockRows) -> Result<(), Error> {
+    std::fs::create_dir_all(dir).map_err(|e| WriteError::Create { path: dir.to_path_buf(), source: e })?;
+    let packed = zstd::bulk::compress(&rows.to_bytes(), 1).map_err(|e| WriteError::Io { path: path.to_path_buf(), source: e })?;
+    crate::io::atomic_write(path, &packed)?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rows_round_trip_through_bytes() {
+        let pts = [[1.5, -2.0, 3.25], [1e6 + 0.1, 5e6, -7.0]];
+        let r = BlockRows::new(&pts, vec![1.0, 2.0, 3.0, 4.0], 2);
+        let back = BlockRows::from_bytes(&r.to_bytes()).unwrap();
+        assert_eq!(back.row(pts[0]), Some(&[1.0f32, 2.0][..]));
+        assert_eq!(back.row(pts[1]), Some(&[3.0f32, 4.0][..]));
+        // Bit-exact keys: a nearby position is a different point.
+        assert_eq!(back.row([1.5, -2.0, 3.2500000001]), None);
+        assert!(BlockRows::from_bytes(&r.to_bytes()[..20]).is_none());
+    }
+}

@@ -1,0 +1,80 @@
+//! The main job with the shipped network: with encoder blocks a point's latent does not depend
+//! on the tile that asks, so a tiled run evaluates the untiled run's field (no seam sample
+//! disagrees, the same lattice points, the same mesh up to rounding); encoding each tile on its
+//! own crop (blocks off) does not, which is what the blocks are for.
+
+use std::path::{Path, PathBuf};
+
+use ppsurf_stream::config::Config;
+use ppsurf_stream::mesh::meshio::read_mesh;
+use ppsurf_stream::mesh::validate::validate;
+use ppsurf_stream::pipeline::field::Learned;
+use ppsurf_stream::pipeline::progress::Progress;
+use ppsurf_stream::pipeline::{RunInputs, RunSummary, run};
+
+mod common;
+use common::scene;
+
+const H: f64 = 0.05;
+
+fn job(dir: &Path, input: &Path, name: &str, tile: f64, threads: u32, blocks: f64) -> (PathBuf, RunSummary) {
+    let mut cfg = Config::default();
+    cfg.tiling.tile_size = tile;
+    cfg.tiling.voxel_size = H;
+    cfg.pipeline.threads = threads;
+    // Two rounds keep the test short; the invariance does not depend on them.
+    cfg.model.tta_rounds = 2;
+    cfg.pipeline.work_dir = dir.join(format!("{name}.work")).to_string_lossy().into_owned();
+    let out = dir.join(format!("{name}.ply"));
+    let inputs = [input.to_path_buf()];
+    let weights = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/default.ppsw");
+    let field = Learned::load(&weights, 2, cfg.model.seed, cfg.mesh.batch_queries as usize).unwrap().with_blocks(blocks, 1.0);
+    let ri =
+        RunInputs { inputs: &inputs, output: &out, field: &field, max_neighbours: field.max_neighbours(), progress: &Progress::quiet() };
+    let s = run(&ri, &cfg).unwrap_or_else(|e| panic!("{name}: {e}"));
+    (out, s)
+}
+
+/// Distance from each vertex of `a` to the nearest vertex of `b`, sorted.
+fn vertex_distances(a: &Path, b: &Path) -> Vec<f64> {
+    let (ma, mb) = (read_mesh(a).unwrap(), read_mesh(b).unwrap());
+    let tree = kiddo::ImmutableKdTree::<f64, 3>::new_from_slice(&mb.positions).unwrap();
+    let mut d: Vec<f64> =
+        ma.positions.iter().map(|p| tree.query(p).nearest_one::<kiddo::SquaredEuclidean<f64>>().execute().distance.sqrt()).collect();
+    d.sort_by(f64::total_cmp);
+    d
+}
+
+#[test]
+fn encoder_blocks_make_the_learned_mesh_independent_of_the_tiling() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("scene.xyz");
+    let extent = scene(&input);
+    let (untiled, s0) = job(dir.path(), &input, "untiled", 10.0 * extent, 2, 3.0);
+    assert_eq!(s0.tiles, 1);
+    let report = validate(&read_mesh(&untiled).unwrap());
+    assert!(report.is_valid(), "untiled: {}", report.failures());
+    for (name, tile, threads) in [("thirds", extent / 3.0, 2), ("halves", extent / 2.0, 1)] {
+        let (out, s) = job(dir.path(), &input, name, tile, threads, 3.0);
+        assert!(s.tiles > 4, "{name}: {} tiles", s.tiles);
+        assert!(s.stitch.seam_samples > 1000, "{name}: {} seam samples", s.stitch.seam_samples);
+        assert_eq!(s.stitch.seam_disagreements, 0, "{name}: neighbouring tiles evaluate one field");
+        assert_eq!(s.stitch.capped_after_repair, 0, "{name}: repairs reach every point the surface needs");
+        assert_eq!(s.stitch.lattice_points, s0.stitch.lattice_points, "{name}: the untiled run's lattice points");
+        let report = validate(&read_mesh(&out).unwrap());
+        assert!(report.is_valid(), "{name}: {}", report.failures());
+        assert_eq!(report.components, validate(&read_mesh(&untiled).unwrap()).components, "{name}: components");
+        // The same surface up to rounding (tile frames differ by a translation in f32).
+        let d = vertex_distances(&out, &untiled);
+        let p99 = d[d.len() * 99 / 100];
+        assert!(p99 < 0.01 * H, "{name}: p99 vertex distance to the untiled mesh {p99} (h = {H})");
+    }
+    // Each tile encoding its own crop: the tiles' fields differ at the seams.
+    let (_, s) = job(dir.path(), &input, "crops", extent / 3.0, 2, 0.0);
+    assert!(
+        s.stitch.seam_disagreements > 0,
+        "per-tile encoding: {} of {} seam samples disagree",
+        s.stitch.seam_disagreements,
+        s.stitch.seam_samples
+    );
+}
