@@ -77,4 +77,21 @@ fn encoder_blocks_make_the_learned_mesh_independent_of_the_tiling() {
         s.stitch.seam_disagreements,
         s.stitch.seam_samples
     );
+
+    // A rerun after an input change must not reuse stale blocks or tiles: it gives what a fresh
+    // run on the changed input gives. Blocks read further than tiles, so a tile whose own
+    // points did not change can still depend on the moved one.
+    let (before, _) = job(dir.path(), &input, "thirds", extent / 3.0, 2, 3.0);
+    let before = std::fs::read(before).unwrap();
+    let text = std::fs::read_to_string(&input).unwrap();
+    let mut lines: Vec<String> = text.lines().map(String::from).collect();
+    let v: Vec<f64> = lines[9000].split_whitespace().map(|t| t.parse().unwrap()).collect();
+    lines[9000] = format!("{:.6} {:.6} {:.6}", v[0], v[1], v[2] + 0.01);
+    std::fs::write(&input, lines.join("\n") + "\n").unwrap();
+    let (rerun, s) = job(dir.path(), &input, "thirds", extent / 3.0, 2, 3.0);
+    assert!(s.tiles_reused < s.tiles, "tiles that use the moved point rerun");
+    let (fresh, _) = job(dir.path(), &input, "fresh", extent / 3.0, 2, 3.0);
+    let rerun = std::fs::read(rerun).unwrap();
+    assert_ne!(rerun, before, "the moved point changes the mesh");
+    assert_eq!(rerun, std::fs::read(fresh).unwrap(), "a rerun equals a fresh run");
 }

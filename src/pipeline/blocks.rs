@@ -110,13 +110,19 @@ impl BlockStore {
         BlockStore { spill, dir, slots: Mutex::new((FxHashMap::default(), VecDeque::new())), capacity: capacity.max(1) }
     }
 
-    fn path(&self, b: BlockId) -> PathBuf {
-        self.dir.join(format!("block_{}_{}_{}.zst", b[0], b[1], b[2]))
+    fn path(&self, b: BlockId, content: u64) -> PathBuf {
+        self.dir.join(format!("block_{}_{}_{}_{content:016x}.zst", b[0], b[1], b[2]))
     }
 
-    /// Block `b`: from memory, else its file, else `compute` (then written). Threads asking
-    /// for a block being computed wait for it instead of computing it again.
-    pub fn get(&self, b: BlockId, compute: impl FnOnce() -> Result<BlockRows, Error>) -> Result<Arc<BlockRows>, Error> {
+    /// Block `b`: from memory, else its file (named by `content`, the key of the points it
+    /// reads), else `compute` (then written). Threads asking for a block being computed wait
+    /// for it instead of computing it again.
+    pub fn get(
+        &self,
+        b: BlockId,
+        content: impl FnOnce() -> u64,
+        compute: impl FnOnce() -> Result<BlockRows, Error>,
+    ) -> Result<Arc<BlockRows>, Error> {
         let slot = {
             let mut g = self.slots.lock().unwrap_or_else(|e| e.into_inner());
             match g.0.get(&b) {
@@ -135,7 +141,7 @@ impl BlockStore {
             }
         };
         let r = slot.get_or_init(|| {
-            let path = self.path(b);
+            let path = self.path(b, content());
             if let Some(rows) = read(&path) {
                 return Ok(Arc::new(rows));
             }

@@ -30,6 +30,11 @@ pub trait TileField: Sync {
     fn attach(&self, _dir: &std::path::Path) -> Result<(), Error> {
         Ok(())
     }
+    /// The world box whose points a tile gathering `[lo, hi)` depends on (its key covers their
+    /// content): the box itself, or more where the field takes context from elsewhere.
+    fn context_box(&self, _plan: &Plan, lo: [f64; 3], hi: [f64; 3]) -> ([f64; 3], [f64; 3]) {
+        (lo, hi)
+    }
     /// Rough CPU-core seconds per input point (core points of a tile, halo work included), for
     /// `--dry-run` estimates.
     fn core_secs_per_point(&self) -> f64 {
@@ -207,23 +212,27 @@ impl Learned {
         [0, 1, 2].map(|a| ((p[a] - o[a]) / edge).floor() as i64)
     }
 
-    /// Encodes block `b`: its core plus halo from the spill, thinned as tiles are, in keyed
-    /// passes; keeps the rows of the core's points.
-    fn encode_block(&self, plan: &Plan, spill: &super::spill::Spill, b: super::blocks::BlockId) -> Result<super::blocks::BlockRows, Error> {
-        use crate::model::engine::Engine;
+    /// The box block `b` gathers: its core plus the context halo.
+    fn block_gather_box(&self, plan: &Plan, b: super::blocks::BlockId) -> ([f64; 3], [f64; 3]) {
         let edge = self.block_units * plan.model_unit;
         let halo = self.block_halo_units * plan.model_unit;
         let o = plan.lattice.origin;
         let lo = [0, 1, 2].map(|a| o[a] + b[a] as f64 * edge);
-        let g = spill
-            .gather(lo.map(|v| v - halo), lo.map(|v| v + edge + halo))
-            .map_err(|e| crate::error::WriteError::Io { path: spill.path().to_path_buf(), source: e })?;
+        (lo.map(|v| v - halo), lo.map(|v| v + edge + halo))
+    }
+
+    /// Encodes block `b`: its core plus halo from the spill, thinned as tiles are, in keyed
+    /// passes; keeps the rows of the core's points.
+    fn encode_block(&self, plan: &Plan, spill: &super::spill::Spill, b: super::blocks::BlockId) -> Result<super::blocks::BlockRows, Error> {
+        use crate::model::engine::Engine;
+        let (glo, ghi) = self.block_gather_box(plan, b);
+        let g = spill.gather(glo, ghi).map_err(|e| crate::error::WriteError::Io { path: spill.path().to_path_buf(), source: e })?;
         let used = super::tile::thin(&g.positions, plan.thin_spacing);
         let own: Vec<usize> = (0..used.len()).filter(|&i| self.block_of(plan, used[i]) == b).collect();
         if own.is_empty() {
             return Ok(super::blocks::BlockRows::new(&[], Vec::new(), self.net.latent));
         }
-        let centre = lo.map(|v| v + 0.5 * edge);
+        let centre = [0, 1, 2].map(|a| 0.5 * (glo[a] + ghi[a]));
         let pts: Vec<[f32; 3]> = used.iter().map(|p| to_model(*p, centre, plan.model_unit)).collect();
         let keys: Vec<u64> = used.iter().map(|p| point_key(*p)).collect();
         let seed = crate::model::knn::mix_seed(self.seed, tile_hash(b));
@@ -292,7 +301,13 @@ impl TileField for Learned {
                 let b = self.block_of(plan, *p);
                 let block = match blocks.entry(b) {
                     std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
-                    std::collections::hash_map::Entry::Vacant(e) => e.insert(store.get(b, || self.encode_block(plan, &store.spill, b))?),
+                    std::collections::hash_map::Entry::Vacant(e) => {
+                        // The file name carries the content of the points the block reads, so a
+                        // changed input is encoded again.
+                        let (glo, ghi) = self.block_gather_box(plan, b);
+                        let r = store.get(b, || store.spill.content_key(glo, ghi), || self.encode_block(plan, &store.spill, b))?;
+                        e.insert(r)
+                    }
                 };
                 if let Some(r) = block.row(*p) {
                     pts.push(to_model(*p, centre, unit));
@@ -328,6 +343,16 @@ impl TileField for Learned {
         let blocks =
             if self.block_units > 0.0 { format!(", blocks={}+{}", self.block_units, self.block_halo_units) } else { String::new() };
         format!("ppsurf(weights={}, tta={}, seed={}{blocks})", self.weights_hash, self.tta_rounds, self.seed)
+    }
+
+    fn context_box(&self, plan: &Plan, lo: [f64; 3], hi: [f64; 3]) -> ([f64; 3], [f64; 3]) {
+        if self.block_units <= 0.0 {
+            return (lo, hi);
+        }
+        // The latents of the tile's points come from the blocks that own them, which read their
+        // own halos.
+        let (a, b) = (self.block_of(plan, lo), self.block_of(plan, hi));
+        (self.block_gather_box(plan, a).0, self.block_gather_box(plan, b).1)
     }
 
     fn attach(&self, dir: &std::path::Path) -> Result<(), Error> {

@@ -557,6 +557,7 @@ fn plan_in(ri: &RunInputs<'_>, cfg: &Config, dir: &Path, stages: &mut Vec<StageM
         .enumerate()
         .map(|(index, (&id, &core_points))| {
             let (lo, hi) = plan.gather_box(id);
+            let (lo, hi) = ri.field.context_box(&plan, lo, hi);
             let k = fnv64(format!("{tile_key}|{id:?}|{:016x}", spill.content_key(lo, hi)).as_bytes()).max(1);
             TileRecord { index, id, core_points, key: format!("{k:016x}"), state: TileState::Pending, secs: None, error: None }
         })
