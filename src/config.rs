@@ -166,7 +166,7 @@ pub struct ModelConfig {
 
 impl Default for ModelConfig {
     fn default() -> Self {
-        ModelConfig { weights: String::new(), tta_rounds: 10, seed: 42, block_units: 3.0, block_halo_units: 1.0, stand_in: String::new() }
+        ModelConfig { weights: String::new(), tta_rounds: 10, seed: 42, block_units: 4.0, block_halo_units: 1.0, stand_in: String::new() }
     }
 }
 
