@@ -373,9 +373,9 @@ impl TileField for Learned {
     }
 
     fn core_secs_per_point(&self) -> f64 {
-        // cpu profile, 10 TTA rounds, fused kernels: 36.2 s of tile busy time for the README
-        // sample's 78,448 points (BENCHMARKS.md), scaled by the TTA rounds that dominate.
-        4.6e-4 * (self.tta_rounds.max(1) as f64 / 10.0).max(0.4)
+        // cpu profile, 10 TTA rounds, fused kernels, encoder blocks 4 + 1: 295 s on 2 cores for
+        // the 1M-point block (BENCHMARKS.md), scaled by the TTA rounds that dominate.
+        5.9e-4 * (self.tta_rounds.max(1) as f64 / 10.0).max(0.4)
     }
 }
 
