@@ -45,16 +45,6 @@ impl BlockRows {
         Some(&self.rows[i * self.width..(i + 1) * self.width])
     }
 
-    /// Points.
-    pub fn len(&self) -> usize {
-        self.index.len()
-    }
-
-    /// Whether the block holds no point.
-    pub fn is_empty(&self) -> bool {
-        self.index.is_empty()
-    }
-
     fn to_bytes(&self) -> Vec<u8> {
         let mut pts: Vec<(&[u64; 3], &u32)> = self.index.iter().collect();
         pts.sort_unstable_by_key(|e| *e.1);

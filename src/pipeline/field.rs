@@ -381,7 +381,11 @@ impl TileField for Learned {
 
 /// A stable 64-bit key of a world point (its coordinates' bits): the same in every gather.
 pub fn point_key(p: [f64; 3]) -> u64 {
-    let bytes: Vec<u8> = p.iter().flat_map(|v| v.to_bits().to_le_bytes()).collect();
+    // On the stack: this runs once per point of every encoder block.
+    let mut bytes = [0u8; 24];
+    for (c, v) in bytes.chunks_exact_mut(8).zip(p) {
+        c.copy_from_slice(&v.to_bits().to_le_bytes());
+    }
     super::fnv64(&bytes)
 }
 

@@ -294,29 +294,9 @@ impl Spill {
     /// All points inside the half-open world box `[lo, hi)`, sorted lexicographically by
     /// position (so a tile's points do not depend on how they were binned).
     pub fn gather(&self, lo: [f64; 3], hi: [f64; 3]) -> std::io::Result<Gathered> {
-        let clo = lo.map(|v| (v / self.cell).floor() as i64);
-        let chi = hi.map(|v| (v / self.cell).floor() as i64);
         let mut all = Gathered::default();
-        let ncells = (0..3).map(|a| (chi[a] - clo[a] + 1).max(0) as u128).product::<u128>();
-        let keys: Vec<CellKey> = if ncells as usize > self.index.len() {
-            let mut k: Vec<CellKey> = self.index.keys().copied().filter(|k| (0..3).all(|a| k[a] >= clo[a] && k[a] <= chi[a])).collect();
-            k.sort_unstable();
-            k
-        } else {
-            let mut k = Vec::new();
-            for x in clo[0]..=chi[0] {
-                for y in clo[1]..=chi[1] {
-                    for z in clo[2]..=chi[2] {
-                        if self.index.contains_key(&[x, y, z]) {
-                            k.push([x, y, z]);
-                        }
-                    }
-                }
-            }
-            k
-        };
         let mut cell = Gathered::default();
-        for k in keys {
+        for k in self.cells_in(lo, hi) {
             cell.positions.clear();
             cell.rgb.clear();
             self.read_cell(k, &mut cell)?;
@@ -340,14 +320,36 @@ impl Spill {
         })
     }
 
+    /// The non-empty fine cells overlapping the world box `[lo, hi)`, sorted: by walking the
+    /// box's cells when it has fewer than the index, else by filtering the index (so a small
+    /// box costs its own size, whatever the spill holds).
+    fn cells_in(&self, lo: [f64; 3], hi: [f64; 3]) -> Vec<CellKey> {
+        let clo = lo.map(|v| (v / self.cell).floor() as i64);
+        let chi = hi.map(|v| (v / self.cell).floor() as i64);
+        let ncells = (0..3).map(|a| (chi[a] - clo[a] + 1).max(0) as u128).product::<u128>();
+        if ncells > self.index.len() as u128 {
+            let mut k: Vec<CellKey> = self.index.keys().copied().filter(|k| (0..3).all(|a| k[a] >= clo[a] && k[a] <= chi[a])).collect();
+            k.sort_unstable();
+            k
+        } else {
+            let mut k = Vec::new();
+            for x in clo[0]..=chi[0] {
+                for y in clo[1]..=chi[1] {
+                    for z in clo[2]..=chi[2] {
+                        if self.index.contains_key(&[x, y, z]) {
+                            k.push([x, y, z]);
+                        }
+                    }
+                }
+            }
+            k
+        }
+    }
+
     /// FNV-64 over the sorted (cell, content hash) pairs of the non-empty fine cells that
     /// overlap the world box `[lo, hi)`: what a tile gathering that box depends on.
     pub fn content_key(&self, lo: [f64; 3], hi: [f64; 3]) -> u64 {
-        let clo = lo.map(|v| (v / self.cell).floor() as i64);
-        let chi = hi.map(|v| (v / self.cell).floor() as i64);
-        let mut cells: Vec<(CellKey, CellHash)> =
-            self.hashes.iter().filter(|(k, _)| (0..3).all(|a| k[a] >= clo[a] && k[a] <= chi[a])).map(|(k, h)| (*k, *h)).collect();
-        cells.sort_unstable();
+        let cells: Vec<(CellKey, CellHash)> = self.cells_in(lo, hi).into_iter().filter_map(|k| Some((k, *self.hashes.get(&k)?))).collect();
         let mut bytes = Vec::with_capacity(cells.len() * 40);
         for (k, h) in cells {
             for v in k {
