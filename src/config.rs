@@ -34,9 +34,13 @@ pub struct TilingConfig {
     pub tile_size: f64,
     /// Lattice voxel size; 0 = derived from the median point spacing.
     pub voxel_size: f64,
-    /// Derived voxel size = this × the median point spacing; tiles are thinned to a spacing of
-    /// voxel / this, the density the model was trained at.
+    /// Derived voxel size = this × the median point spacing.
     pub voxel_spacing_ratio: f64,
+    /// Tiles are thinned to a spacing of voxel / this, and the model frame is scaled so that
+    /// this spacing lands on the training spacing (the network is not scale-invariant). Equal
+    /// to `voxel_spacing_ratio`, the input's median density is the operating density; smaller,
+    /// the network sees fewer points per voxel.
+    pub thin_ratio: f64,
     /// Growth stops this many voxels from the nearest input point (farther lattice points are
     /// outside, unevaluated).
     pub max_distance_voxels: f64,
@@ -58,9 +62,10 @@ impl Default for TilingConfig {
             tile_size: 1.0,
             voxel_size: 0.0,
             voxel_spacing_ratio: 4.0,
+            thin_ratio: 2.0,
             max_distance_voxels: 6.0,
             halo_fraction: 0.1,
-            margin_voxels: 4,
+            margin_voxels: 2,
             seed_dilation_cells: 1,
         }
     }
@@ -105,6 +110,9 @@ pub struct PipelineConfig {
     /// Keep the spill after a successful run, so a rerun with changed settings skips reading
     /// the inputs (costs about 24 bytes per point of disk).
     pub keep_spill: bool,
+    /// Core points a tile may hold before it is split (adaptive splitting); 0 = the memory
+    /// budget alone decides.
+    pub max_tile_points: u64,
     /// Per-tile cap on evaluated lattice points: a runaway tile (vegetation foam) fails alone
     /// instead of stalling the job (DESIGN §6).
     pub max_tile_evaluations: u64,
@@ -121,6 +129,7 @@ impl Default for PipelineConfig {
             max_repair_waves: 64,
             remove_work_dir: false,
             keep_spill: false,
+            max_tile_points: 0,
             max_tile_evaluations: 200_000_000,
             allow_partial: false,
         }
@@ -287,6 +296,9 @@ impl Config {
         }
         if !(self.tiling.voxel_spacing_ratio.is_finite() && self.tiling.voxel_spacing_ratio >= 0.5) {
             return inv("tiling.voxel_spacing_ratio", self.tiling.voxel_spacing_ratio.to_string(), "must be at least 0.5");
+        }
+        if !(self.tiling.thin_ratio.is_finite() && self.tiling.thin_ratio >= 0.5) {
+            return inv("tiling.thin_ratio", self.tiling.thin_ratio.to_string(), "must be at least 0.5");
         }
         if !(self.tiling.max_distance_voxels.is_finite() && self.tiling.max_distance_voxels >= 1.0) {
             return inv("tiling.max_distance_voxels", self.tiling.max_distance_voxels.to_string(), "must be at least 1");

@@ -36,3 +36,24 @@ fn grid_subsample_is_exact_and_unique() {
         assert_eq!(s.len(), target, "duplicates at target {target}");
     }
 }
+
+/// One search of max(kd, kp) neighbours gives the decoder rows and patches that two searches give
+/// (the inference path uses the single search). Distinct distances, so ranks cannot tie.
+#[test]
+fn query_inputs_equal_two_searches() {
+    use ppsurf_stream::model::batch::{QueryPrep, decoder_neighbours, patches, query_inputs};
+    let mut rng = Rng(9);
+    let pts: Vec<[f32; 3]> = (0..4000).map(|_| [rng.f64() as f32, rng.f64() as f32, rng.f64() as f32]).collect();
+    let qs: Vec<[f32; 3]> = (0..300).map(|_| [rng.f64() as f32, rng.f64() as f32, rng.f64() as f32]).collect();
+    let tree = Knn::new(&pts);
+    for (kd, kp) in [(32usize, 32usize), (64, 50), (16, 40), (1, 1)] {
+        let (mut idx, mut off, mut pat) = (Vec::new(), Vec::new(), Vec::new());
+        decoder_neighbours(&tree, &pts, &qs, kd, &mut idx, &mut off);
+        patches(&tree, &pts, &qs, kp, &mut pat);
+        let (mut all, mut q) = (Vec::new(), QueryPrep::default());
+        query_inputs(&tree, &pts, &qs, (kd, kp), &mut all, &mut q);
+        assert_eq!(q.dec_idx, idx, "decoder rows, kd {kd} kp {kp}");
+        assert_eq!(q.dec_off, off, "decoder offsets, kd {kd} kp {kp}");
+        assert_eq!(q.patches, pat, "patches, kd {kd} kp {kp}");
+    }
+}

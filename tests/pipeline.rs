@@ -285,3 +285,38 @@ fn vertex_colours_come_from_the_nearest_input_point_whatever_the_tiling() {
     }
     assert!(n > 1000 && red > n / 4 && blue > n / 10, "{n} vertices, {red} red above, {blue} blue below");
 }
+
+/// Adaptive splitting: tiles over `max_tile_points` are split (repeatedly) into sub-tiles, and
+/// the mesh stays the untiled run's, byte for byte.
+#[test]
+fn split_tiles_do_not_change_the_mesh() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("scene.xyz");
+    let extent = scene(&input);
+    let (untiled, _) = job(dir.path(), &input, "untiled", 10.0 * extent, 1, 2);
+    let mut cfg = Config::default();
+    cfg.tiling.tile_size = extent / 2.0;
+    cfg.tiling.voxel_size = 0.05;
+    cfg.tiling.margin_voxels = 2;
+    cfg.pipeline.threads = 2;
+    cfg.pipeline.max_repair_waves = 1000;
+    cfg.pipeline.max_tile_points = 1500;
+    cfg.pipeline.work_dir = dir.path().join("split.work").to_string_lossy().into_owned();
+    let out = dir.path().join("split.ply");
+    let inputs = [input.clone()];
+    let field = Balls { radius_voxels: 1.5 };
+    let s =
+        run(&RunInputs { inputs: &inputs, output: &out, field: &field, max_neighbours: 32, progress: &Progress::quiet() }, &cfg).unwrap();
+    assert!(
+        s.split_tiles > 0 && s.finest_split >= 4,
+        "dense tiles split at least twice: {} split, finest {}",
+        s.split_tiles,
+        s.finest_split
+    );
+    // Every tile is within the point budget afterwards (the summary's largest tile).
+    let plan: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.path().join("split.work/manifest.json")).unwrap()).unwrap();
+    let most = plan["tiles"].as_array().unwrap().iter().map(|t| t["core_points"].as_u64().unwrap()).max().unwrap();
+    assert!(most <= 1500, "largest tile after splitting: {most} core points");
+    assert_eq!(s.stitch.seam_disagreements, 0);
+    assert!(std::fs::read(&out).unwrap() == std::fs::read(&untiled).unwrap(), "split tiles changed the mesh");
+}

@@ -120,6 +120,48 @@ pub fn decoder_neighbours(tree: &Knn, encoded: &[[f32; 3]], queries: &[[f32; 3]]
     });
 }
 
+/// Decoder neighbours and normalised patches of `queries` in one cloud from a single search of
+/// `max(kd, kp)` neighbours: both sets are nearest-first prefixes of it, so this equals
+/// [`decoder_neighbours`] followed by [`patches`] on the same tree at half the search cost
+/// (inference takes both from the full cloud; the CPU profile has `kd == kp`).
+pub fn query_inputs(tree: &Knn, cloud: &[[f32; 3]], queries: &[[f32; 3]], (kd, kp): (usize, usize), all: &mut Vec<u32>, q: &mut QueryPrep) {
+    let k = kd.max(kp);
+    tree.knn(queries, k, all);
+    q.dec_idx.clear();
+    q.dec_idx.resize(queries.len() * kd, 0);
+    q.dec_off.clear();
+    q.dec_off.resize(queries.len() * kd, [0.0; 3]);
+    q.patches.clear();
+    q.patches.resize(queries.len() * kp, [0.0; 3]);
+    if k == 0 {
+        return;
+    }
+    q.dec_idx
+        .par_chunks_mut(kd.max(1))
+        .zip(q.dec_off.par_chunks_mut(kd.max(1)))
+        .zip(q.patches.par_chunks_mut(kp.max(1)))
+        .zip(all.par_chunks(k))
+        .zip(queries.par_iter())
+        .for_each(|((((di, doff), pat), ids), qp)| {
+            for ((d, o), &i) in di.iter_mut().zip(doff.iter_mut()).zip(&ids[..kd]) {
+                let p = cloud[i as usize];
+                *d = i;
+                *o = [qp[0] - p[0], qp[1] - p[1], qp[2] - p[2]];
+            }
+            let mut r2 = 0f32;
+            for (o, &i) in pat.iter_mut().zip(&ids[..kp]) {
+                let p = cloud[i as usize];
+                *o = [p[0] - qp[0], p[1] - qp[1], p[2] - qp[2]];
+                r2 = r2.max(o[0] * o[0] + o[1] * o[1] + o[2] * o[2]);
+            }
+            let r = r2.sqrt();
+            let s = if r > 0.0 { 1.0 / r } else { 1.0 };
+            for o in pat.iter_mut() {
+                *o = o.map(|c| c * s);
+            }
+        });
+}
+
 /// A training item: the encoder subsample and the query inputs (decoder neighbours among the
 /// subsample, as the reference trains).
 pub fn prepare_training(sample: &Sample, cfg: &NetConfig, seed: u64) -> (EncoderPrep, QueryPrep) {

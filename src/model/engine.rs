@@ -8,7 +8,7 @@
 use burn::module::Module;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
-use super::batch::{Knn, decoder_neighbours, patches, prepare_encoder};
+use super::batch::{Knn, QueryPrep, decoder_neighbours, patches, prepare_encoder, query_inputs};
 use super::fused::FusedNet;
 use super::fused_encoder::FusedEncoder;
 use super::knn::Rng;
@@ -171,11 +171,10 @@ impl Engine {
         out.clear();
         out.resize(queries.len(), 0.0);
         let (kd, kp) = (self.cfg.k_decoder, self.cfg.k_patch);
-        let (mut idx, mut off, mut pat) = (Vec::new(), Vec::new(), Vec::new());
+        let (mut all, mut q) = (Vec::new(), QueryPrep::default());
         for (chunk, o) in queries.chunks(batch.max(1)).zip(out.chunks_mut(batch.max(1))) {
-            decoder_neighbours(&self.tree, &self.points, chunk, kd, &mut idx, &mut off);
-            patches(&self.tree, &self.points, chunk, kp, &mut pat);
-            self.fused.evaluate(&self.projected, &idx, &off, &pat, o);
+            query_inputs(&self.tree, &self.points, chunk, (kd, kp), &mut all, &mut q);
+            self.fused.evaluate(&self.projected, &q.dec_idx, &q.dec_off, &q.patches, o);
             self.evaluations += chunk.len() as u64;
         }
     }

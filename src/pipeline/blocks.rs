@@ -8,7 +8,7 @@
 //!
 //! Blocks are computed on first use by whichever tile needs them, stored in the work directory
 //! (one zstd file per block, written atomically, so concurrent array jobs at worst compute one
-//! twice) and kept in a small in-memory cache.
+//! twice) and kept in an in-memory cache bounded in bytes (a share of `--memory`).
 
 use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
@@ -33,6 +33,11 @@ pub struct BlockRows {
 }
 
 impl BlockRows {
+    /// Bytes held in memory (rows plus the position index, ~48 bytes an entry).
+    pub fn bytes(&self) -> u64 {
+        (self.rows.len() * 4 + self.index.len() * 48) as u64
+    }
+
     /// Rows of `positions` (`[n × width]` row-major).
     pub fn new(positions: &[[f64; 3]], rows: Vec<f32>, width: usize) -> BlockRows {
         let index = positions.iter().enumerate().map(|(i, p)| (bits(*p), i as u32)).collect();
@@ -90,14 +95,30 @@ pub struct BlockStore {
     /// The run's point spill.
     pub spill: Spill,
     dir: PathBuf,
-    slots: Mutex<(FxHashMap<BlockId, Slot>, VecDeque<BlockId>)>,
-    capacity: usize,
+    slots: Mutex<Slots>,
+    capacity_bytes: u64,
+}
+
+/// The cache: slots by block, their order of first use, the bytes of those that are ready.
+#[derive(Default)]
+struct Slots {
+    map: FxHashMap<BlockId, Slot>,
+    order: VecDeque<BlockId>,
+    ready: FxHashMap<BlockId, u64>,
+    bytes: u64,
 }
 
 impl BlockStore {
-    /// The store under `dir` (created on first write), keeping `capacity` blocks in memory.
-    pub fn new(spill: Spill, dir: PathBuf, capacity: usize) -> BlockStore {
-        BlockStore { spill, dir, slots: Mutex::new((FxHashMap::default(), VecDeque::new())), capacity: capacity.max(1) }
+    /// The store under `dir` (created on first write), keeping up to `capacity_bytes` of
+    /// blocks in memory (at least the one just used). Blocks are dropped oldest first and read
+    /// back from their files when asked for again.
+    pub fn new(spill: Spill, dir: PathBuf, capacity_bytes: u64) -> BlockStore {
+        BlockStore { spill, dir, slots: Mutex::new(Slots::default()), capacity_bytes }
+    }
+
+    /// Bytes of blocks held in memory now.
+    pub fn cached_bytes(&self) -> u64 {
+        self.slots.lock().unwrap_or_else(|e| e.into_inner()).bytes
     }
 
     fn path(&self, b: BlockId, content: u64) -> PathBuf {
@@ -115,17 +136,12 @@ impl BlockStore {
     ) -> Result<Arc<BlockRows>, Error> {
         let slot = {
             let mut g = self.slots.lock().unwrap_or_else(|e| e.into_inner());
-            match g.0.get(&b) {
+            match g.map.get(&b) {
                 Some(s) => s.clone(),
                 None => {
                     let s: Slot = Arc::default();
-                    g.0.insert(b, s.clone());
-                    g.1.push_back(b);
-                    while g.1.len() > self.capacity {
-                        if let Some(old) = g.1.pop_front() {
-                            g.0.remove(&old);
-                        }
-                    }
+                    g.map.insert(b, s.clone());
+                    g.order.push_back(b);
                     s
                 }
             }
@@ -139,7 +155,35 @@ impl BlockStore {
             write(&self.dir, &path, &rows).map_err(|e| e.to_string())?;
             Ok(Arc::new(rows))
         });
+        if let Ok(rows) = r {
+            self.account(b, rows.bytes());
+        }
         r.clone().map_err(|e| MeshError::Occupancy(format!("encoder block {b:?}: {e}")).into())
+    }
+
+    /// Counts a ready block's bytes once, then drops the oldest ready blocks other than `b`
+    /// while the cache is over its capacity. Blocks still being computed are never dropped
+    /// (a thread waiting on one would compute it again).
+    fn account(&self, b: BlockId, bytes: u64) {
+        let mut g = self.slots.lock().unwrap_or_else(|e| e.into_inner());
+        if !g.map.contains_key(&b) || g.ready.contains_key(&b) {
+            return;
+        }
+        g.ready.insert(b, bytes);
+        g.bytes += bytes;
+        let mut i = 0;
+        while g.bytes > self.capacity_bytes && i < g.order.len() {
+            let old = g.order[i];
+            match g.ready.get(&old).copied() {
+                Some(n) if old != b => {
+                    g.order.remove(i);
+                    g.map.remove(&old);
+                    g.ready.remove(&old);
+                    g.bytes -= n;
+                }
+                _ => i += 1,
+            }
+        }
     }
 }
 
@@ -158,6 +202,40 @@ fn write(dir: &Path, path: &Path, rows: &BlockRows) -> Result<(), Error> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_cache_stays_within_its_bytes_and_reads_dropped_blocks_back() {
+        let dir = tempfile::tempdir().unwrap();
+        let spill_path = dir.path().join("s.spill");
+        let idx_path = dir.path().join("s.idx");
+        let mut w = crate::pipeline::spill::SpillWriter::create(&spill_path, 1.0, 1 << 16, false).unwrap();
+        w.push(&[[0.5, 0.5, 0.5]], &[]).unwrap();
+        let spill = w.finish().unwrap();
+        spill.save_index(&idx_path).unwrap();
+        let one = BlockRows::new(&[[0.0; 3]], vec![0.0; 250], 250).bytes();
+        let store = BlockStore::new(spill, dir.path().join("blocks"), 3 * one);
+        let computed = std::cell::Cell::new(0);
+        let block = |i: i64| {
+            store
+                .get(
+                    [i, 0, 0],
+                    || 7,
+                    || {
+                        computed.set(computed.get() + 1);
+                        Ok(BlockRows::new(&[[i as f64; 3]], vec![i as f32; 250], 250))
+                    },
+                )
+                .unwrap()
+        };
+        for i in 0..10 {
+            assert_eq!(block(i).row([i as f64; 3]).unwrap()[0], i as f32);
+            assert!(store.cached_bytes() <= 3 * one, "cache holds {} bytes", store.cached_bytes());
+        }
+        assert_eq!(computed.get(), 10);
+        // Block 0 was dropped from memory; it comes back from its file, not from a new encode.
+        assert_eq!(block(0).row([0.0; 3]).unwrap()[0], 0.0);
+        assert_eq!(computed.get(), 10);
+    }
 
     #[test]
     fn rows_round_trip_through_bytes() {

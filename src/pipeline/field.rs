@@ -27,7 +27,8 @@ pub trait TileField: Sync {
     fn describe(&self) -> String;
     /// Binds the field to a work directory before tiles are built there (the learned model
     /// keeps its encoder blocks in it and gathers their points from its spill).
-    fn attach(&self, _dir: &std::path::Path) -> Result<(), Error> {
+    /// `cache_bytes` bounds what it keeps in memory between tiles.
+    fn attach(&self, _dir: &std::path::Path, _cache_bytes: u64) -> Result<(), Error> {
         Ok(())
     }
     /// The world box whose points a tile gathering `[lo, hi)` depends on (its key covers their
@@ -355,7 +356,7 @@ impl TileField for Learned {
         (self.block_gather_box(plan, a).0, self.block_gather_box(plan, b).1)
     }
 
-    fn attach(&self, dir: &std::path::Path) -> Result<(), Error> {
+    fn attach(&self, dir: &std::path::Path, cache_bytes: u64) -> Result<(), Error> {
         if self.block_units <= 0.0 {
             return Ok(());
         }
@@ -367,15 +368,16 @@ impl TileField for Learned {
         })?;
         // One directory per field description: blocks of other weights or settings are not reused.
         let sub = format!("blocks_{:016x}", super::fnv64(self.describe().as_bytes()));
-        let store = super::blocks::BlockStore::new(spill, dir.join(sub), 64);
+        let store = super::blocks::BlockStore::new(spill, dir.join(sub), cache_bytes);
         *self.store.lock().unwrap_or_else(|e| e.into_inner()) = Some(std::sync::Arc::new(store));
         Ok(())
     }
 
     fn core_secs_per_point(&self) -> f64 {
-        // cpu profile, 10 TTA rounds, fused kernels, encoder blocks 4 + 1: 295 s on 2 cores for
-        // the 1M-point block (BENCHMARKS.md), scaled by the TTA rounds that dominate.
-        5.9e-4 * (self.tta_rounds.max(1) as f64 / 10.0).max(0.4)
+        // cpu profile, 10 TTA rounds, fused kernels, encoder blocks 4 + 1, thin ratio 2: 196 s
+        // on 2 cores for the 1M-point block (BENCHMARKS.md), scaled by the TTA rounds (the
+        // encoder's share).
+        3.9e-4 * (self.tta_rounds.max(1) as f64 / 10.0).max(0.5)
     }
 }
 

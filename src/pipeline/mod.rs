@@ -95,6 +95,10 @@ pub struct RunSummary {
     pub halo: f64,
     /// Tiles in the plan.
     pub tiles: usize,
+    /// Grid tiles split for their point budget (adaptive splitting).
+    pub split_tiles: usize,
+    /// Sub-tiles per axis of the finest split (1 = none).
+    pub finest_split: i64,
     /// Tiles whose results were already in the work directory (an earlier run or `tile` job).
     pub tiles_reused: usize,
     /// Indices of tiles that failed (meshed as holes with `--allow-partial`).
@@ -351,6 +355,7 @@ fn assign_tiles(plan: &mut Plan, spill: &Spill) -> Result<(), Error> {
     let mut g = Gathered::default();
     let d = plan.seed_dilation_cells;
     let mut last: Option<([i64; 3], [i64; 3])> = None;
+    let mut touched = Vec::new();
     for k in spill.cells() {
         g.positions.clear();
         g.rgb.clear();
@@ -358,18 +363,15 @@ fn assign_tiles(plan: &mut Plan, spill: &Spill) -> Result<(), Error> {
         for p in &g.positions {
             let c = plan.lattice.cell_of(*p);
             *counts.entry(plan.owner(c)).or_default() += 1;
-            let lo = plan.owner(c.map(|v| v - d));
-            let hi = plan.owner(c.map(|v| v + d + 1));
-            if last == Some((lo, hi)) {
+            let (lo, hi) = (c.map(|v| v - d), c.map(|v| v + d + 1));
+            let span = (plan.owner(lo), plan.owner(hi));
+            if last == Some(span) {
                 continue;
             }
-            last = Some((lo, hi));
-            for x in lo[0]..=hi[0] {
-                for y in lo[1]..=hi[1] {
-                    for z in lo[2]..=hi[2] {
-                        counts.entry([x, y, z]).or_default();
-                    }
-                }
+            last = Some(span);
+            plan.tiles_in_box(lo, hi, &mut touched);
+            for &t in &touched {
+                counts.entry(t).or_default();
             }
         }
     }
@@ -382,24 +384,83 @@ fn assign_tiles(plan: &mut Plan, spill: &Spill) -> Result<(), Error> {
 /// their projection, batch buffers), measured roughly on the cpu profile.
 const TILE_BYTES_PER_POINT: u64 = 600;
 
-/// Estimated bytes of one loaded tile with `core` points (its halo adds points in proportion).
-fn tile_bytes(plan: &Plan, core: u64) -> u64 {
-    let grow = (1.0 + 2.0 * plan.halo / plan.tile_size()).powi(3);
+/// Estimated bytes of tile `t` loaded with `core` points (its halo adds points in proportion).
+fn tile_bytes(plan: &Plan, t: TileId, core: u64) -> u64 {
+    let edge = plan.core_cells(t) as f64 * plan.h();
+    let grow = (1.0 + 2.0 * plan.halo / edge).powi(3);
     (core as f64 * grow) as u64 * TILE_BYTES_PER_POINT
+}
+
+/// The largest estimated tile: (tile, core points, bytes).
+fn largest_tile(plan: &Plan) -> (TileId, u64, u64) {
+    plan.tiles.iter().zip(&plan.tile_points).map(|(&t, &n)| (t, n, tile_bytes(plan, t, n))).max_by_key(|e| e.2).unwrap_or(([0; 3], 0, 0))
+}
+
+/// Bytes one tile may take: the budget less the spill buffer, shared by `workers` running
+/// tiles and two queued.
+fn tile_byte_budget(cfg: &Config, workers: usize) -> u64 {
+    let b = cfg.pipeline.memory_budget_bytes;
+    (b - b / 10) / (workers as u64 + 2)
+}
+
+/// Whether a tile is over its budgets: estimated bytes or `max_tile_points` core points.
+fn over_budget(plan: &Plan, cfg: &Config, workers: usize, t: TileId, core: u64) -> bool {
+    let cap = cfg.pipeline.max_tile_points;
+    (cap > 0 && core > cap) || tile_bytes(plan, t, core) > tile_byte_budget(cfg, workers)
+}
+
+/// Adaptive splitting (DESIGN §2 plan): while a tile is over its budget, its grid tile is
+/// split in two along every axis (each split a pass over the spill to recount), down to tiles
+/// of one lattice point per edge. Splitting changes which tile owns a lattice point, never the
+/// lattice, so the mesh does not depend on it. Returns the split grid tiles.
+fn split_tiles(plan: &mut Plan, spill: &Spill, cfg: &Config, workers: usize) -> Result<usize, Error> {
+    for _ in 0..16 {
+        let mut grow: std::collections::BTreeMap<TileId, i64> = plan.splits.iter().copied().collect();
+        let mut changed = false;
+        for (&t, &n) in plan.tiles.iter().zip(&plan.tile_points) {
+            if !over_budget(plan, cfg, workers, t, n) {
+                continue;
+            }
+            let (g, s) = plan.split_parts(t);
+            // Below the halo's width a split adds more halo than it removes core.
+            let halves = plan.core_cells(t) as f64 * plan.h() / 2.0 >= plan.halo;
+            if (halves || cfg.pipeline.max_tile_points > 0) && s * 2 <= plan.tile_cells && grow.get(&g).copied().unwrap_or(1) == s {
+                grow.insert(g, s * 2);
+                changed = true;
+            }
+        }
+        if !changed {
+            break;
+        }
+        plan.set_splits(grow.into_iter().collect());
+        assign_tiles(plan, spill)?;
+        tracing::info!(
+            split_tiles = plan.splits.len(),
+            finest = plan.split_scale,
+            tiles = plan.tiles.len(),
+            "tiles over their point budget split"
+        );
+    }
+    Ok(plan.splits.len())
+}
+
+/// Bytes of encoder blocks kept in memory between tiles: an eighth of the budget (256 MiB of
+/// the default 2 GiB). At the 10M block with 64 blocks kept regardless of size this cache was
+/// most of a 2.6 GB tile-stage peak.
+fn block_cache_bytes(cfg: &Config) -> u64 {
+    cfg.pipeline.memory_budget_bytes / 8
 }
 
 /// Estimated peak bytes of the tile stage: `workers` tiles running, two queued, the spill
 /// buffer.
 fn tile_stage_bytes(plan: &Plan, cfg: &Config, workers: usize) -> u64 {
-    let max_core = plan.tile_points.iter().copied().max().unwrap_or(0);
-    tile_bytes(plan, max_core) * (workers as u64 + 2) + cfg.pipeline.memory_budget_bytes / 10
+    largest_tile(plan).2 * (workers as u64 + 2) + cfg.pipeline.memory_budget_bytes / 10
 }
 
-/// Refuses a budget too small for the largest tile (exit 64) before any tile runs: tiles are
-/// not split yet, so a smaller budget cannot be honoured.
+/// Refuses a budget too small for the largest tile (exit 64) before any tile runs: what
+/// splitting could not bring under the budget cannot be honoured.
 fn check_budget(plan: &Plan, cfg: &Config, workers: usize) -> Result<(), Error> {
-    let max_core = plan.tile_points.iter().copied().max().unwrap_or(0);
-    let per_tile = tile_bytes(plan, max_core);
+    let (_, max_core, per_tile) = largest_tile(plan);
     let need = tile_stage_bytes(plan, cfg, workers);
     if need > cfg.pipeline.memory_budget_bytes {
         return Err(ConfigError::Invalid {
@@ -527,6 +588,7 @@ fn plan_in(ri: &RunInputs<'_>, cfg: &Config, dir: &Path, stages: &mut Vec<StageM
     let params = PlanParams::from_config(&cfg.tiling, ri.max_neighbours);
     let mut plan = Plan::new(spill.bounds, sp, &params);
     assign_tiles(&mut plan, &spill)?;
+    split_tiles(&mut plan, &spill, cfg, threads_of(cfg))?;
     tracing::info!(
         points = spill.points,
         median_spacing = plan.spacing,
@@ -558,7 +620,8 @@ fn plan_in(ri: &RunInputs<'_>, cfg: &Config, dir: &Path, stages: &mut Vec<StageM
         .map(|(index, (&id, &core_points))| {
             let (lo, hi) = plan.gather_box(id);
             let (lo, hi) = ri.field.context_box(&plan, lo, hi);
-            let k = fnv64(format!("{tile_key}|{id:?}|{:016x}", spill.content_key(lo, hi)).as_bytes()).max(1);
+            // The core is in the key: a split changes a tile's extent under the same id.
+            let k = fnv64(format!("{tile_key}|{id:?}|{:?}|{:016x}", plan.core(id), spill.content_key(lo, hi)).as_bytes()).max(1);
             TileRecord { index, id, core_points, key: format!("{k:016x}"), state: TileState::Pending, secs: None, error: None }
         })
         .collect();
@@ -676,7 +739,7 @@ pub fn tile_index(dir: &Path, index: usize, field: &dyn TileField, threads: u32)
     let spill = Spill::open(&spill_path(dir), &spill_index_path(dir))
         .ok_or_else(|| ReadError::BadData { path: spill_path(dir), what: "the spill is missing or incomplete; rerun `plan`".into() })?;
     let cfg = m.config.clone();
-    field.attach(dir)?;
+    field.attach(dir, block_cache_bytes(&cfg))?;
     in_pool(&cfg, |_| {
         let (lo, hi) = m.plan.gather_box(rec.id);
         let g = spill.gather(lo, hi).map_err(|e| WriteError::Io { path: spill.path().to_path_buf(), source: e })?;
@@ -795,7 +858,7 @@ fn stitch_in(
         Ok(TileResult::from_bytes(&bytes).ok_or_else(|| MeshError::Occupancy(format!("corrupt tile file {}", p.display())))?)
     };
     // The largest tile's point count sizes the repair cache (from the manifest: no file read).
-    let max_seen = m.tiles.iter().map(|t| tile_bytes(plan, t.core_points) / TILE_BYTES_PER_POINT).max().unwrap_or(1);
+    let max_seen = m.tiles.iter().map(|t| tile_bytes(plan, t.id, t.core_points) / TILE_BYTES_PER_POINT).max().unwrap_or(1);
     // Owner tiles reloaded for repairs stay cached within a quarter of the budget (a loaded
     // tile costs roughly 600 bytes per point it sees: points, k-d trees, latents).
     let per_tile = max_seen.max(1) * TILE_BYTES_PER_POINT;
@@ -806,7 +869,7 @@ fn stitch_in(
     let scfg = StitchConfig { grow, max_repair_waves: cfg.pipeline.max_repair_waves, cached_tiles, failed: failed_ids };
     let ts = Instant::now();
     let state_of = |t: TileId| Some(state_file(dir, t));
-    field.attach(dir)?;
+    field.attach(dir, block_cache_bytes(&cfg))?;
     let (mesh, sstats, totals) = stitch::stitch(plan, spill, field, &done, &load_result, &scfg, &state_of)?;
     push_stage(&mut stages, timed_stage("stitch", mesh.triangles.len() as u64, ts));
     crate::signal::check()?;
@@ -852,6 +915,8 @@ fn stitch_in(
         tile_size: plan.tile_size(),
         halo: plan.halo,
         tiles: plan.tiles.len(),
+        split_tiles: plan.splits.len(),
+        finest_split: plan.split_scale,
         tiles_reused: reused,
         failed_tiles: failed_idx.clone(),
         spill_reused,
@@ -903,7 +968,7 @@ pub fn describe_plan(m: &Manifest, field: &dyn TileField) -> String {
             t.core_points,
             format!("{:?}", t.state).to_lowercase(),
             secs,
-            tile_bytes(plan, t.core_points) >> 20
+            tile_bytes(plan, t.id, t.core_points) >> 20
         ));
     }
     let done = m.tiles.iter().filter(|t| t.state == TileState::Done).count();
@@ -938,7 +1003,7 @@ fn run_tiles(
     if todo.is_empty() {
         return Ok((StageMetrics { stage: "tile_load".into(), ..Default::default() }, infer_m));
     }
-    field.attach(dir)?;
+    field.attach(dir, block_cache_bytes(&m.config))?;
     let plan = &m.plan;
     let (tx, rx) = bounded::<(usize, Gathered)>(2);
     let load_m = std::thread::scope(|s| -> Result<StageMetrics, Error> {
