@@ -17,6 +17,19 @@ use ppsurf_stream::pipeline::progress::Progress;
 use ppsurf_stream::pipeline::{RunInputs, RunSummary, run};
 
 fn job(dir: &Path, input: &Path, name: &str, tile: f64, threads: u32, margin: u32) -> (PathBuf, RunSummary) {
+    job_with(dir, input, name, tile, threads, margin, |_| {})
+}
+
+/// [`job`] with further settings.
+fn job_with(
+    dir: &Path,
+    input: &Path,
+    name: &str,
+    tile: f64,
+    threads: u32,
+    margin: u32,
+    tweak: impl FnOnce(&mut Config),
+) -> (PathBuf, RunSummary) {
     let mut cfg = Config::default();
     cfg.tiling.tile_size = tile;
     cfg.tiling.voxel_size = 0.05;
@@ -24,6 +37,7 @@ fn job(dir: &Path, input: &Path, name: &str, tile: f64, threads: u32, margin: u3
     cfg.pipeline.threads = threads;
     cfg.pipeline.max_repair_waves = 1000;
     cfg.pipeline.work_dir = dir.join(format!("{name}.work")).to_string_lossy().into_owned();
+    tweak(&mut cfg);
     let out = dir.join(format!("{name}.ply"));
     let inputs = [input.to_path_buf()];
     let field = Balls { radius_voxels: 1.5 };
@@ -294,26 +308,14 @@ fn split_tiles_do_not_change_the_mesh() {
     let input = dir.path().join("scene.xyz");
     let extent = scene(&input);
     let (untiled, _) = job(dir.path(), &input, "untiled", 10.0 * extent, 1, 2);
-    let mut cfg = Config::default();
-    cfg.tiling.tile_size = extent / 2.0;
-    cfg.tiling.voxel_size = 0.05;
-    cfg.tiling.margin_voxels = 2;
-    cfg.pipeline.threads = 2;
-    cfg.pipeline.max_repair_waves = 1000;
-    cfg.pipeline.max_tile_points = 1500;
-    cfg.pipeline.work_dir = dir.path().join("split.work").to_string_lossy().into_owned();
-    let out = dir.path().join("split.ply");
-    let inputs = [input.clone()];
-    let field = Balls { radius_voxels: 1.5 };
-    let s =
-        run(&RunInputs { inputs: &inputs, output: &out, field: &field, max_neighbours: 32, progress: &Progress::quiet() }, &cfg).unwrap();
+    let (out, s) = job_with(dir.path(), &input, "split", extent / 2.0, 2, 2, |c| c.pipeline.max_tile_points = 1500);
     assert!(
         s.split_tiles > 0 && s.finest_split >= 4,
         "dense tiles split at least twice: {} split, finest {}",
         s.split_tiles,
         s.finest_split
     );
-    // Every tile is within the point budget afterwards (the summary's largest tile).
+    // Every tile is within the point budget afterwards (the manifest's largest tile).
     let plan: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.path().join("split.work/manifest.json")).unwrap()).unwrap();
     let most = plan["tiles"].as_array().unwrap().iter().map(|t| t["core_points"].as_u64().unwrap()).max().unwrap();
     assert!(most <= 1500, "largest tile after splitting: {most} core points");

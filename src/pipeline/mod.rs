@@ -445,8 +445,8 @@ fn split_tiles(plan: &mut Plan, spill: &Spill, cfg: &Config, workers: usize) -> 
 }
 
 /// Bytes of encoder blocks kept in memory between tiles: an eighth of the budget (256 MiB of
-/// the default 2 GiB). At the 10M block with 64 blocks kept regardless of size this cache was
-/// most of a 2.6 GB tile-stage peak.
+/// the default 2 GiB). On the 10M block, 64 blocks kept regardless of size took the tile
+/// stage's peak to 2,597 MB; this bound brought it to 1,378 MB (BENCHMARKS.md).
 fn block_cache_bytes(cfg: &Config) -> u64 {
     cfg.pipeline.memory_budget_bytes / 8
 }
