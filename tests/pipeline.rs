@@ -11,7 +11,7 @@ use ppsurf_stream::mesh::validate::validate;
 use ppsurf_stream::model::knn::Rng;
 
 mod common;
-use common::scene;
+use common::{canonical_mesh, scene};
 use ppsurf_stream::pipeline::field::Balls;
 use ppsurf_stream::pipeline::progress::Progress;
 use ppsurf_stream::pipeline::{RunInputs, RunSummary, run};
@@ -54,7 +54,7 @@ fn tiling_and_threads_do_not_change_the_mesh() {
     let (untiled, s0) = job(dir.path(), &input, "untiled", 10.0 * extent, 1, 2);
     assert_eq!(s0.tiles, 1);
     assert_eq!(s0.stitch.repair_evaluations, 0, "one tile holds the whole surface");
-    let reference = std::fs::read(&untiled).unwrap();
+    let reference = canonical_mesh(&untiled);
     let mesh = read_mesh(&untiled).unwrap();
     let report = validate(&mesh);
     assert!(report.is_valid(), "untiled mesh: {}", report.failures());
@@ -78,8 +78,7 @@ fn tiling_and_threads_do_not_change_the_mesh() {
         // The stand-in is exact wherever a tile sees the points, so the seams agree everywhere.
         assert!(s.stitch.seam_samples > 0, "tile {tile}: margins overlap their neighbours");
         assert_eq!(s.stitch.seam_disagreements, 0, "tile {tile}: seam sign agreement");
-        let bytes = std::fs::read(&out).unwrap();
-        assert!(bytes == reference, "tile {tile}, {threads} threads: mesh differs from the untiled run");
+        assert!(canonical_mesh(&out) == reference, "tile {tile}, {threads} threads: mesh differs from the untiled run");
     }
     assert!(tiles_seen.iter().max() > tiles_seen.iter().min(), "tile sizes must give different tilings: {tiles_seen:?}");
 }
@@ -96,7 +95,7 @@ fn owners_only_evaluate_each_lattice_point_exactly_once() {
     assert_eq!(s.stitch.margin_filled, 0);
     assert_eq!(s.tile_totals.lattice_evaluations + s.stitch.repair_evaluations, s.stitch.lattice_points);
     assert_eq!(s0.tile_totals.lattice_evaluations, s0.stitch.lattice_points);
-    assert_eq!(std::fs::read(untiled).unwrap(), std::fs::read(tiled).unwrap());
+    assert!(canonical_mesh(&untiled) == canonical_mesh(&tiled), "the tiled mesh differs from the untiled one");
 }
 
 #[test]
@@ -280,7 +279,7 @@ fn vertex_colours_come_from_the_nearest_input_point_whatever_the_tiling() {
     let (a, _) = job(dir.path(), &input, "one", 100.0, 1, 2);
     let (b, sb) = job(dir.path(), &input, "many", 0.7, 2, 2);
     assert!(sb.tiles > 4);
-    assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap(), "colours do not depend on the tiling");
+    assert!(canonical_mesh(&a) == canonical_mesh(&b), "colours do not depend on the tiling");
     let mut src = ppsurf_stream::io::open(&b, &Default::default()).unwrap();
     let mut batch = Default::default();
     let (mut red, mut blue, mut n) = (0, 0, 0);
@@ -301,7 +300,7 @@ fn vertex_colours_come_from_the_nearest_input_point_whatever_the_tiling() {
 }
 
 /// Adaptive splitting: tiles over `max_tile_points` are split (repeatedly) into sub-tiles, and
-/// the mesh stays the untiled run's, byte for byte.
+/// the mesh stays the untiled run's.
 #[test]
 fn split_tiles_do_not_change_the_mesh() {
     let dir = tempfile::tempdir().unwrap();
@@ -320,5 +319,35 @@ fn split_tiles_do_not_change_the_mesh() {
     let most = plan["tiles"].as_array().unwrap().iter().map(|t| t["core_points"].as_u64().unwrap()).max().unwrap();
     assert!(most <= 1500, "largest tile after splitting: {most} core points");
     assert_eq!(s.stitch.seam_disagreements, 0);
-    assert!(std::fs::read(&out).unwrap() == std::fs::read(&untiled).unwrap(), "split tiles changed the mesh");
+    assert!(canonical_mesh(&out) == canonical_mesh(&untiled), "split tiles changed the mesh");
+}
+
+/// Small components are removed whatever the tiling: each tile meshes its core plus a rim of
+/// `min_component_faces` cells, so a component that crosses tiles is counted whole.
+#[test]
+fn small_components_are_removed_the_same_whatever_the_tiling() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("scene.xyz");
+    let extent = scene(&input);
+    // 24 isolated points above the slab, 0.3 apart: each is a small ball of the stand-in.
+    let mut text = std::fs::read_to_string(&input).unwrap();
+    for i in 0..8 {
+        for j in 0..3 {
+            let (x, y) = (0.7 + 0.3 * i as f64, -0.6 + 0.6 * j as f64);
+            text.push_str(&format!("{:.6} {:.6} {:.6}\n", 431_000.0 + x, 5_400_000.0 + y, 120.9));
+        }
+    }
+    std::fs::write(&input, text).unwrap();
+    let few = |c: &mut Config| c.mesh.min_component_faces = 300;
+    let (untiled, s0) = job_with(dir.path(), &input, "untiled", 10.0 * extent, 1, 2, few);
+    assert_eq!(s0.stitch.removed_components, 24, "every isolated ball is removed");
+    let report = validate(&read_mesh(&untiled).unwrap());
+    assert!(report.is_valid() && report.components == 3, "{} components: {}", report.components, report.failures());
+    let reference = canonical_mesh(&untiled);
+    for (k, frac) in [0.3, 0.13].into_iter().enumerate() {
+        let (out, s) = job_with(dir.path(), &input, &format!("t{k}"), frac * extent, 2, 2, few);
+        assert!(s.tiles > 4);
+        assert_eq!(s.stitch.removed_components, 24, "tile {frac}: each small component counted once");
+        assert!(canonical_mesh(&out) == reference, "tile {frac}: the mesh differs from the untiled run");
+    }
 }

@@ -46,6 +46,11 @@ impl SparseField {
         self.len
     }
 
+    /// Bytes held (blocks and their map entries).
+    pub fn bytes(&self) -> u64 {
+        self.blocks.len() as u64 * (BN as u64 * 4 + 48)
+    }
+
     /// Whether nothing is stored.
     pub fn is_empty(&self) -> bool {
         self.len == 0
@@ -86,9 +91,35 @@ impl CellSet {
         self.len
     }
 
+    /// Bytes held (blocks and their map entries).
+    pub fn bytes(&self) -> u64 {
+        self.blocks.len() as u64 * (BN as u64 / 8 + 48)
+    }
+
     /// Whether empty.
     pub fn is_empty(&self) -> bool {
         self.len == 0
+    }
+
+    /// The cells in the inclusive box `lo ..= hi`, sorted.
+    pub fn in_box(&self, lo: [i64; 3], hi: [i64; 3]) -> Vec<[i64; 3]> {
+        let (bl, bh) = (lo.map(|v| v.div_euclid(B)), hi.map(|v| v.div_euclid(B)));
+        let mut out = Vec::new();
+        for (b, blk) in &self.blocks {
+            if (0..3).any(|a| b[a] < bl[a] || b[a] > bh[a]) {
+                continue;
+            }
+            for i in 0..BN {
+                if blk[i / 64] & (1u64 << (i % 64)) != 0 {
+                    let c = [b[0] * B + i as i64 % B, b[1] * B + (i as i64 / B) % B, b[2] * B + i as i64 / (B * B)];
+                    if (0..3).all(|a| c[a] >= lo[a] && c[a] <= hi[a]) {
+                        out.push(c);
+                    }
+                }
+            }
+        }
+        out.sort_unstable();
+        out
     }
 
     /// All cells in a deterministic (sorted) order.

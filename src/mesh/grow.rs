@@ -583,13 +583,7 @@ pub fn assemble(
         if poly.len() <= 4 {
             continue;
         }
-        let n = poly.len() as f64;
-        let mut c = [0.0; 3];
-        for &i in poly {
-            for a in 0..3 {
-                c[a] += positions[i as usize][a] / n;
-            }
-        }
+        let c = loop_centroid(poly, &positions);
         // Newell normal of the loop (outward, as loops are oriented outward).
         let mut nn = [0.0; 3];
         for k in 0..poly.len() {
@@ -618,20 +612,44 @@ pub fn assemble(
     let mut triangles = Vec::new();
     let mut ci_iter = centre_pos.into_iter();
     for poly in polys.iter() {
-        if poly.len() <= 4 {
-            for i in 1..poly.len() - 1 {
-                triangles.push([poly[0], poly[i], poly[i + 1]]);
-            }
-        } else {
+        let centre = (poly.len() > 4).then(|| {
             positions.push(ci_iter.next().expect("one centre per long loop"));
-            let ci = (positions.len() - 1) as u32;
-            for i in 0..poly.len() {
-                triangles.push([ci, poly[i], poly[(i + 1) % poly.len()]]);
-            }
-        }
+            (positions.len() - 1) as u32
+        });
+        triangulate(poly, centre, &mut triangles);
     }
     let mesh = TriMesh { positions, triangles };
     Ok(remove_small_components(mesh, cfg.min_component_faces as usize, stats))
+}
+
+/// The centroid of a loop's vertices.
+pub fn loop_centroid(poly: &[u32], positions: &[[f64; 3]]) -> [f64; 3] {
+    let n = poly.len() as f64;
+    let mut c = [0.0; 3];
+    for &i in poly {
+        for a in 0..3 {
+            c[a] += positions[i as usize][a] / n;
+        }
+    }
+    c
+}
+
+/// Triangles of one outward loop: a fan from its first vertex (up to 4 vertices), else a fan
+/// around its `centre` vertex (loops of more than 4 vertices get one: a fan from a loop vertex
+/// could put a triangle into a cube face, a fan around an interior point cannot).
+pub fn triangulate(poly: &[u32], centre: Option<u32>, out: &mut Vec<[u32; 3]>) {
+    match centre {
+        None => {
+            for i in 1..poly.len() - 1 {
+                out.push([poly[0], poly[i], poly[i + 1]]);
+            }
+        }
+        Some(ci) => {
+            for i in 0..poly.len() {
+                out.push([ci, poly[i], poly[(i + 1) % poly.len()]]);
+            }
+        }
+    }
 }
 
 /// Removes components (by shared vertices) with fewer than `min_faces` faces; compacts vertices

@@ -132,6 +132,20 @@ fn dot(a: V3, b: V3) -> f64 {
 
 /// Validates a mesh.
 pub fn validate(mesh: &TriMesh) -> Report {
+    validate_impl(mesh, None)
+}
+
+/// Validates the part of a window of a larger mesh that its `core` faces make: only problems
+/// that involve a core face are reported (edges, vertices and intersecting pairs with at least
+/// one core face), so the window's cut-off rim is not an open boundary as long as the window
+/// holds every face next to a core face. Components, genus and orientation are global
+/// properties and are left to the caller (`outward` is reported true, `genus` none).
+pub fn validate_window(mesh: &TriMesh, core: &[bool]) -> Report {
+    validate_impl(mesh, Some(core))
+}
+
+fn validate_impl(mesh: &TriMesh, core: Option<&[bool]>) -> Report {
+    let is_core = |f: usize| core.is_none_or(|c| c[f]);
     let nv = mesh.positions.len();
     let mut r = Report { vertices: nv, faces: mesh.triangles.len(), ..Default::default() };
     for (i, t) in mesh.triangles.iter().enumerate() {
@@ -148,7 +162,7 @@ pub fn validate(mesh: &TriMesh) -> Report {
         for (i, t) in mesh.triangles.iter().enumerate() {
             let [a, b, c] = t.map(|v| mesh.positions[v as usize]);
             let n = cross(sub(b, a), sub(c, a));
-            if t[0] == t[1] || t[1] == t[2] || t[0] == t[2] || dot(n, n) == 0.0 {
+            if is_core(i) && (t[0] == t[1] || t[1] == t[2] || t[0] == t[2] || dot(n, n) == 0.0) {
                 push(&mut r.degenerate_faces, i as u32);
             }
             let mut k = *t;
@@ -156,7 +170,11 @@ pub fn validate(mesh: &TriMesh) -> Report {
             keyed.push((k, i as u32));
         }
         keyed.par_sort_unstable();
-        let mut dups: Vec<u32> = keyed.windows(2).filter(|w| w[0].0 == w[1].0).map(|w| w[1].1).collect();
+        let mut dups: Vec<u32> = keyed
+            .windows(2)
+            .filter(|w| w[0].0 == w[1].0 && (is_core(w[0].1 as usize) || is_core(w[1].1 as usize)))
+            .map(|w| w[1].1)
+            .collect();
         dups.sort_unstable();
         for d in dups {
             push(&mut r.duplicate_faces, d);
@@ -164,9 +182,12 @@ pub fn validate(mesh: &TriMesh) -> Report {
     }
     // Duplicate positions among referenced vertices (the first index of each position kept).
     let mut used = vec![false; nv];
-    for t in &mesh.triangles {
+    // Vertices of core faces (all used vertices when there is no window).
+    let mut core_used = vec![false; nv];
+    for (i, t) in mesh.triangles.iter().enumerate() {
         for &v in t {
             used[v as usize] = true;
+            core_used[v as usize] |= is_core(i);
         }
     }
     {
@@ -178,7 +199,9 @@ pub fn validate(mesh: &TriMesh) -> Report {
         while k < keyed.len() {
             let mut e = k + 1;
             while e < keyed.len() && keyed[e].0 == keyed[k].0 {
-                dups.push([keyed[k].1, keyed[e].1]);
+                if core_used[keyed[k].1 as usize] || core_used[keyed[e].1 as usize] {
+                    dups.push([keyed[k].1, keyed[e].1]);
+                }
                 e += 1;
             }
             k = e;
@@ -201,6 +224,19 @@ pub fn validate(mesh: &TriMesh) -> Report {
     // half-edge instead of a hash map: this is the validator's largest structure).
     let mut chi = vec![0i64; r.components];
     let mut num_edges = 0i64;
+    // A window reports only the edges of its core faces.
+    let core_edges: Option<rustc_hash::FxHashSet<(u32, u32)>> = core.map(|_| {
+        let mut s = rustc_hash::FxHashSet::default();
+        for (i, t) in mesh.triangles.iter().enumerate() {
+            if is_core(i) {
+                for k in 0..3 {
+                    let (a, b) = (t[k], t[(k + 1) % 3]);
+                    s.insert((a.min(b), a.max(b)));
+                }
+            }
+        }
+        s
+    });
     {
         let packed = nv < (1 << 31);
         let mut half: Vec<u64> = Vec::with_capacity(if packed { mesh.triangles.len() * 3 } else { 0 });
@@ -217,6 +253,9 @@ pub fn validate(mesh: &TriMesh) -> Report {
             }
         }
         let mut visit = |lo: u32, hi: u32, count: u32, bal: i32, r: &mut Report| {
+            if core_edges.as_ref().is_some_and(|s| !s.contains(&(lo, hi))) {
+                return;
+            }
             num_edges += 1;
             if let Some(c) = chi.get_mut(vcomp[lo as usize] as usize) {
                 *c -= 1;
@@ -279,6 +318,7 @@ pub fn validate(mesh: &TriMesh) -> Report {
         drop(fill);
         let bad: Vec<u32> = (0..nv)
             .into_par_iter()
+            .filter(|&v| core_used[v])
             .filter(|&v| {
                 let faces = &vf[start[v] as usize..start[v + 1] as usize];
                 // Link edges (a, b) opposite v; the link is one component (union-find on the
@@ -325,7 +365,10 @@ pub fn validate(mesh: &TriMesh) -> Report {
     // Euler characteristic, genus.
     r.euler_characteristic = used.iter().filter(|&&u| u).count() as i64 - num_edges + mesh.triangles.len() as i64;
     r.volume = mesh.signed_volume();
-    if r.closed && r.oriented && r.edge_manifold {
+    if core.is_some() {
+        // Global properties: the caller decides them over the whole mesh.
+        r.outward = true;
+    } else if r.closed && r.oriented && r.edge_manifold {
         for c in &comps {
             chi[*c as usize] += 1; // F
         }
@@ -339,7 +382,7 @@ pub fn validate(mesh: &TriMesh) -> Report {
     } else {
         r.outward = r.volume > 0.0;
     }
-    r.self_intersections = self_intersections(mesh);
+    r.self_intersections = self_intersections(mesh, &is_core);
     r
 }
 
@@ -600,15 +643,21 @@ fn faces_intersect(mesh: &TriMesh, f: u32, g: u32) -> bool {
     false
 }
 
-fn self_intersections(mesh: &TriMesh) -> Vec<[u32; 2]> {
+fn self_intersections(mesh: &TriMesh, is_core: &(dyn Fn(usize) -> bool + Sync)) -> Vec<[u32; 2]> {
     let boxes: Vec<(V3, V3)> = (0..mesh.triangles.len() as u32).map(|f| tri_box(mesh, f)).collect();
     let bvh = Bvh::build(mesh, &boxes);
+    // Each pair once: from its core face (the lower one when both are).
     let mut found: Vec<[u32; 2]> = (0..mesh.triangles.len() as u32)
         .into_par_iter()
+        .filter(|&f| is_core(f as usize))
         .map_init(Vec::new, |cand, f| {
             let (lo, hi) = boxes[f as usize];
             bvh.query(lo, hi, cand);
-            cand.iter().filter(|&&g| g > f && faces_intersect(mesh, f, g)).map(|&g| [f, g]).take(MAX_LISTED).collect::<Vec<_>>()
+            cand.iter()
+                .filter(|&&g| g != f && (g > f || !is_core(g as usize)) && faces_intersect(mesh, f, g))
+                .map(|&g| [f.min(g), f.max(g)])
+                .take(MAX_LISTED)
+                .collect::<Vec<_>>()
         })
         .flatten()
         .collect();
@@ -746,6 +795,43 @@ mod tests {
         m.positions.extend_from_slice(&b.positions);
         m.triangles.extend(b.triangles.iter().map(|t| t.map(|v| v + n)));
         m
+    }
+
+    /// A closed, outward octahedron; faces by octant, (+,+,+) first and (−,−,−) last.
+    fn octahedron() -> TriMesh {
+        let p = vec![[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, -1.0]];
+        let mut triangles = Vec::new();
+        for sx in [0u32, 1] {
+            for sy in [0u32, 1] {
+                for sz in [0u32, 1] {
+                    let (a, b, c) = (sx, 2 + sy, 4 + sz);
+                    triangles.push(if (sx + sy + sz) % 2 == 0 { [a, b, c] } else { [a, c, b] });
+                }
+            }
+        }
+        TriMesh { positions: p, triangles }
+    }
+
+    #[test]
+    fn a_window_reports_only_what_touches_its_core() {
+        let mut m = octahedron();
+        assert!(validate(&m).is_valid(), "{}", validate(&m).failures());
+        assert!(validate_window(&m, &[true; 8]).is_valid());
+        // A hole at (+,+,+): the window's rim, unless a core face borders it.
+        m.triangles.remove(0);
+        let far: Vec<bool> = (0..7).map(|i| i == 6).collect();
+        let r = validate_window(&m, &far);
+        assert!(r.is_valid() && r.num_boundary_edges == 0, "{}", r.failures());
+        let near: Vec<bool> = (0..7).map(|i| i == 0).collect();
+        let r = validate_window(&m, &near);
+        assert!(!r.closed && r.num_boundary_edges == 1, "{}", r.failures());
+        // Other defects are found in core faces only.
+        let mut flipped = octahedron();
+        flipped.triangles[7].swap(1, 2);
+        let core: Vec<bool> = (0..8).map(|i| i == 0).collect();
+        assert!(validate_window(&flipped, &core).is_valid());
+        let core: Vec<bool> = (0..8).map(|i| i == 7).collect();
+        assert!(!validate_window(&flipped, &core).oriented);
     }
 
     #[test]

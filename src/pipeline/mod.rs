@@ -28,7 +28,6 @@ use serde::Serialize;
 use crate::config::Config;
 use crate::error::{ConfigError, Error, MeshError, ReadError, WriteError};
 use crate::io::{self, PointBatch, ReadOptions, ReadStats, ply_writer::PlyWriteOptions};
-use crate::mesh::TriMesh;
 use crate::mesh::grow::GrowConfig;
 use field::TileField;
 use manifest::{Manifest, TileRecord, TileState, TileStatus};
@@ -866,40 +865,41 @@ fn stitch_in(
     let failed_ids: BTreeSet<TileId> = failed.iter().map(|t| t.id).collect();
     // The per-tile cap is the tiles' own; repairs are bounded by their waves.
     let grow = GrowConfig { max_evaluations: u64::MAX, ..grow_config(&cfg) };
-    let scfg = StitchConfig { grow, max_repair_waves: cfg.pipeline.max_repair_waves, cached_tiles, failed: failed_ids };
+    // All-zero colour fields (LAS formats with RGB that nobody filled) are no colour.
+    let colors = (spill.has_rgb && spill.rgb_max > 0 && cfg.output.vertex_colors).then_some(spill.rgb_max);
+    // The stitch's caches: decoded tile files and tile cores, an eighth of the budget.
+    let scfg = StitchConfig {
+        grow,
+        max_repair_waves: cfg.pipeline.max_repair_waves,
+        cached_tiles,
+        cache_bytes: cfg.pipeline.memory_budget_bytes / 8,
+        failed: failed_ids,
+        colors,
+    };
     let ts = Instant::now();
     let state_of = |t: TileId| Some(state_file(dir, t));
     field.attach(dir, block_cache_bytes(&cfg))?;
-    let (mesh, sstats, totals) = stitch::stitch(plan, spill, field, &done, &load_result, &scfg, &state_of)?;
-    push_stage(&mut stages, timed_stage("stitch", mesh.triangles.len() as u64, ts));
+    // The mesh streams into temporary files next to the output; the output appears only once
+    // every window validated (or `allow_open`).
+    let mut writer = mesh_writer(&m.output, &cfg, plan, colors.is_some())?;
+    let (sstats, totals, report, failure) = stitch::stitch(plan, spill, field, &done, &load_result, &scfg, &state_of, &mut writer)?;
+    push_stage(&mut stages, timed_stage("stitch", report.faces as u64, ts));
     crate::signal::check()?;
-    let tv = Instant::now();
-    let report = crate::mesh::validate::validate(&mesh);
-    push_stage(&mut stages, timed_stage("validate", mesh.triangles.len() as u64, tv));
-    if !report.is_valid() {
+    if let Some(f) = &failure {
         if !cfg.mesh.allow_open {
-            return Err(MeshError::Invalid { summary: report.failures() }.into());
+            return Err(MeshError::Invalid { summary: f.clone() }.into());
         }
-        tracing::warn!("mesh fails validation, written anyway (allow_open): {}", report.failures());
+        tracing::warn!("mesh fails validation, written anyway (allow_open): {f}");
     }
-    crate::signal::check()?;
-    // All-zero colour fields (LAS formats with RGB that nobody filled) are no colour.
-    let colors = if spill.has_rgb && spill.rgb_max > 0 && cfg.output.vertex_colors {
-        let tc = Instant::now();
-        let c = vertex_colors(&mesh, plan, spill)?;
-        push_stage(&mut stages, timed_stage("color", c.len() as u64, tc));
-        Some(c)
-    } else {
-        None
-    };
     progress.advance(1);
     let tw = Instant::now();
-    write_mesh(&mesh, &m.output, &cfg, plan, m.crs.as_deref(), colors.as_deref())?;
+    writer.finish()?;
+    write_sidecars(&m.output, &cfg, plan, m.crs.as_deref())?;
     push_stage(
         &mut stages,
         StageMetrics {
             stage: "write".into(),
-            items: mesh.positions.len() as u64,
+            items: report.vertices as u64,
             bytes: std::fs::metadata(&m.output).map(|x| x.len()).unwrap_or(0),
             busy_secs: tw.elapsed().as_secs_f64(),
             ..Default::default()
@@ -923,8 +923,8 @@ fn stitch_in(
         tile_totals: totals,
         stitch: sstats,
         stages,
-        vertices: mesh.positions.len() as u64,
-        faces: mesh.triangles.len() as u64,
+        vertices: report.vertices as u64,
+        faces: report.faces as u64,
         secs: t0.elapsed().as_secs_f64(),
     };
     let json = serde_json::to_vec_pretty(&summary).unwrap_or_default();
@@ -1076,63 +1076,22 @@ pub fn sidecar(output: &Path, ext: &str) -> PathBuf {
     output.with_extension(ext)
 }
 
-/// Writes the mesh (double world coordinates, or float minus an offset recorded in a PLY
-/// comment and `OUTPUT.offset.json`) and the input's CRS as `OUTPUT.prj`.
-fn write_mesh(
-    mesh: &TriMesh,
-    output: &Path,
-    cfg: &Config,
-    plan: &Plan,
-    crs: Option<&str>,
-    colors: Option<&[[u8; 3]]>,
-) -> Result<(), Error> {
+/// The streaming writer of the output mesh: double world coordinates, or float minus the
+/// lattice origin (recorded in a PLY comment and `OUTPUT.offset.json`).
+fn mesh_writer(output: &Path, cfg: &Config, plan: &Plan, colors: bool) -> Result<io::ply_writer::PlyMeshWriter, Error> {
     let offset = if cfg.output.double_coordinates { [0.0; 3] } else { plan.lattice.origin };
-    let opts = PlyWriteOptions { double_coordinates: cfg.output.double_coordinates, offset, ..Default::default() };
+    let opts = PlyWriteOptions { double_coordinates: cfg.output.double_coordinates, offset, colors, ..Default::default() };
+    Ok(io::ply_writer::PlyMeshWriter::create(output, opts)?)
+}
+
+/// `OUTPUT.offset.json` (float coordinates) and the input's CRS as `OUTPUT.prj`.
+fn write_sidecars(output: &Path, cfg: &Config, plan: &Plan, crs: Option<&str>) -> Result<(), Error> {
     if !cfg.output.double_coordinates {
-        let json = serde_json::json!({ "offset": offset, "note": "world = vertex + offset" });
+        let json = serde_json::json!({ "offset": plan.lattice.origin, "note": "world = vertex + offset" });
         io::atomic_write(&sidecar(output, "offset.json"), json.to_string().as_bytes())?;
     }
     if let Some(wkt) = crs {
         io::atomic_write(&sidecar(output, "prj"), wkt.as_bytes())?;
     }
-    mesh.write_ply_colored(output, opts, colors)?;
     Ok(())
-}
-
-/// The colour of each vertex: that of its nearest input point (all points, not the thinned
-/// ones). Vertices are grouped by the tile whose core holds them, and each group looks up the
-/// points of its core plus the distance cap around it (no vertex lies farther from every point),
-/// so memory stays at one tile's points.
-fn vertex_colors(mesh: &TriMesh, plan: &Plan, spill: &Spill) -> Result<Vec<[u8; 3]>, Error> {
-    use kiddo::{ImmutableKdTree, SquaredEuclidean};
-    use rayon::prelude::*;
-    let mut by_tile: std::collections::BTreeMap<TileId, Vec<u32>> = Default::default();
-    for (i, p) in mesh.positions.iter().enumerate() {
-        by_tile.entry(plan.tile_of(*p)).or_default().push(i as u32);
-    }
-    // 8-bit colours stored in 16-bit fields stay as they are; 16-bit ones keep their high byte.
-    let to8 = |c: u16| if spill.rgb_max <= 255 { c as u8 } else { (c >> 8) as u8 };
-    let mut out = vec![[200u8; 3]; mesh.positions.len()];
-    let reach = plan.max_distance + 2.0 * plan.h();
-    for (t, idx) in by_tile {
-        let (lo, hi) = plan.core_box(t);
-        let g = spill
-            .gather(lo.map(|v| v - reach), hi.map(|v| v + reach))
-            .map_err(|e| WriteError::Io { path: spill.path().to_path_buf(), source: e })?;
-        if g.positions.is_empty() || g.rgb.len() != g.positions.len() {
-            continue;
-        }
-        let tree = ImmutableKdTree::<f64, 3>::new_from_slice(&g.positions).map_err(|e| MeshError::Occupancy(format!("k-d tree: {e}")))?;
-        let found: Vec<[u8; 3]> = idx
-            .par_iter()
-            .map(|&i| {
-                let n = tree.query(&mesh.positions[i as usize]).nearest_one::<SquaredEuclidean<f64>>().execute();
-                g.rgb[n.item as usize].map(to8)
-            })
-            .collect();
-        for (k, &i) in idx.iter().enumerate() {
-            out[i as usize] = found[k];
-        }
-    }
-    Ok(out)
 }

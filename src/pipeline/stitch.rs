@@ -4,8 +4,21 @@
 //! capped as outside and counted), refine the edges no owner refined yet (again by the owner of
 //! the edge's lower end), then marching cubes with vertices keyed by global lattice edge — a
 //! seam is an exact key match, never a geometric weld.
+//!
+//! The stitch is windowed, so its memory does not grow with the scan: nothing of the field is
+//! held globally. A [`View`] answers "value of lattice point p", "is cell c grown", "parameter of
+//! edge k" from the owner's *core* (its own values, the neighbours' margin values where it has
+//! none, the cells whose lower corner it owns, its refined edges), built on demand from the tile
+//! files and kept in a cache bounded in bytes. Only what the stitch itself adds lives in memory
+//! for the whole run: repair values and cells and the edges refined at the stitch (a few percent
+//! of the lattice). The mesh is written tile by tile (cells in sorted order within each tile, tiles
+//! in id order): each tile meshes a window of its core plus a rim of `min_component_faces` cells,
+//! so that small components are recognised exactly (one that reaches the rim has more faces than
+//! the threshold), and validates its core faces against that window; a vertex is written at its
+//! first use and forgotten once every cell around its edge has been written.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
+use std::sync::Arc;
 
 use rustc_hash::FxHashMap;
 use serde::Serialize;
@@ -15,9 +28,12 @@ use super::plan::{Plan, TileId};
 use super::spill::Spill;
 use super::tile::{LoadedTile, TileResult, TileStats, load};
 use crate::error::{Error, MeshError};
+use crate::mesh::grid::{CellSet, SparseField};
 use crate::mesh::grow::{
-    EDGE_EPS, EdgeKey, EdgeVertex, GrowConfig, GrowRules, GrowStats, GrownField, OUTSIDE, assemble, grow_core, polygonise, refine,
+    EDGE_EPS, EdgeKey, EdgeVertex, GrowConfig, GrowStats, GrownField, OUTSIDE, lerp, loop_centroid, polygonise, refine, triangulate,
 };
+use crate::mesh::tables::{EDGE_CORNERS, corner_offset, edge_axis};
+use crate::mesh::validate::Report;
 use crate::mesh::{Occupancy, TriMesh};
 
 /// Counters of the stitch.
@@ -47,14 +63,50 @@ pub struct StitchStats {
     pub linear_vertices: u64,
     /// Tile loads for repairs and refinement.
     pub tile_loads: u64,
+    /// Tile files read (a file is read again when the bounded cache dropped it).
+    pub tile_file_reads: u64,
+    /// Tile cores built from the tile files (again when the bounded cache dropped one).
+    pub core_builds: u64,
     /// Lattice points in the final field.
     pub lattice_points: u64,
     /// Complete cells.
     pub cells: u64,
     /// Small components removed.
     pub removed_components: u64,
+    /// Seconds of it spent validating windows.
+    pub validate_secs: f64,
     /// Seconds.
     pub secs: f64,
+}
+
+/// Where the stitch sends the mesh, in its final order.
+pub trait MeshSink {
+    /// Appends a vertex; returns its index.
+    fn vertex(&mut self, p: [f64; 3], rgb: Option<[u8; 3]>) -> Result<u32, Error>;
+    /// Appends a triangle.
+    fn face(&mut self, f: [u32; 3]) -> Result<(), Error>;
+}
+
+impl MeshSink for TriMesh {
+    fn vertex(&mut self, p: [f64; 3], _rgb: Option<[u8; 3]>) -> Result<u32, Error> {
+        self.positions.push(p);
+        Ok((self.positions.len() - 1) as u32)
+    }
+
+    fn face(&mut self, f: [u32; 3]) -> Result<(), Error> {
+        self.triangles.push(f);
+        Ok(())
+    }
+}
+
+impl MeshSink for crate::io::ply_writer::PlyMeshWriter {
+    fn vertex(&mut self, p: [f64; 3], rgb: Option<[u8; 3]>) -> Result<u32, Error> {
+        Ok(self.push_vertex(p, rgb)?)
+    }
+
+    fn face(&mut self, f: [u32; 3]) -> Result<(), Error> {
+        Ok(self.push_face(f)?)
+    }
 }
 
 /// Loads owner tiles on demand, keeping the most recent few (their fields can be large).
@@ -95,14 +147,408 @@ pub struct StitchConfig {
     pub max_repair_waves: u64,
     /// Owner tiles kept loaded.
     pub cached_tiles: usize,
+    /// Bytes of decoded tile files and tile cores kept in memory (each half).
+    pub cache_bytes: u64,
     /// Tiles that failed (`--allow-partial`): their lattice points are outside, unevaluated.
-    pub failed: std::collections::BTreeSet<TileId>,
+    pub failed: BTreeSet<TileId>,
+    /// Vertex colours from the nearest input point: the spill's largest colour value (8-bit
+    /// colours stay, 16-bit ones keep their high byte); `None` = no colours.
+    pub colors: Option<u16>,
 }
 
-/// Merges the tiles' results and meshes them. Results are read through `load`, one tile at a
-/// time and twice (owned values, cells and edges first; margin values after every owner is in),
-/// so the stitch never holds more than one tile file besides the merged field. Returns the mesh,
-/// the stitch counters and the sum of the tiles' own counters.
+/// A small map cache bounded in bytes, dropping the least recently used entry.
+struct Lru<V> {
+    map: FxHashMap<TileId, (Arc<V>, u64, u64)>,
+    bytes: u64,
+    capacity: u64,
+    clock: u64,
+}
+
+impl<V> Lru<V> {
+    fn new(capacity: u64) -> Lru<V> {
+        Lru { map: FxHashMap::default(), bytes: 0, capacity, clock: 0 }
+    }
+
+    fn get(&mut self, t: TileId) -> Option<Arc<V>> {
+        self.clock += 1;
+        let now = self.clock;
+        self.map.get_mut(&t).map(|e| {
+            e.1 = now;
+            e.0.clone()
+        })
+    }
+
+    fn insert(&mut self, t: TileId, v: Arc<V>, bytes: u64) {
+        self.clock += 1;
+        self.bytes += bytes;
+        if let Some(old) = self.map.insert(t, (v, self.clock, bytes)) {
+            self.bytes -= old.2;
+        }
+        while self.bytes > self.capacity && self.map.len() > 1 {
+            let (&oldest, _) = self.map.iter().filter(|e| *e.0 != t).min_by_key(|e| (e.1.1, *e.0)).expect("more than one entry");
+            let e = self.map.remove(&oldest).expect("present");
+            self.bytes -= e.2;
+        }
+    }
+}
+
+/// What the stitch knows of the lattice around one tile: its core plus `ext` cells on every
+/// side (the window a tile meshes), so that a pass over one tile's cells needs no other core.
+#[derive(Default)]
+struct Core {
+    /// Inclusive box of lattice points (and lower corners of cells and edges) held.
+    lo: [i64; 3],
+    hi: [i64; 3],
+    /// Owners' values, then margin values where the owner has none.
+    field: SparseField,
+    /// Grown cells (by lower corner).
+    cells: CellSet,
+    /// Refined edges, by lower end (NaN: no crossing seen by the owner).
+    edges: FxHashMap<EdgeKey, f64>,
+    /// Points of the tile's own core filled from a neighbour's margin.
+    filled: u64,
+    /// Points of the tile's own core with a value.
+    points: u64,
+}
+
+impl Core {
+    fn bytes(&self) -> u64 {
+        self.field.bytes() + self.cells.bytes() + self.edges.len() as u64 * 48
+    }
+
+    fn holds(&self, p: [i64; 3]) -> bool {
+        (0..3).all(|a| p[a] >= self.lo[a] && p[a] <= self.hi[a])
+    }
+}
+
+/// What neighbours read of a tile's result: its entries within `width` cells of its core's
+/// faces, and all its margin values (they lie outside its core).
+fn shell_of(r: &TileResult, core: ([i64; 3], [i64; 3]), width: i64) -> TileResult {
+    let deep = |p: &[i64; 3]| (0..3).all(|a| p[a] >= core.0[a] + width && p[a] <= core.1[a] - width);
+    TileResult {
+        id: r.id,
+        key: r.key,
+        values: r.values.iter().copied().filter(|e| !deep(&e.0)).collect(),
+        margin_values: r.margin_values.clone(),
+        cells: r.cells.iter().copied().filter(|c| !deep(c)).collect(),
+        edges: r.edges.iter().copied().filter(|e| !deep(&e.0.0)).collect(),
+        stats: r.stats.clone(),
+    }
+}
+
+fn result_bytes(r: &TileResult) -> u64 {
+    ((r.values.len() + r.margin_values.len()) * 16 + r.cells.len() * 24 + r.edges.len() * 40) as u64
+}
+
+/// The range of a sorted slice whose keys lie in the inclusive box (by x, then filtered).
+fn in_box<'v, T: Copy>(v: &'v [T], key: impl Fn(&T) -> [i64; 3] + 'v, lo: [i64; 3], hi: [i64; 3]) -> impl Iterator<Item = T> + 'v {
+    let a = v.partition_point(|e| key(e)[0] < lo[0]);
+    let b = v.partition_point(|e| key(e)[0] <= hi[0]);
+    v[a..b.max(a)].iter().copied().filter(move |e| {
+        let p = key(e);
+        (1..3).all(|k| p[k] >= lo[k] && p[k] <= hi[k])
+    })
+}
+
+fn add(a: [i64; 3], b: [i64; 3]) -> [i64; 3] {
+    [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
+}
+
+/// Random access to the stitched field through bounded caches of tile files and tile cores,
+/// plus what the stitch added (repairs, refined edges).
+struct View<'a> {
+    plan: &'a Plan,
+    load: &'a dyn Fn(TileId) -> Result<TileResult, Error>,
+    done: &'a BTreeSet<TileId>,
+    /// Cells a core holds beyond the tile's own on every side.
+    ext: i64,
+    /// Width of the shells kept of neighbours' results.
+    shell_width: i64,
+    shells: Lru<TileResult>,
+    cores: Lru<Core>,
+    last: Option<(TileId, Arc<Core>)>,
+    rep_values: FxHashMap<[i64; 3], f32>,
+    rep_cells: CellSet,
+    st_edges: FxHashMap<EdgeKey, f64>,
+    file_reads: u64,
+    core_builds: u64,
+    nb: Vec<TileId>,
+}
+
+impl<'a> View<'a> {
+    /// A tile's whole result, read from its file (not kept).
+    fn result(&mut self, t: TileId) -> Result<Option<TileResult>, Error> {
+        if !self.done.contains(&t) {
+            return Ok(None);
+        }
+        let r = (self.load)(t)?;
+        self.file_reads += 1;
+        if self.shells.get(t).is_none() {
+            let s = shell_of(&r, self.plan.core(t), self.shell_width);
+            let n = result_bytes(&s);
+            self.shells.insert(t, Arc::new(s), n);
+        }
+        Ok(Some(r))
+    }
+
+    /// The shell of a tile's result (cached).
+    fn shell(&mut self, t: TileId) -> Result<Option<Arc<TileResult>>, Error> {
+        if !self.done.contains(&t) {
+            return Ok(None);
+        }
+        if let Some(r) = self.shells.get(t) {
+            return Ok(Some(r));
+        }
+        self.result(t)?;
+        Ok(self.shells.get(t))
+    }
+
+    fn core(&mut self, t: TileId) -> Result<Arc<Core>, Error> {
+        if let Some((id, c)) = &self.last
+            && *id == t
+        {
+            return Ok(c.clone());
+        }
+        let c = match self.cores.get(t) {
+            Some(c) => c,
+            None => {
+                let c = Arc::new(self.build_core(t)?);
+                self.core_builds += 1;
+                self.cores.insert(t, c.clone(), c.bytes());
+                c
+            }
+        };
+        self.last = Some((t, c.clone()));
+        Ok(c)
+    }
+
+    fn build_core(&mut self, t: TileId) -> Result<Core, Error> {
+        let (clo, chi) = self.plan.core(t);
+        let (lo, hi) = (clo.map(|v| v - self.ext), chi.map(|v| v + self.ext));
+        // Tiles whose entries or margin values reach into the box.
+        let m = self.plan.margin_cells + 1;
+        let mut nb = std::mem::take(&mut self.nb);
+        self.plan.tiles_in_box(lo.map(|v| v - m), hi.map(|v| v + m), &mut nb);
+        nb.sort_unstable();
+        let mut core = Core { lo, hi, ..Default::default() };
+        let own = self.result(t)?.map(Arc::new);
+        // Margin values fill what no owner evaluated, the first tile in id order winning (the
+        // order tiles finished in must not matter).
+        let mut fill = Vec::new();
+        for &u in &nb {
+            let r = if u == t { own.clone() } else { self.shell(u)? };
+            let Some(r) = r else { continue };
+            for (p, v) in in_box(&r.values, |e| e.0, lo, hi) {
+                core.field.set(p, v);
+            }
+            for c in in_box(&r.cells, |c| *c, lo, hi) {
+                core.cells.insert(c);
+            }
+            core.edges.extend(in_box(&r.edges, |e| e.0.0, lo, hi));
+            fill.extend(in_box(&r.margin_values, |e| e.0, lo, hi));
+        }
+        self.nb = nb;
+        let in_core = |p: &[i64; 3]| (0..3).all(|a| p[a] >= clo[a] && p[a] <= chi[a]);
+        core.points = own.as_ref().map_or(0, |r| r.values.len() as u64);
+        for (p, v) in fill {
+            if core.field.get(p).is_none() {
+                core.field.set(p, v);
+                if in_core(&p) {
+                    core.filled += 1;
+                    core.points += 1;
+                }
+            }
+        }
+        Ok(core)
+    }
+
+    /// The core owning lattice point `p`, made the current one (no reference count traffic
+    /// while lookups stay in one core).
+    fn current(&mut self, p: [i64; 3]) -> Result<&Core, Error> {
+        if self.last.as_ref().is_none_or(|l| !l.1.holds(p)) {
+            self.core(self.plan.owner(p))?;
+        }
+        Ok(&self.last.as_ref().expect("set by core").1)
+    }
+
+    fn value(&mut self, p: [i64; 3]) -> Result<Option<f32>, Error> {
+        let v = self.current(p)?.field.get(p);
+        Ok(v.or_else(|| self.rep_values.get(&p).copied()))
+    }
+
+    fn is_cell(&mut self, c: [i64; 3]) -> Result<bool, Error> {
+        let grown = self.current(c)?.cells.contains(c);
+        Ok(grown || self.rep_cells.contains(c))
+    }
+
+    fn edge(&mut self, k: &EdgeKey) -> Result<Option<f64>, Error> {
+        let e = self.current(k.0)?.edges.get(k).copied();
+        Ok(e.or_else(|| self.st_edges.get(k).copied()))
+    }
+
+    fn corners(&mut self, c: [i64; 3]) -> Result<[Option<f32>; 8], Error> {
+        let mut v = [None; 8];
+        for (k, slot) in v.iter_mut().enumerate() {
+            *slot = self.value(add(c, corner_offset(k as u8)))?;
+        }
+        Ok(v)
+    }
+
+    /// The grown cells a tile owns (from its core and the repairs), sorted.
+    fn owned_cells(&mut self, t: TileId, repaired: &BTreeMap<TileId, Vec<[i64; 3]>>) -> Result<Vec<[i64; 3]>, Error> {
+        let (lo, hi) = self.plan.core(t);
+        let mut cells = self.core(t)?.cells.in_box(lo, hi);
+        if let Some(r) = repaired.get(&t) {
+            cells.extend_from_slice(r);
+            cells.sort_unstable();
+            cells.dedup();
+        }
+        Ok(cells)
+    }
+}
+
+/// Adds the four cells around every sign-changing edge of cell `c` that are not grown yet.
+fn grow_edges(view: &mut View<'_>, c: [i64; 3], v: &[Option<f32>; 8], next: &mut Vec<[i64; 3]>) -> Result<(), Error> {
+    for (e, &(a, b)) in EDGE_CORNERS.iter().enumerate() {
+        match (v[a as usize], v[b as usize]) {
+            (Some(x), Some(y)) if (x < 0.0) != (y < 0.0) => {}
+            _ => continue,
+        }
+        let lo = add(c, corner_offset(a));
+        let axis = edge_axis(e);
+        let (u, w) = ((axis + 1) % 3, (axis + 2) % 3);
+        for du in [-1i64, 0] {
+            for dw in [-1i64, 0] {
+                let mut n = lo;
+                n[u] += du;
+                n[w] += dw;
+                if !view.is_cell(n)? && view.rep_cells.insert(n) {
+                    next.push(n);
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Repair waves: each evaluates, by their owners, the points its cells miss.
+struct Repairs<'a, 'b> {
+    owners: &'b mut Owners<'a>,
+    plan: &'a Plan,
+    cfg: &'b StitchConfig,
+    waves: u64,
+    evaluations: u64,
+    capped: u64,
+    failed_points: u64,
+}
+
+impl Repairs<'_, '_> {
+    fn eval(&mut self, pts: &mut Vec<[i64; 3]>, view: &mut View<'_>) -> Result<(), Error> {
+        pts.sort_unstable();
+        pts.dedup();
+        if pts.is_empty() {
+            return Ok(());
+        }
+        let mut out = vec![OUTSIDE; pts.len()];
+        if self.waves >= self.cfg.max_repair_waves {
+            self.capped += pts.len() as u64;
+        } else {
+            self.waves += 1;
+            self.evaluations += pts.len() as u64;
+            let mut by_owner: BTreeMap<TileId, Vec<usize>> = BTreeMap::new();
+            for (i, &p) in pts.iter().enumerate() {
+                let t = self.plan.owner(p);
+                if self.cfg.failed.contains(&t) {
+                    self.failed_points += 1;
+                } else {
+                    by_owner.entry(t).or_default().push(i);
+                }
+            }
+            tracing::info!(
+                wave = self.waves,
+                points = pts.len(),
+                owners = by_owner.len(),
+                "stitch repair wave (owners evaluate points their growth did not reach)"
+            );
+            let lattice = self.plan.lattice;
+            let mut vals = Vec::new();
+            for (t, idx) in by_owner {
+                let world: Vec<[f64; 3]> = idx.iter().map(|&i| lattice.world(pts[i])).collect();
+                let lt = self.owners.get(t).map_err(|e| MeshError::Occupancy(format!("loading owner tile {t:?}: {e}")))?;
+                lt.occ.eval_batch(&world, &mut vals)?;
+                for (k, &i) in idx.iter().enumerate() {
+                    out[i] = vals[k];
+                }
+            }
+        }
+        for (p, v) in pts.iter().zip(out) {
+            // NaN is stored as outside, as the field does.
+            view.rep_values.insert(*p, if v.is_nan() { 1.0 } else { v });
+        }
+        Ok(())
+    }
+}
+
+/// Sums of the windows' validation, and the whole mesh's signed volume.
+#[derive(Default)]
+struct Checks {
+    report: Report,
+    first_failure: Option<String>,
+    volume: f64,
+}
+
+impl Checks {
+    fn add(&mut self, t: TileId, r: &Report) {
+        let rep = &mut self.report;
+        rep.num_boundary_edges += r.num_boundary_edges;
+        for (all, part) in [
+            (&mut rep.non_manifold_edges, &r.non_manifold_edges),
+            (&mut rep.misoriented_edges, &r.misoriented_edges),
+            (&mut rep.duplicate_vertices, &r.duplicate_vertices),
+            (&mut rep.self_intersections, &r.self_intersections),
+            (&mut rep.boundary_edges, &r.boundary_edges),
+        ] {
+            all.extend(part.iter().take(20usize.saturating_sub(all.len())));
+        }
+        for (all, part) in [
+            (&mut rep.non_manifold_vertices, &r.non_manifold_vertices),
+            (&mut rep.degenerate_faces, &r.degenerate_faces),
+            (&mut rep.duplicate_faces, &r.duplicate_faces),
+            (&mut rep.bad_indices, &r.bad_indices),
+        ] {
+            all.extend(part.iter().take(20usize.saturating_sub(all.len())));
+        }
+        if !r.is_valid() && self.first_failure.is_none() {
+            self.first_failure = Some(format!("tile {t:?} (ids within its window): {}", r.failures()));
+        }
+    }
+
+    fn finish(mut self, vertices: u64, faces: u64) -> (Report, Option<String>) {
+        let r = &mut self.report;
+        r.vertices = vertices as usize;
+        r.faces = faces as usize;
+        r.closed = r.num_boundary_edges == 0;
+        r.edge_manifold = r.non_manifold_edges.is_empty();
+        r.vertex_manifold = r.non_manifold_vertices.is_empty();
+        r.oriented = r.misoriented_edges.is_empty();
+        // Shell nesting needs the whole mesh; the total signed volume is the validator's own
+        // rule for meshes of many shells.
+        r.volume = self.volume;
+        r.outward = self.volume > 0.0 || faces == 0;
+        if r.closed {
+            r.euler_characteristic = vertices as i64 - (3 * faces / 2) as i64 + faces as i64;
+        }
+        if !r.outward && self.first_failure.is_none() {
+            self.first_failure = Some(format!("not outward oriented (signed volume {:.6e})", self.volume));
+        }
+        (self.report, self.first_failure)
+    }
+}
+
+/// Merges the tiles' results and writes the mesh to `sink`, validating it window by window.
+/// Returns the stitch counters, the sum of the tiles' own counters, the validation report of the
+/// whole mesh (ids in its lists are window-local) and the first failure, if any.
+#[allow(clippy::too_many_arguments)]
 pub fn stitch(
     plan: &Plan,
     spill: &Spill,
@@ -111,25 +557,44 @@ pub fn stitch(
     load_result: &dyn Fn(TileId) -> Result<TileResult, Error>,
     cfg: &StitchConfig,
     state_of: &dyn Fn(TileId) -> Option<std::path::PathBuf>,
-) -> Result<(TriMesh, StitchStats, TileStats), Error> {
+    sink: &mut dyn MeshSink,
+) -> Result<(StitchStats, TileStats, Report, Option<String>), Error> {
     let t0 = std::time::Instant::now();
     let lattice = plan.lattice;
-    let mut g = GrownField::new(lattice, None);
-    let mut edge_t: FxHashMap<EdgeKey, f64> = FxHashMap::default();
-    // Tile order, so that where margin values fill a point (first tile wins) the choice does not
-    // depend on the order the tiles finished in.
-    let mut ids = ids.to_vec();
-    ids.sort_unstable();
+    let done: BTreeSet<TileId> = ids.iter().copied().collect();
+    // Cells around a tile's core that its window meshes (a small component reaching them has
+    // more faces than the threshold).
+    let rim = i64::from(cfg.grow.min_component_faces.max(1));
+    let mut view = View {
+        plan,
+        load: load_result,
+        done: &done,
+        ext: rim + 1,
+        shell_width: rim + plan.margin_cells + 3,
+        // Shells serve every core build of a neighbourhood; a pass works on one core at a time.
+        shells: Lru::new(cfg.cache_bytes / 4 * 3),
+        cores: Lru::new(cfg.cache_bytes / 4),
+        last: None,
+        rep_values: FxHashMap::default(),
+        rep_cells: CellSet::default(),
+        st_edges: FxHashMap::default(),
+        file_reads: 0,
+        core_builds: 0,
+        nb: Vec::new(),
+    };
+    let mut st = StitchStats::default();
     let mut totals = TileStats::default();
-    for &t in &ids {
-        let r = load_result(t)?;
-        for &(p, v) in &r.values {
-            g.field.set(p, v);
-        }
-        for &c in &r.cells {
-            g.cells.insert(c);
-        }
-        edge_t.extend(r.edges);
+    // Seam sign agreement (DESIGN §3): where a tile's margin overlaps its neighbour's own points,
+    // both evaluated the same lattice points; compare their inside/outside per tile pair (the
+    // owners' values only). The same pass sums the tiles' counters and finds the tiles that own
+    // grown cells.
+    let mut seams: BTreeMap<(TileId, TileId), (u64, u64)> = BTreeMap::new();
+    let mut sweep: BTreeSet<TileId> = BTreeSet::new();
+    // Tiles holding values: every tile that ran, and the owners of margin values.
+    let mut holders: BTreeSet<TileId> = done.clone();
+    for &t in &done {
+        // The shell holds every margin value and the counters.
+        let r = view.shell(t)?.expect("done tile");
         let s = &r.stats;
         totals.points_seen += s.points_seen;
         totals.points_used += s.points_used;
@@ -139,24 +604,27 @@ pub fn stitch(
         totals.refine_evaluations += s.refine_evaluations;
         totals.cells += s.cells;
         totals.secs += s.secs;
-    }
-    tracing::debug!(peak_rss_mb = super::peak_rss_bytes() >> 20, "stitch: owner values merged");
-    let mut st = StitchStats::default();
-    // Seam sign agreement (DESIGN §3): where a tile's margin overlaps its neighbour's own points,
-    // both evaluated the same lattice points; compare their inside/outside per tile pair. The
-    // margin fill comes after the comparison so that it compares owners' values only.
-    let mut seams: BTreeMap<(TileId, TileId), (u64, u64)> = BTreeMap::new();
-    let mut fill: Vec<([i64; 3], f32)> = Vec::new();
-    for &t in &ids {
-        let r = load_result(t)?;
-        for (p, v) in r.margin_values {
-            match g.field.get(p) {
-                Some(owner_v) => {
-                    let e = seams.entry((r.id, plan.owner(p))).or_default();
-                    e.0 += 1;
-                    e.1 += u64::from((v < 0.0) != (owner_v < 0.0));
-                }
-                None => fill.push((p, v)),
+        let mut last_owner: Option<(TileId, Option<Arc<TileResult>>)> = None;
+        for &(p, v) in &r.margin_values {
+            let o = plan.owner(p);
+            if last_owner.as_ref().is_none_or(|l| l.0 != o) {
+                // The owner's values near its faces are in its shell.
+                last_owner = Some((o, view.shell(o)?));
+                holders.insert(o);
+            }
+            let Some((_, Some(or))) = &last_owner else { continue };
+            if let Ok(i) = or.values.binary_search_by_key(&p, |e| e.0) {
+                let e = seams.entry((t, o)).or_default();
+                e.0 += 1;
+                e.1 += u64::from((v < 0.0) != (or.values[i].1 < 0.0));
+            }
+        }
+        let mut prev = None;
+        for &c in &r.cells {
+            let o = plan.owner(c);
+            if prev != Some(o) {
+                sweep.insert(o);
+                prev = Some(o);
             }
         }
     }
@@ -170,107 +638,314 @@ pub fn stitch(
             tracing::warn!(tile = ?a, neighbour = ?b, samples = n, disagreeing = bad, "tiles disagree on inside/outside at a seam (> 1 %)");
         }
     }
-    for (p, v) in fill {
-        if g.field.get(p).is_none() {
-            g.field.set(p, v);
-            st.margin_filled += 1;
-        }
-    }
+    tracing::debug!(peak_rss_mb = super::peak_rss_bytes() >> 20, "stitch: seams compared");
     let mut owners = Owners { plan, spill, field, cache: Vec::new(), capacity: cfg.cached_tiles, loads: 0, state_of };
     let mut gs = GrowStats::default();
-    {
-        let mut waves = 0u64;
-        let mut repair = 0u64;
-        let mut capped = 0u64;
-        let mut failed_points = 0u64;
-        let owners = &mut owners;
-        let mut eval = |pts: &[[i64; 3]], out: &mut Vec<f32>| -> Result<(), MeshError> {
-            out.clear();
-            out.resize(pts.len(), OUTSIDE);
-            if pts.is_empty() {
-                return Ok(());
-            }
-            if waves >= cfg.max_repair_waves {
-                capped += pts.len() as u64;
-                return Ok(());
-            }
-            waves += 1;
-            repair += pts.len() as u64;
-            let mut by_owner: BTreeMap<TileId, Vec<usize>> = BTreeMap::new();
-            for (i, &p) in pts.iter().enumerate() {
-                let t = plan.owner(p);
-                if cfg.failed.contains(&t) {
-                    failed_points += 1;
+    // Repairs. The first wave is every grown cell: its missing corners are evaluated, then every
+    // sign change adds the cells around it that no tile grew; later waves are those cells.
+    let none = BTreeMap::new();
+    let (waves, repair, capped, failed_points) = {
+        let mut rp = Repairs { owners: &mut owners, plan, cfg, waves: 0, evaluations: 0, capped: 0, failed_points: 0 };
+        let (mut pending, mut deferred, mut next) = (Vec::new(), Vec::new(), Vec::new());
+        holders.extend(sweep.iter().copied());
+        for &t in &holders {
+            // Counted per owner (the repairs below are the points no tile stored).
+            let core = view.core(t)?;
+            st.margin_filled += core.filled;
+            st.lattice_points += core.points;
+            for c in view.owned_cells(t, &none)? {
+                let v = view.corners(c)?;
+                if v.iter().all(Option::is_some) {
+                    grow_edges(&mut view, c, &v, &mut next)?;
                 } else {
-                    by_owner.entry(t).or_default().push(i);
+                    for (k, x) in v.iter().enumerate() {
+                        if x.is_none() {
+                            pending.push(add(c, corner_offset(k as u8)));
+                        }
+                    }
+                    deferred.push(c);
                 }
             }
-            tracing::info!(
-                wave = waves,
-                points = pts.len(),
-                owners = by_owner.len(),
-                "stitch repair wave (owners evaluate points their growth did not reach)"
-            );
-            let mut vals = Vec::new();
-            for (t, idx) in by_owner {
-                let world: Vec<[f64; 3]> = idx.iter().map(|&i| lattice.world(pts[i])).collect();
-                let lt = owners.get(t).map_err(|e| MeshError::Occupancy(format!("loading owner tile {t:?}: {e}")))?;
-                lt.occ.eval_batch(&world, &mut vals)?;
-                for (k, &i) in idx.iter().enumerate() {
-                    out[i] = vals[k];
+        }
+        rp.eval(&mut pending, &mut view)?;
+        for c in deferred {
+            let v = view.corners(c)?;
+            grow_edges(&mut view, c, &v, &mut next)?;
+        }
+        while !next.is_empty() {
+            let mut wave = std::mem::take(&mut next);
+            wave.sort_unstable();
+            pending.clear();
+            for &c in &wave {
+                for (k, x) in view.corners(c)?.iter().enumerate() {
+                    if x.is_none() {
+                        pending.push(add(c, corner_offset(k as u8)));
+                    }
                 }
             }
-            Ok(())
-        };
-        let rules = GrowRules { may_eval: &|_| true, may_grow: &|_| true };
-        // One batch per wave, so a wave is one round of owner loads.
-        let wave_cfg = GrowConfig { batch_queries: usize::MAX, ..cfg.grow.clone() };
-        let wave = g.cells.sorted();
-        grow_core(&mut g, wave, &mut eval, &rules, &wave_cfg, &mut gs)?;
-        st.repair_waves = waves;
-        st.repair_evaluations = repair;
-        st.capped_after_repair = capped;
-        st.failed_tile_points = failed_points;
+            rp.eval(&mut pending, &mut view)?;
+            for &c in &wave {
+                let v = view.corners(c)?;
+                grow_edges(&mut view, c, &v, &mut next)?;
+            }
+        }
+        (rp.waves, rp.evaluations, rp.capped, rp.failed_points)
+    };
+    st.repair_waves = waves;
+    st.repair_evaluations = repair;
+    st.capped_after_repair = capped;
+    st.failed_tile_points = failed_points;
+    let mut repaired: BTreeMap<TileId, Vec<[i64; 3]>> = BTreeMap::new();
+    for c in view.rep_cells.sorted() {
+        repaired.entry(plan.owner(c)).or_default().push(c);
     }
-    tracing::debug!(peak_rss_mb = super::peak_rss_bytes() >> 20, "stitch: margins and repairs done");
-    let polys = polygonise(&g, false)?;
-    tracing::debug!(peak_rss_mb = super::peak_rss_bytes() >> 20, vertices = polys.len(), "stitch: polygonised");
-    let mut ts = vec![0.5; polys.len()];
-    let mut todo: BTreeMap<TileId, Vec<usize>> = BTreeMap::new();
-    for (i, k) in polys.keys.iter().enumerate() {
-        match edge_t.get(k) {
-            Some(t) if t.is_nan() => {
-                st.linear_vertices += 1;
-                ts[i] = linear(&polys.vertex(&g, i));
+    sweep.extend(repaired.keys().copied());
+    tracing::debug!(peak_rss_mb = super::peak_rss_bytes() >> 20, repaired_cells = view.rep_cells.len(), "stitch: repairs done");
+    // Edges no owner refined (their crossing appeared only at the stitch): refined by the owner
+    // of their lower end, one load per owner.
+    let mut todo: BTreeMap<TileId, Vec<EdgeKey>> = BTreeMap::new();
+    for &t in &sweep {
+        for c in view.owned_cells(t, &repaired)? {
+            let v = view.corners(c)?;
+            for (e, &(a, b)) in EDGE_CORNERS.iter().enumerate() {
+                let (Some(x), Some(y)) = (v[a as usize], v[b as usize]) else {
+                    return Err(MeshError::Occupancy(format!("closure violated: a corner of grown cell {c:?} was never evaluated")).into());
+                };
+                if (x < 0.0) == (y < 0.0) {
+                    continue;
+                }
+                let key = (add(c, corner_offset(a)), edge_axis(e) as u8);
+                let o = plan.owner(key.0);
+                if view.edge(&key)?.is_none() && !cfg.failed.contains(&o) {
+                    todo.entry(o).or_default().push(key);
+                }
             }
-            Some(&t) => ts[i] = t,
-            None if cfg.failed.contains(&plan.owner(k.0)) => {
-                st.linear_vertices += 1;
-                ts[i] = linear(&polys.vertex(&g, i));
-            }
-            None => todo.entry(plan.owner(k.0)).or_default().push(i),
         }
     }
-    drop(edge_t);
-    for (t, idx) in todo {
-        let verts: Vec<EdgeVertex> = idx.iter().map(|&i| polys.vertex(&g, i)).collect();
+    for (t, mut keys) in todo {
+        keys.sort_unstable();
+        keys.dedup();
+        let mut verts = Vec::with_capacity(keys.len());
+        for k in &keys {
+            let mut hi = k.0;
+            hi[k.1 as usize] += 1;
+            let (fa, fb) = (view.value(k.0)?.unwrap_or(0.0), view.value(hi)?.unwrap_or(0.0));
+            verts.push(EdgeVertex { a: lattice.world(k.0), b: lattice.world(hi), fa, fb });
+        }
         let lt = owners.get(t)?;
         let r = refine(&verts, cfg.grow.refine_iterations, &mut lt.occ, cfg.grow.batch_queries, &mut gs)?;
-        st.refined_at_stitch += idx.len() as u64;
-        for (k, &i) in idx.iter().enumerate() {
-            ts[i] = r[k];
+        st.refined_at_stitch += keys.len() as u64;
+        for (k, t) in keys.into_iter().zip(r) {
+            view.st_edges.insert(k, t);
         }
     }
     st.tile_loads = owners.loads;
     drop(owners);
-    st.lattice_points = g.field.len() as u64;
-    st.cells = g.cells.len() as u64;
     tracing::debug!(peak_rss_mb = super::peak_rss_bytes() >> 20, "stitch: edges refined");
-    let mesh = assemble(&g, polys, &ts, None, &cfg.grow, &mut gs)?;
-    tracing::debug!(peak_rss_mb = super::peak_rss_bytes() >> 20, "stitch: assembled");
-    st.removed_components = gs.removed_components;
+    // Meshing, tile by tile.
+    let min_faces = cfg.grow.min_component_faces as usize;
+    let mut frontier: FxHashMap<EdgeKey, u32> = FxHashMap::default();
+    let mut forget: BTreeMap<TileId, Vec<EdgeKey>> = BTreeMap::new();
+    let mut checks = Checks::default();
+    let (mut vertices, mut faces) = (0u64, 0u64);
+    let reach = plan.max_distance + 2.0 * plan.h();
+    let mut clock = [0f64; 5];
+    for &t in &sweep {
+        let mut tk = std::time::Instant::now();
+        let mut lap = |i: usize| {
+            clock[i] += tk.elapsed().as_secs_f64();
+            tk = std::time::Instant::now();
+        };
+        let (lo, hi) = plan.core(t);
+        let (wlo, whi) = (lo.map(|v| v - rim), hi.map(|v| v + rim));
+        let core = view.core(t)?;
+        let own = view.owned_cells(t, &repaired)?;
+        st.cells += own.len() as u64;
+        let mut w = GrownField::new(lattice, None);
+        for c in core.cells.in_box(wlo, whi) {
+            w.cells.insert(c);
+        }
+        for c in view.rep_cells.in_box(wlo, whi) {
+            w.cells.insert(c);
+        }
+        for c in w.cells.sorted() {
+            for k in 0..8u8 {
+                let p = add(c, corner_offset(k));
+                if w.field.get(p).is_none() {
+                    let v = view.value(p)?.ok_or_else(|| {
+                        MeshError::Occupancy(format!("closure violated: lattice point {p:?} of grown cell {c:?} was never evaluated"))
+                    })?;
+                    w.field.set(p, v);
+                }
+            }
+        }
+        lap(0);
+        let polys = polygonise(&w, true)?;
+        lap(1);
+        let mut positions = Vec::with_capacity(polys.len());
+        let mut linear_of = Vec::with_capacity(polys.len());
+        for (i, k) in polys.keys.iter().enumerate() {
+            let v = polys.vertex(&w, i);
+            let tp = match view.edge(k)? {
+                Some(tp) if !tp.is_nan() => Some(tp),
+                _ => None,
+            };
+            linear_of.push(tp.is_none());
+            positions.push(lerp(v.a, v.b, tp.unwrap_or_else(|| linear(&v))));
+        }
+        let nkeys = positions.len();
+        let mut tris: Vec<[u32; 3]> = Vec::new();
+        let mut tri_cell: Vec<[i64; 3]> = Vec::new();
+        for (pi, poly) in polys.polys.iter().enumerate() {
+            let centre = (poly.len() > 4).then(|| {
+                positions.push(loop_centroid(poly, &positions));
+                (positions.len() - 1) as u32
+            });
+            let before = tris.len();
+            triangulate(poly, centre, &mut tris);
+            tri_cell.extend(std::iter::repeat_n(polys.cells[pi], tris.len() - before));
+        }
+        // Components of the window; one that reaches the rim is larger than the threshold.
+        let mut parent: Vec<u32> = (0..positions.len() as u32).collect();
+        fn find(p: &mut [u32], mut x: u32) -> u32 {
+            while p[x as usize] != x {
+                p[x as usize] = p[p[x as usize] as usize];
+                x = p[x as usize];
+            }
+            x
+        }
+        for f in &tris {
+            let a = find(&mut parent, f[0]);
+            for &v in &f[1..] {
+                let b = find(&mut parent, v);
+                if a != b {
+                    parent[b as usize] = a;
+                }
+            }
+        }
+        let on_rim = |c: &[i64; 3]| (0..3).any(|a| c[a] <= wlo[a] || c[a] >= whi[a]);
+        let mut comp: FxHashMap<u32, (usize, bool, [i64; 3])> = FxHashMap::default();
+        for (f, c) in tris.iter().zip(&tri_cell) {
+            let e = comp.entry(find(&mut parent, f[0])).or_insert((0, false, *c));
+            e.0 += 1;
+            e.1 |= on_rim(c);
+            e.2 = e.2.min(*c);
+        }
+        let small = |e: &(usize, bool, [i64; 3])| e.0 < min_faces && !e.1;
+        // A small component spanning tiles is counted by the tile owning its lowest cell.
+        st.removed_components += comp.values().filter(|e| small(e) && plan.owner(e.2) == t).count() as u64;
+        let keep: Vec<bool> = tris.iter().map(|f| !small(&comp[&find(&mut parent, f[0])])).collect();
+        let is_core: Vec<bool> = tri_cell.iter().map(|c| plan.owner(*c) == t).collect();
+        // Validation needs the core faces and their neighbours: the cells one step around.
+        let near = |c: &[i64; 3]| (0..3).all(|a| c[a] >= lo[a] - 1 && c[a] <= hi[a] + 1);
+        let kept: Vec<usize> = (0..tris.len()).filter(|&i| keep[i] && near(&tri_cell[i])).collect();
+        let window = TriMesh { positions, triangles: kept.iter().map(|&i| tris[i]).collect() };
+        let core_mask: Vec<bool> = kept.iter().map(|&i| is_core[i]).collect();
+        lap(2);
+        if core_mask.iter().any(|&c| c) {
+            checks.add(t, &crate::mesh::validate::validate_window(&window, &core_mask));
+        }
+        lap(3);
+        // Colours: nearest input point among those around the core (every vertex of a core face
+        // lies within the distance cap plus a cell of some point, so the nearest is in there).
+        let colour_tree = match cfg.colors {
+            Some(_) if core_mask.iter().any(|&c| c) => {
+                let (blo, bhi) = plan.core_box(t);
+                let g = spill
+                    .gather(blo.map(|v| v - reach - plan.h()), bhi.map(|v| v + reach + plan.h()))
+                    .map_err(|e| crate::error::WriteError::Io { path: spill.path().to_path_buf(), source: e })?;
+                if g.positions.is_empty() || g.rgb.len() != g.positions.len() {
+                    None
+                } else {
+                    let tree = kiddo::ImmutableKdTree::<f64, 3>::new_from_slice(&g.positions)
+                        .map_err(|e| MeshError::Occupancy(format!("k-d tree: {e}")))?;
+                    Some((tree, g.rgb))
+                }
+            }
+            _ => None,
+        };
+        let colour = |p: [f64; 3]| -> Option<[u8; 3]> {
+            let max = cfg.colors?;
+            let (tree, rgb) = colour_tree.as_ref()?;
+            let n = tree.query(&p).nearest_one::<kiddo::SquaredEuclidean<f64>>().execute();
+            Some(rgb[n.item as usize].map(|c| if max <= 255 { c as u8 } else { (c >> 8) as u8 }))
+        };
+        let mut centres: FxHashMap<u32, u32> = FxHashMap::default();
+        for (f, is_c) in window.triangles.iter().zip(&core_mask) {
+            if !is_c {
+                continue;
+            }
+            let mut g = [0u32; 3];
+            for (slot, &v) in g.iter_mut().zip(f) {
+                let p = window.positions[v as usize];
+                *slot = if (v as usize) < nkeys {
+                    let key = polys.keys[v as usize];
+                    match frontier.get(&key) {
+                        Some(&id) => id,
+                        None => {
+                            let id = sink.vertex(p, colour(p))?;
+                            vertices += 1;
+                            st.linear_vertices += u64::from(linear_of[v as usize]);
+                            frontier.insert(key, id);
+                            // The four cells around the edge are the only ones that use it.
+                            let (axis, mut last) = (key.1 as usize, t);
+                            let (u, ww) = ((axis + 1) % 3, (axis + 2) % 3);
+                            for du in [-1i64, 0] {
+                                for dw in [-1i64, 0] {
+                                    let mut n = key.0;
+                                    n[u] += du;
+                                    n[ww] += dw;
+                                    last = last.max(plan.owner(n));
+                                }
+                            }
+                            forget.entry(last).or_default().push(key);
+                            id
+                        }
+                    }
+                } else {
+                    match centres.get(&v) {
+                        Some(&id) => id,
+                        None => {
+                            let id = sink.vertex(p, colour(p))?;
+                            vertices += 1;
+                            centres.insert(v, id);
+                            id
+                        }
+                    }
+                };
+            }
+            sink.face(g)?;
+            faces += 1;
+            let [pa, pb, pc] = f.map(|v| window.positions[v as usize]).map(|q| [0, 1, 2].map(|k| q[k] - lattice.origin[k]));
+            checks.volume += (pa[0] * (pb[1] * pc[2] - pb[2] * pc[1])
+                + pa[1] * (pb[2] * pc[0] - pb[0] * pc[2])
+                + pa[2] * (pb[0] * pc[1] - pb[1] * pc[0]))
+                / 6.0;
+        }
+        lap(4);
+        while let Some(e) = forget.first_entry() {
+            if *e.key() > t {
+                break;
+            }
+            for k in e.remove() {
+                frontier.remove(&k);
+            }
+        }
+    }
+    st.lattice_points += view.rep_values.len() as u64;
+    st.tile_file_reads = view.file_reads;
+    st.core_builds = view.core_builds;
+    tracing::debug!(
+        peak_rss_mb = super::peak_rss_bytes() >> 20,
+        vertices,
+        faces,
+        ?clock,
+        "stitch: meshed (seconds: windows, polygons, components, validation, output)"
+    );
+    st.validate_secs = clock[3];
+    let (report, failure) = checks.finish(vertices, faces);
     st.secs = t0.elapsed().as_secs_f64();
-    Ok((mesh, st, totals))
+    Ok((st, totals, report, failure))
 }
 
 /// Linear interpolation of the zero crossing, kept strictly inside the edge.

@@ -177,3 +177,39 @@ pub fn scene(path: &Path) -> f64 {
     std::fs::write(path, s).unwrap();
     3.1 // largest extent
 }
+
+/// Vertices (position bits, colour) and faces of [`canonical_mesh`].
+pub type CanonicalMesh = (Vec<([u64; 3], [u16; 3])>, Vec<[u32; 3]>);
+
+/// A mesh file in a canonical form: vertices (position bits and colour) sorted, faces renumbered,
+/// each rotated to start at its smallest vertex (orientation kept) and sorted. Two files with
+/// the same canonical form hold the same mesh whatever the order it was written in (the stitch
+/// writes tile by tile, so the order follows the tiling).
+#[allow(dead_code)]
+pub fn canonical_mesh(path: &Path) -> CanonicalMesh {
+    let mesh = ppsurf_stream::mesh::meshio::read_mesh(path).unwrap();
+    let mut rgb = Vec::new();
+    let mut src = ppsurf_stream::io::open(path, &Default::default()).unwrap();
+    let mut batch = Default::default();
+    while src.fill(&mut batch, 1 << 16).unwrap() > 0 {
+        rgb.extend_from_slice(&batch.rgb);
+    }
+    let key = |i: usize| (mesh.positions[i].map(f64::to_bits), rgb.get(i).copied().unwrap_or_default());
+    let mut order: Vec<usize> = (0..mesh.positions.len()).collect();
+    order.sort_by_key(|&i| key(i));
+    let mut rank = vec![0u32; order.len()];
+    for (r, &i) in order.iter().enumerate() {
+        rank[i] = r as u32;
+    }
+    let mut faces: Vec<[u32; 3]> = mesh
+        .triangles
+        .iter()
+        .map(|t| {
+            let f = t.map(|v| rank[v as usize]);
+            let k = (0..3).min_by_key(|&k| f[k]).unwrap();
+            [f[k], f[(k + 1) % 3], f[(k + 2) % 3]]
+        })
+        .collect();
+    faces.sort_unstable();
+    (order.into_iter().map(key).collect(), faces)
+}
