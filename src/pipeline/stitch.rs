@@ -20,6 +20,7 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::sync::Arc;
 
+use rayon::prelude::*;
 use rustc_hash::FxHashMap;
 use serde::Serialize;
 
@@ -85,18 +86,6 @@ pub trait MeshSink {
     fn vertex(&mut self, p: [f64; 3], rgb: Option<[u8; 3]>) -> Result<u32, Error>;
     /// Appends a triangle.
     fn face(&mut self, f: [u32; 3]) -> Result<(), Error>;
-}
-
-impl MeshSink for TriMesh {
-    fn vertex(&mut self, p: [f64; 3], _rgb: Option<[u8; 3]>) -> Result<u32, Error> {
-        self.positions.push(p);
-        Ok((self.positions.len() - 1) as u32)
-    }
-
-    fn face(&mut self, f: [u32; 3]) -> Result<(), Error> {
-        self.triangles.push(f);
-        Ok(())
-    }
 }
 
 impl MeshSink for crate::io::ply_writer::PlyMeshWriter {
@@ -592,7 +581,7 @@ pub fn stitch(
     let mut sweep: BTreeSet<TileId> = BTreeSet::new();
     // Tiles holding values: every tile that ran, and the owners of margin values.
     let mut holders: BTreeSet<TileId> = done.clone();
-    for &t in &done {
+    for t in strip_order(plan, done.iter().copied()) {
         // The shell holds every margin value and the counters.
         let r = view.shell(t)?.expect("done tile");
         let s = &r.stats;
@@ -648,7 +637,8 @@ pub fn stitch(
         let mut rp = Repairs { owners: &mut owners, plan, cfg, waves: 0, evaluations: 0, capped: 0, failed_points: 0 };
         let (mut pending, mut deferred, mut next) = (Vec::new(), Vec::new(), Vec::new());
         holders.extend(sweep.iter().copied());
-        for &t in &holders {
+        for t in strip_order(plan, holders.iter().copied()) {
+            crate::signal::check()?;
             // Counted per owner (the repairs below are the points no tile stored).
             let core = view.core(t)?;
             st.margin_filled += core.filled;
@@ -704,7 +694,8 @@ pub fn stitch(
     // Edges no owner refined (their crossing appeared only at the stitch): refined by the owner
     // of their lower end, one load per owner.
     let mut todo: BTreeMap<TileId, Vec<EdgeKey>> = BTreeMap::new();
-    for &t in &sweep {
+    for t in strip_order(plan, sweep.iter().copied()) {
+        crate::signal::check()?;
         for c in view.owned_cells(t, &repaired)? {
             let v = view.corners(c)?;
             for (e, &(a, b)) in EDGE_CORNERS.iter().enumerate() {
@@ -742,196 +733,106 @@ pub fn stitch(
     st.tile_loads = owners.loads;
     drop(owners);
     tracing::debug!(peak_rss_mb = super::peak_rss_bytes() >> 20, "stitch: edges refined");
-    // Meshing, tile by tile.
-    let min_faces = cfg.grow.min_component_faces as usize;
+    // Meshing, tile by tile: windows from their cores alone, a few in parallel, then written in
+    // tile order (vertices at first use, forgotten once every cell around their edge is out).
+    let frozen = Frozen {
+        plan,
+        spill,
+        cfg,
+        rim,
+        rep_values: std::mem::take(&mut view.rep_values),
+        rep_cells: std::mem::take(&mut view.rep_cells),
+        st_edges: std::mem::take(&mut view.st_edges),
+        repaired,
+    };
     let mut frontier: FxHashMap<EdgeKey, u32> = FxHashMap::default();
-    let mut forget: BTreeMap<TileId, Vec<EdgeKey>> = BTreeMap::new();
+    let order = strip_order(plan, sweep.iter().copied());
+    let rank: FxHashMap<TileId, usize> = order.iter().enumerate().map(|(i, &t)| (t, i)).collect();
+    // Vertices to forget after the tile of each rank is written.
+    let mut forget: BTreeMap<usize, Vec<EdgeKey>> = BTreeMap::new();
     let mut checks = Checks::default();
     let (mut vertices, mut faces) = (0u64, 0u64);
-    let reach = plan.max_distance + 2.0 * plan.h();
-    let mut clock = [0f64; 5];
-    for &t in &sweep {
-        let mut tk = std::time::Instant::now();
-        let mut lap = |i: usize| {
-            clock[i] += tk.elapsed().as_secs_f64();
-            tk = std::time::Instant::now();
-        };
-        let (lo, hi) = plan.core(t);
-        let (wlo, whi) = (lo.map(|v| v - rim), hi.map(|v| v + rim));
-        let core = view.core(t)?;
-        let own = view.owned_cells(t, &repaired)?;
-        st.cells += own.len() as u64;
-        let mut w = GrownField::new(lattice, None);
-        for c in core.cells.in_box(wlo, whi) {
-            w.cells.insert(c);
-        }
-        for c in view.rep_cells.in_box(wlo, whi) {
-            w.cells.insert(c);
-        }
-        for c in w.cells.sorted() {
-            for k in 0..8u8 {
-                let p = add(c, corner_offset(k));
-                if w.field.get(p).is_none() {
-                    let v = view.value(p)?.ok_or_else(|| {
-                        MeshError::Occupancy(format!("closure violated: lattice point {p:?} of grown cell {c:?} was never evaluated"))
-                    })?;
-                    w.field.set(p, v);
-                }
+    let mut clock = [0f64; 4];
+    for chunk in order.chunks(2 * rayon::current_num_threads().max(1)) {
+        // SIGTERM / Ctrl-C stop a long stitch between windows (nothing is at the output yet).
+        crate::signal::check()?;
+        let cores = chunk.iter().map(|&t| view.core(t)).collect::<Result<Vec<_>, _>>()?;
+        let windows: Vec<Result<Window, Error>> = chunk.par_iter().zip(&cores).map(|(&t, c)| mesh_window(&frozen, t, c)).collect();
+        for w in windows {
+            let w = w?;
+            let t = w.tile;
+            st.cells += w.cells;
+            st.removed_components += w.removed;
+            for (c, x) in clock.iter_mut().zip(w.secs) {
+                *c += x;
             }
-        }
-        lap(0);
-        let polys = polygonise(&w, true)?;
-        lap(1);
-        let mut positions = Vec::with_capacity(polys.len());
-        let mut linear_of = Vec::with_capacity(polys.len());
-        for (i, k) in polys.keys.iter().enumerate() {
-            let v = polys.vertex(&w, i);
-            let tp = match view.edge(k)? {
-                Some(tp) if !tp.is_nan() => Some(tp),
-                _ => None,
-            };
-            linear_of.push(tp.is_none());
-            positions.push(lerp(v.a, v.b, tp.unwrap_or_else(|| linear(&v))));
-        }
-        let nkeys = positions.len();
-        let mut tris: Vec<[u32; 3]> = Vec::new();
-        let mut tri_cell: Vec<[i64; 3]> = Vec::new();
-        for (pi, poly) in polys.polys.iter().enumerate() {
-            let centre = (poly.len() > 4).then(|| {
-                positions.push(loop_centroid(poly, &positions));
-                (positions.len() - 1) as u32
-            });
-            let before = tris.len();
-            triangulate(poly, centre, &mut tris);
-            tri_cell.extend(std::iter::repeat_n(polys.cells[pi], tris.len() - before));
-        }
-        // Components of the window; one that reaches the rim is larger than the threshold.
-        let mut parent: Vec<u32> = (0..positions.len() as u32).collect();
-        fn find(p: &mut [u32], mut x: u32) -> u32 {
-            while p[x as usize] != x {
-                p[x as usize] = p[p[x as usize] as usize];
-                x = p[x as usize];
+            if let Some(r) = &w.report {
+                checks.add(t, r);
             }
-            x
-        }
-        for f in &tris {
-            let a = find(&mut parent, f[0]);
-            for &v in &f[1..] {
-                let b = find(&mut parent, v);
-                if a != b {
-                    parent[b as usize] = a;
-                }
-            }
-        }
-        let on_rim = |c: &[i64; 3]| (0..3).any(|a| c[a] <= wlo[a] || c[a] >= whi[a]);
-        let mut comp: FxHashMap<u32, (usize, bool, [i64; 3])> = FxHashMap::default();
-        for (f, c) in tris.iter().zip(&tri_cell) {
-            let e = comp.entry(find(&mut parent, f[0])).or_insert((0, false, *c));
-            e.0 += 1;
-            e.1 |= on_rim(c);
-            e.2 = e.2.min(*c);
-        }
-        let small = |e: &(usize, bool, [i64; 3])| e.0 < min_faces && !e.1;
-        // A small component spanning tiles is counted by the tile owning its lowest cell.
-        st.removed_components += comp.values().filter(|e| small(e) && plan.owner(e.2) == t).count() as u64;
-        let keep: Vec<bool> = tris.iter().map(|f| !small(&comp[&find(&mut parent, f[0])])).collect();
-        let is_core: Vec<bool> = tri_cell.iter().map(|c| plan.owner(*c) == t).collect();
-        // Validation needs the core faces and their neighbours: the cells one step around.
-        let near = |c: &[i64; 3]| (0..3).all(|a| c[a] >= lo[a] - 1 && c[a] <= hi[a] + 1);
-        let kept: Vec<usize> = (0..tris.len()).filter(|&i| keep[i] && near(&tri_cell[i])).collect();
-        let window = TriMesh { positions, triangles: kept.iter().map(|&i| tris[i]).collect() };
-        let core_mask: Vec<bool> = kept.iter().map(|&i| is_core[i]).collect();
-        lap(2);
-        if core_mask.iter().any(|&c| c) {
-            checks.add(t, &crate::mesh::validate::validate_window(&window, &core_mask));
-        }
-        lap(3);
-        // Colours: nearest input point among those around the core (every vertex of a core face
-        // lies within the distance cap plus a cell of some point, so the nearest is in there).
-        let colour_tree = match cfg.colors {
-            Some(_) if core_mask.iter().any(|&c| c) => {
-                let (blo, bhi) = plan.core_box(t);
-                let g = spill
-                    .gather(blo.map(|v| v - reach - plan.h()), bhi.map(|v| v + reach + plan.h()))
-                    .map_err(|e| crate::error::WriteError::Io { path: spill.path().to_path_buf(), source: e })?;
-                if g.positions.is_empty() || g.rgb.len() != g.positions.len() {
-                    None
-                } else {
-                    let tree = kiddo::ImmutableKdTree::<f64, 3>::new_from_slice(&g.positions)
-                        .map_err(|e| MeshError::Occupancy(format!("k-d tree: {e}")))?;
-                    Some((tree, g.rgb))
-                }
-            }
-            _ => None,
-        };
-        let colour = |p: [f64; 3]| -> Option<[u8; 3]> {
-            let max = cfg.colors?;
-            let (tree, rgb) = colour_tree.as_ref()?;
-            let n = tree.query(&p).nearest_one::<kiddo::SquaredEuclidean<f64>>().execute();
-            Some(rgb[n.item as usize].map(|c| if max <= 255 { c as u8 } else { (c >> 8) as u8 }))
-        };
-        let mut centres: FxHashMap<u32, u32> = FxHashMap::default();
-        for (f, is_c) in window.triangles.iter().zip(&core_mask) {
-            if !is_c {
-                continue;
-            }
-            let mut g = [0u32; 3];
-            for (slot, &v) in g.iter_mut().zip(f) {
-                let p = window.positions[v as usize];
-                *slot = if (v as usize) < nkeys {
-                    let key = polys.keys[v as usize];
-                    match frontier.get(&key) {
-                        Some(&id) => id,
-                        None => {
-                            let id = sink.vertex(p, colour(p))?;
-                            vertices += 1;
-                            st.linear_vertices += u64::from(linear_of[v as usize]);
-                            frontier.insert(key, id);
-                            // The four cells around the edge are the only ones that use it.
-                            let (axis, mut last) = (key.1 as usize, t);
-                            let (u, ww) = ((axis + 1) % 3, (axis + 2) % 3);
-                            for du in [-1i64, 0] {
-                                for dw in [-1i64, 0] {
-                                    let mut n = key.0;
-                                    n[u] += du;
-                                    n[ww] += dw;
-                                    last = last.max(plan.owner(n));
+            let mut centres: FxHashMap<u32, u32> = FxHashMap::default();
+            for f in &w.faces {
+                let mut g = [0u32; 3];
+                for (slot, &v) in g.iter_mut().zip(f) {
+                    let p = w.positions[v as usize];
+                    let rgb = w.colours.as_ref().map(|c| c[v as usize]);
+                    *slot = if (v as usize) < w.keys.len() {
+                        let key = w.keys[v as usize];
+                        match frontier.get(&key) {
+                            Some(&id) => id,
+                            None => {
+                                let id = sink.vertex(p, rgb)?;
+                                vertices += 1;
+                                st.linear_vertices += u64::from(w.linear[v as usize]);
+                                frontier.insert(key, id);
+                                // The four cells around the edge are the only ones that use it
+                                // (tiles outside the sweep own no cell).
+                                let (axis, mut last) = (key.1 as usize, rank[&t]);
+                                let (u, ww) = ((axis + 1) % 3, (axis + 2) % 3);
+                                for du in [-1i64, 0] {
+                                    for dw in [-1i64, 0] {
+                                        let mut n = key.0;
+                                        n[u] += du;
+                                        n[ww] += dw;
+                                        if let Some(&r) = rank.get(&plan.owner(n)) {
+                                            last = last.max(r);
+                                        }
+                                    }
                                 }
+                                forget.entry(last).or_default().push(key);
+                                id
                             }
-                            forget.entry(last).or_default().push(key);
-                            id
                         }
-                    }
-                } else {
-                    match centres.get(&v) {
-                        Some(&id) => id,
-                        None => {
-                            let id = sink.vertex(p, colour(p))?;
-                            vertices += 1;
-                            centres.insert(v, id);
-                            id
+                    } else {
+                        match centres.get(&v) {
+                            Some(&id) => id,
+                            None => {
+                                let id = sink.vertex(p, rgb)?;
+                                vertices += 1;
+                                centres.insert(v, id);
+                                id
+                            }
                         }
-                    }
-                };
+                    };
+                }
+                sink.face(g)?;
+                faces += 1;
+                let [pa, pb, pc] = f.map(|v| w.positions[v as usize]).map(|q| [0, 1, 2].map(|k| q[k] - lattice.origin[k]));
+                checks.volume += (pa[0] * (pb[1] * pc[2] - pb[2] * pc[1])
+                    + pa[1] * (pb[2] * pc[0] - pb[0] * pc[2])
+                    + pa[2] * (pb[0] * pc[1] - pb[1] * pc[0]))
+                    / 6.0;
             }
-            sink.face(g)?;
-            faces += 1;
-            let [pa, pb, pc] = f.map(|v| window.positions[v as usize]).map(|q| [0, 1, 2].map(|k| q[k] - lattice.origin[k]));
-            checks.volume += (pa[0] * (pb[1] * pc[2] - pb[2] * pc[1])
-                + pa[1] * (pb[2] * pc[0] - pb[0] * pc[2])
-                + pa[2] * (pb[0] * pc[1] - pb[1] * pc[0]))
-                / 6.0;
-        }
-        lap(4);
-        while let Some(e) = forget.first_entry() {
-            if *e.key() > t {
-                break;
-            }
-            for k in e.remove() {
-                frontier.remove(&k);
+            while let Some(e) = forget.first_entry() {
+                if *e.key() > rank[&t] {
+                    break;
+                }
+                for k in e.remove() {
+                    frontier.remove(&k);
+                }
             }
         }
     }
+    view.rep_values = frozen.rep_values;
     st.lattice_points += view.rep_values.len() as u64;
     st.tile_file_reads = view.file_reads;
     st.core_builds = view.core_builds;
@@ -940,12 +841,184 @@ pub fn stitch(
         vertices,
         faces,
         ?clock,
-        "stitch: meshed (seconds: windows, polygons, components, validation, output)"
+        "stitch: meshed (thread seconds: windows, polygons, components, validation)"
     );
     st.validate_secs = clock[3];
     let (report, failure) = checks.finish(vertices, faces);
     st.secs = t0.elapsed().as_secs_f64();
     Ok((st, totals, report, failure))
+}
+
+/// The order the stitch visits tiles in: strips of two grid tiles along x, each walked along y,
+/// then x, then z. A tile's pass reads its neighbours' shells, so the tiles in use at once are a
+/// few strip widths (4 × 3 × the tiles along z), whatever the scan's extent; in plain id order
+/// they would be two whole columns of the tile grid, which grow with the scan.
+fn strip_order(plan: &Plan, tiles: impl Iterator<Item = TileId>) -> Vec<TileId> {
+    let width = 2 * plan.split_scale;
+    let mut v: Vec<TileId> = tiles.collect();
+    v.sort_unstable_by_key(|t| (t[0].div_euclid(width), t[1], t[0], t[2]));
+    v
+}
+
+/// What the meshing reads besides a tile's core: the stitch's own additions, frozen.
+struct Frozen<'a> {
+    plan: &'a Plan,
+    spill: &'a Spill,
+    cfg: &'a StitchConfig,
+    rim: i64,
+    rep_values: FxHashMap<[i64; 3], f32>,
+    rep_cells: CellSet,
+    st_edges: FxHashMap<EdgeKey, f64>,
+    repaired: BTreeMap<TileId, Vec<[i64; 3]>>,
+}
+
+/// One tile's share of the mesh: the faces of the cells it owns, with window-local vertices.
+struct Window {
+    tile: TileId,
+    /// Faces of the tile's own cells (small components removed).
+    faces: Vec<[u32; 3]>,
+    positions: Vec<[f64; 3]>,
+    /// The lattice edge of each vertex below `keys.len()` (the rest are loop centres).
+    keys: Vec<EdgeKey>,
+    /// Vertices placed by linear interpolation.
+    linear: Vec<bool>,
+    /// Vertex colours, when the run has them.
+    colours: Option<Vec<[u8; 3]>>,
+    report: Option<Report>,
+    /// Small components removed (counted by the tile owning their lowest cell).
+    removed: u64,
+    /// Grown cells the tile owns.
+    cells: u64,
+    /// Seconds: window, polygons, components, validation.
+    secs: [f64; 4],
+}
+
+/// Meshes tile `t`'s window (its core plus `rim` cells) from its core alone.
+fn mesh_window(fz: &Frozen<'_>, t: TileId, core: &Core) -> Result<Window, Error> {
+    let (plan, rim, lattice) = (fz.plan, fz.rim, fz.plan.lattice);
+    let mut secs = [0f64; 4];
+    let mut tk = std::time::Instant::now();
+    let mut lap = |i: usize| {
+        secs[i] += tk.elapsed().as_secs_f64();
+        tk = std::time::Instant::now();
+    };
+    let (lo, hi) = plan.core(t);
+    let (wlo, whi) = (lo.map(|v| v - rim), hi.map(|v| v + rim));
+    let mut cells = core.cells.in_box(lo, hi).len() as u64;
+    if let Some(r) = fz.repaired.get(&t) {
+        cells += r.iter().filter(|c| !core.cells.contains(**c)).count() as u64;
+    }
+    let mut w = GrownField::new(lattice, None);
+    for c in core.cells.in_box(wlo, whi) {
+        w.cells.insert(c);
+    }
+    for c in fz.rep_cells.in_box(wlo, whi) {
+        w.cells.insert(c);
+    }
+    for c in w.cells.sorted() {
+        for k in 0..8u8 {
+            let p = add(c, corner_offset(k));
+            if w.field.get(p).is_none() {
+                let v = core.field.get(p).or_else(|| fz.rep_values.get(&p).copied()).ok_or_else(|| {
+                    MeshError::Occupancy(format!("closure violated: lattice point {p:?} of grown cell {c:?} was never evaluated"))
+                })?;
+                w.field.set(p, v);
+            }
+        }
+    }
+    lap(0);
+    let polys = polygonise(&w, true)?;
+    lap(1);
+    let mut positions = Vec::with_capacity(polys.len());
+    let mut linear_of = Vec::with_capacity(polys.len());
+    for (i, k) in polys.keys.iter().enumerate() {
+        let v = polys.vertex(&w, i);
+        let tp = match core.edges.get(k).or_else(|| fz.st_edges.get(k)) {
+            Some(&tp) if !tp.is_nan() => Some(tp),
+            _ => None,
+        };
+        linear_of.push(tp.is_none());
+        positions.push(lerp(v.a, v.b, tp.unwrap_or_else(|| linear(&v))));
+    }
+    let mut tris: Vec<[u32; 3]> = Vec::new();
+    let mut tri_cell: Vec<[i64; 3]> = Vec::new();
+    for (pi, poly) in polys.polys.iter().enumerate() {
+        let centre = (poly.len() > 4).then(|| {
+            positions.push(loop_centroid(poly, &positions));
+            (positions.len() - 1) as u32
+        });
+        let before = tris.len();
+        triangulate(poly, centre, &mut tris);
+        tri_cell.extend(std::iter::repeat_n(polys.cells[pi], tris.len() - before));
+    }
+    // Components of the window; one that reaches the rim is larger than the threshold.
+    let mut parent: Vec<u32> = (0..positions.len() as u32).collect();
+    fn find(p: &mut [u32], mut x: u32) -> u32 {
+        while p[x as usize] != x {
+            p[x as usize] = p[p[x as usize] as usize];
+            x = p[x as usize];
+        }
+        x
+    }
+    for f in &tris {
+        let a = find(&mut parent, f[0]);
+        for &v in &f[1..] {
+            let b = find(&mut parent, v);
+            if a != b {
+                parent[b as usize] = a;
+            }
+        }
+    }
+    let on_rim = |c: &[i64; 3]| (0..3).any(|a| c[a] <= wlo[a] || c[a] >= whi[a]);
+    let mut comp: FxHashMap<u32, (usize, bool, [i64; 3])> = FxHashMap::default();
+    for (f, c) in tris.iter().zip(&tri_cell) {
+        let e = comp.entry(find(&mut parent, f[0])).or_insert((0, false, *c));
+        e.0 += 1;
+        e.1 |= on_rim(c);
+        e.2 = e.2.min(*c);
+    }
+    let min_faces = fz.cfg.grow.min_component_faces as usize;
+    let small = |e: &(usize, bool, [i64; 3])| e.0 < min_faces && !e.1;
+    // A small component spanning tiles is counted by the tile owning its lowest cell.
+    let removed = comp.values().filter(|e| small(e) && plan.owner(e.2) == t).count() as u64;
+    let keep: Vec<bool> = tris.iter().map(|f| !small(&comp[&find(&mut parent, f[0])])).collect();
+    let is_core: Vec<bool> = tri_cell.iter().map(|c| plan.owner(*c) == t).collect();
+    // Validation needs the core faces and their neighbours: the cells one step around.
+    let near = |c: &[i64; 3]| (0..3).all(|a| c[a] >= lo[a] - 1 && c[a] <= hi[a] + 1);
+    let kept: Vec<usize> = (0..tris.len()).filter(|&i| keep[i] && near(&tri_cell[i])).collect();
+    let window = TriMesh { positions, triangles: kept.iter().map(|&i| tris[i]).collect() };
+    let core_mask: Vec<bool> = kept.iter().map(|&i| is_core[i]).collect();
+    lap(2);
+    let any_core = core_mask.iter().any(|&c| c);
+    let report = any_core.then(|| crate::mesh::validate::validate_window(&window, &core_mask));
+    lap(3);
+    let faces: Vec<[u32; 3]> = window.triangles.iter().zip(&core_mask).filter(|e| *e.1).map(|e| *e.0).collect();
+    // Colours: nearest input point among those around the core (every vertex of a core face
+    // lies within the distance cap plus a cell of some point, so the nearest is in there).
+    let colours = match fz.cfg.colors {
+        Some(max) if any_core => {
+            let reach = plan.max_distance + 3.0 * plan.h();
+            let (blo, bhi) = plan.core_box(t);
+            let spill = fz.spill;
+            let g = spill
+                .gather(blo.map(|v| v - reach), bhi.map(|v| v + reach))
+                .map_err(|e| crate::error::WriteError::Io { path: spill.path().to_path_buf(), source: e })?;
+            let mut out = vec![[200u8; 3]; window.positions.len()];
+            if !g.positions.is_empty() && g.rgb.len() == g.positions.len() {
+                let tree = kiddo::ImmutableKdTree::<f64, 3>::new_from_slice(&g.positions)
+                    .map_err(|e| MeshError::Occupancy(format!("k-d tree: {e}")))?;
+                for f in &faces {
+                    for &v in f {
+                        let n = tree.query(&window.positions[v as usize]).nearest_one::<kiddo::SquaredEuclidean<f64>>().execute();
+                        out[v as usize] = g.rgb[n.item as usize].map(|c| if max <= 255 { c as u8 } else { (c >> 8) as u8 });
+                    }
+                }
+            }
+            Some(out)
+        }
+        _ => None,
+    };
+    Ok(Window { tile: t, faces, positions: window.positions, keys: polys.keys, linear: linear_of, colours, report, removed, cells, secs })
 }
 
 /// Linear interpolation of the zero crossing, kept strictly inside the edge.
