@@ -420,6 +420,31 @@ fn grow_edges(view: &mut View<'_>, c: [i64; 3], v: &[Option<f32>; 8], next: &mut
     Ok(())
 }
 
+/// Lists the sign-changing edges of cell `c` (all corners known) that no owner refined, by the
+/// owner of their lower end (failed owners' edges stay linear).
+fn unrefined(
+    view: &mut View<'_>,
+    c: [i64; 3],
+    v: &[Option<f32>; 8],
+    failed: &BTreeSet<TileId>,
+    todo: &mut BTreeMap<TileId, Vec<EdgeKey>>,
+) -> Result<(), Error> {
+    for (e, &(a, b)) in EDGE_CORNERS.iter().enumerate() {
+        let (Some(x), Some(y)) = (v[a as usize], v[b as usize]) else {
+            return Err(MeshError::Occupancy(format!("closure violated: a corner of grown cell {c:?} was never evaluated")).into());
+        };
+        if (x < 0.0) == (y < 0.0) {
+            continue;
+        }
+        let key = (add(c, corner_offset(a)), edge_axis(e) as u8);
+        let o = view.plan.owner(key.0);
+        if view.edge(&key)?.is_none() && !failed.contains(&o) {
+            todo.entry(o).or_default().push(key);
+        }
+    }
+    Ok(())
+}
+
 /// Repair waves: each evaluates, by their owners, the points its cells miss.
 struct Repairs<'a, 'b> {
     owners: &'b mut Owners<'a>,
@@ -633,6 +658,9 @@ pub fn stitch(
     // Repairs. The first wave is every grown cell: its missing corners are evaluated, then every
     // sign change adds the cells around it that no tile grew; later waves are those cells.
     let none = BTreeMap::new();
+    // Edges no owner refined (their crossing appeared only at the stitch), collected as each
+    // cell's corners become known: refined below by the owner of their lower end.
+    let mut todo: BTreeMap<TileId, Vec<EdgeKey>> = BTreeMap::new();
     let (waves, repair, capped, failed_points) = {
         let mut rp = Repairs { owners: &mut owners, plan, cfg, waves: 0, evaluations: 0, capped: 0, failed_points: 0 };
         let (mut pending, mut deferred, mut next) = (Vec::new(), Vec::new(), Vec::new());
@@ -647,6 +675,7 @@ pub fn stitch(
                 let v = view.corners(c)?;
                 if v.iter().all(Option::is_some) {
                     grow_edges(&mut view, c, &v, &mut next)?;
+                    unrefined(&mut view, c, &v, &cfg.failed, &mut todo)?;
                 } else {
                     for (k, x) in v.iter().enumerate() {
                         if x.is_none() {
@@ -661,6 +690,7 @@ pub fn stitch(
         for c in deferred {
             let v = view.corners(c)?;
             grow_edges(&mut view, c, &v, &mut next)?;
+            unrefined(&mut view, c, &v, &cfg.failed, &mut todo)?;
         }
         while !next.is_empty() {
             let mut wave = std::mem::take(&mut next);
@@ -677,6 +707,7 @@ pub fn stitch(
             for &c in &wave {
                 let v = view.corners(c)?;
                 grow_edges(&mut view, c, &v, &mut next)?;
+                unrefined(&mut view, c, &v, &cfg.failed, &mut todo)?;
             }
         }
         (rp.waves, rp.evaluations, rp.capped, rp.failed_points)
@@ -691,28 +722,7 @@ pub fn stitch(
     }
     sweep.extend(repaired.keys().copied());
     tracing::debug!(peak_rss_mb = super::peak_rss_bytes() >> 20, repaired_cells = view.rep_cells.len(), "stitch: repairs done");
-    // Edges no owner refined (their crossing appeared only at the stitch): refined by the owner
-    // of their lower end, one load per owner.
-    let mut todo: BTreeMap<TileId, Vec<EdgeKey>> = BTreeMap::new();
-    for t in strip_order(plan, sweep.iter().copied()) {
-        crate::signal::check()?;
-        for c in view.owned_cells(t, &repaired)? {
-            let v = view.corners(c)?;
-            for (e, &(a, b)) in EDGE_CORNERS.iter().enumerate() {
-                let (Some(x), Some(y)) = (v[a as usize], v[b as usize]) else {
-                    return Err(MeshError::Occupancy(format!("closure violated: a corner of grown cell {c:?} was never evaluated")).into());
-                };
-                if (x < 0.0) == (y < 0.0) {
-                    continue;
-                }
-                let key = (add(c, corner_offset(a)), edge_axis(e) as u8);
-                let o = plan.owner(key.0);
-                if view.edge(&key)?.is_none() && !cfg.failed.contains(&o) {
-                    todo.entry(o).or_default().push(key);
-                }
-            }
-        }
-    }
+    // One owner load per owner.
     for (t, mut keys) in todo {
         keys.sort_unstable();
         keys.dedup();
