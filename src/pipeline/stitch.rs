@@ -6,13 +6,14 @@
 //! seam is an exact key match, never a geometric weld.
 //!
 //! The stitch is windowed, so its memory does not grow with the scan: nothing of the field is
-//! held globally. A [`View`] answers "value of lattice point p", "is cell c grown", "parameter of
-//! edge k" from the owner's *core* (its own values, the neighbours' margin values where it has
-//! none, the cells whose lower corner it owns, its refined edges), built on demand from the tile
-//! files and kept in a cache bounded in bytes. Only what the stitch itself adds lives in memory
-//! for the whole run: repair values and cells and the edges refined at the stitch (a few percent
-//! of the lattice). The mesh is written tile by tile (cells in sorted order within each tile, tiles
-//! in id order): each tile meshes a window of its core plus a rim of `min_component_faces` cells,
+//! held globally. A `View` answers "value of lattice point p", "is cell c grown", "parameter of
+//! edge k" from a tile's *core* (the values, cells and refined edges of its own lattice points
+//! and of a rim around them, the neighbours' margin values where no owner evaluated), built on
+//! demand from the tile files (the neighbours' through their cached *shells*) and kept in caches
+//! bounded in bytes. Only what the stitch itself adds lives in memory for the whole run: repair
+//! values and cells and the edges refined at the stitch (a few percent of the lattice). The mesh
+//! is written tile by tile (cells in sorted order within each tile, tiles in strips, see
+//! `strip_order`): each tile meshes a window of its core plus a rim of `min_component_faces` cells,
 //! so that small components are recognised exactly (one that reaches the rim has more faces than
 //! the threshold), and validates its core faces against that window; a vertex is written at its
 //! first use and forgotten once every cell around its edge has been written.
@@ -383,16 +384,10 @@ impl<'a> View<'a> {
         Ok(v)
     }
 
-    /// The grown cells a tile owns (from its core and the repairs), sorted.
-    fn owned_cells(&mut self, t: TileId, repaired: &BTreeMap<TileId, Vec<[i64; 3]>>) -> Result<Vec<[i64; 3]>, Error> {
+    /// The cells the tiles grew whose lower corner tile `t` owns, sorted.
+    fn owned_cells(&mut self, t: TileId) -> Result<Vec<[i64; 3]>, Error> {
         let (lo, hi) = self.plan.core(t);
-        let mut cells = self.core(t)?.cells.in_box(lo, hi);
-        if let Some(r) = repaired.get(&t) {
-            cells.extend_from_slice(r);
-            cells.sort_unstable();
-            cells.dedup();
-        }
-        Ok(cells)
+        Ok(self.core(t)?.cells.in_box(lo, hi))
     }
 }
 
@@ -657,7 +652,6 @@ pub fn stitch(
     let mut gs = GrowStats::default();
     // Repairs. The first wave is every grown cell: its missing corners are evaluated, then every
     // sign change adds the cells around it that no tile grew; later waves are those cells.
-    let none = BTreeMap::new();
     // Edges no owner refined (their crossing appeared only at the stitch), collected as each
     // cell's corners become known: refined below by the owner of their lower end.
     let mut todo: BTreeMap<TileId, Vec<EdgeKey>> = BTreeMap::new();
@@ -671,7 +665,7 @@ pub fn stitch(
             let core = view.core(t)?;
             st.margin_filled += core.filled;
             st.lattice_points += core.points;
-            for c in view.owned_cells(t, &none)? {
+            for c in view.owned_cells(t)? {
                 let v = view.corners(c)?;
                 if v.iter().all(Option::is_some) {
                     grow_edges(&mut view, c, &v, &mut next)?;
