@@ -105,10 +105,25 @@ impl CellSet {
     pub fn in_box(&self, lo: [i64; 3], hi: [i64; 3]) -> Vec<[i64; 3]> {
         let (bl, bh) = (lo.map(|v| v.div_euclid(B)), hi.map(|v| v.div_euclid(B)));
         let mut out = Vec::new();
-        for (b, blk) in &self.blocks {
-            if (0..3).any(|a| b[a] < bl[a] || b[a] > bh[a]) {
-                continue;
+        // Visit the box's blocks when they are fewer than the set's (a small window of a large
+        // set), else the set's blocks.
+        let in_box_blocks = (0..3).map(|a| (bh[a] - bl[a] + 1) as u128).product::<u128>();
+        let blocks: Vec<(&[i64; 3], &Box<[u64; BN / 64]>)> = if in_box_blocks < self.blocks.len() as u128 {
+            let mut v = Vec::new();
+            for x in bl[0]..=bh[0] {
+                for y in bl[1]..=bh[1] {
+                    for z in bl[2]..=bh[2] {
+                        if let Some(e) = self.blocks.get_key_value(&[x, y, z]) {
+                            v.push(e);
+                        }
+                    }
+                }
             }
+            v
+        } else {
+            self.blocks.iter().filter(|(b, _)| (0..3).all(|a| b[a] >= bl[a] && b[a] <= bh[a])).collect()
+        };
+        for (b, blk) in blocks {
             for i in 0..BN {
                 if blk[i / 64] & (1u64 << (i % 64)) != 0 {
                     let c = [b[0] * B + i as i64 % B, b[1] * B + (i as i64 / B) % B, b[2] * B + i as i64 / (B * B)];

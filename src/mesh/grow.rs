@@ -64,7 +64,8 @@ fn in_domain(d: &Option<([i64; 3], [i64; 3])>, p: [i64; 3]) -> bool {
     }
 }
 
-fn add(a: [i64; 3], b: [i64; 3]) -> [i64; 3] {
+/// `a + b` on lattice indices.
+pub(crate) fn add(a: [i64; 3], b: [i64; 3]) -> [i64; 3] {
     [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
 }
 
@@ -162,18 +163,9 @@ pub fn grow_core(
                     (Some(x), Some(y)) if x != y => {}
                     _ => continue,
                 }
-                // The four cells around this edge: vary the two axes other than the edge's.
-                let lo = add(c, corner_offset(a));
-                let axis = edge_axis(e);
-                let (u, w) = ((axis + 1) % 3, (axis + 2) % 3);
-                for du in [-1i64, 0] {
-                    for dw in [-1i64, 0] {
-                        let mut n = lo;
-                        n[u] += du;
-                        n[w] += dw;
-                        if (rules.may_grow)(n) && g.cells.insert(n) {
-                            next.push(n);
-                        }
+                for n in cells_around_edge(add(c, corner_offset(a)), edge_axis(e)) {
+                    if (rules.may_grow)(n) && g.cells.insert(n) {
+                        next.push(n);
                     }
                 }
             }
@@ -182,6 +174,17 @@ pub fn grow_core(
     }
     stats.cells = g.cells.len() as u64;
     Ok(())
+}
+
+/// The four cells around the lattice edge from `lo` along `axis`: the only cells that use it.
+pub fn cells_around_edge(lo: [i64; 3], axis: usize) -> [[i64; 3]; 4] {
+    let (u, w) = ((axis + 1) % 3, (axis + 2) % 3);
+    [(-1, -1), (-1, 0), (0, -1), (0, 0)].map(|(du, dw)| {
+        let mut n = lo;
+        n[u] += du;
+        n[w] += dw;
+        n
+    })
 }
 
 /// Grows from the cells containing `seeds` (world points) until the closure invariant holds.

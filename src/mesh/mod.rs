@@ -54,6 +54,13 @@ impl Lattice {
     }
 }
 
+/// Signed volume of the tetrahedron of triangle `t` and apex `o` (summed over a closed mesh: its
+/// volume, the same for any `o`; `o` near the mesh keeps the products exact enough).
+pub fn tet_volume(t: [[f64; 3]; 3], o: [f64; 3]) -> f64 {
+    let [a, b, c] = t.map(|p| [p[0] - o[0], p[1] - o[1], p[2] - o[2]]);
+    (a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0]) + a[2] * (b[0] * c[1] - b[1] * c[0])) / 6.0
+}
+
 impl TriMesh {
     /// Writes the mesh as binary PLY (atomic).
     pub fn write_ply(&self, path: &std::path::Path, opts: crate::io::ply_writer::PlyWriteOptions) -> Result<(), crate::error::WriteError> {
@@ -80,15 +87,7 @@ impl TriMesh {
 
     /// Signed volume (positive for an outward-oriented closed mesh).
     pub fn signed_volume(&self) -> f64 {
-        let mut v = 0.0;
         let o = self.positions.first().copied().unwrap_or([0.0; 3]);
-        for t in &self.triangles {
-            let [a, b, c] = t.map(|i| {
-                let p = self.positions[i as usize];
-                [p[0] - o[0], p[1] - o[1], p[2] - o[2]]
-            });
-            v += a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0]) + a[2] * (b[0] * c[1] - b[1] * c[0]);
-        }
-        v / 6.0
+        self.triangles.iter().map(|t| tet_volume(t.map(|i| self.positions[i as usize]), o)).sum()
     }
 }

@@ -463,8 +463,7 @@ fn outward(mesh: &TriMesh, comps: &[u32], n: usize) -> bool {
     for (i, t) in mesh.triangles.iter().enumerate() {
         let c = comps[i] as usize;
         faces[c].push(i as u32);
-        let [a, b, cc] = t.map(|v| sub(mesh.positions[v as usize], o));
-        vol[c] += dot(a, cross(b, cc)) / 6.0;
+        vol[c] += super::tet_volume(t.map(|v| mesh.positions[v as usize]), o);
     }
     if n > 256 {
         // Too many shells for pairwise tests: fall back to the total.

@@ -32,7 +32,8 @@ use super::tile::{LoadedTile, TileResult, TileStats, load};
 use crate::error::{Error, MeshError};
 use crate::mesh::grid::{CellSet, SparseField};
 use crate::mesh::grow::{
-    EDGE_EPS, EdgeKey, EdgeVertex, GrowConfig, GrowStats, GrownField, OUTSIDE, lerp, loop_centroid, polygonise, refine, triangulate,
+    EDGE_EPS, EdgeKey, EdgeVertex, GrowConfig, GrowStats, GrownField, OUTSIDE, add, cells_around_edge, lerp, loop_centroid, polygonise,
+    refine, triangulate,
 };
 use crate::mesh::tables::{EDGE_CORNERS, corner_offset, edge_axis};
 use crate::mesh::validate::Report;
@@ -75,7 +76,7 @@ pub struct StitchStats {
     pub cells: u64,
     /// Small components removed.
     pub removed_components: u64,
-    /// Seconds of it spent validating windows.
+    /// Thread-seconds of it spent validating windows (windows run in parallel).
     pub validate_secs: f64,
     /// Seconds.
     pub secs: f64,
@@ -137,7 +138,7 @@ pub struct StitchConfig {
     pub max_repair_waves: u64,
     /// Owner tiles kept loaded.
     pub cached_tiles: usize,
-    /// Bytes of decoded tile files and tile cores kept in memory (each half).
+    /// Bytes of decoded tile shells (three quarters) and tile cores (a quarter) kept in memory.
     pub cache_bytes: u64,
     /// Tiles that failed (`--allow-partial`): their lattice points are outside, unevaluated.
     pub failed: BTreeSet<TileId>,
@@ -240,10 +241,6 @@ fn in_box<'v, T: Copy>(v: &'v [T], key: impl Fn(&T) -> [i64; 3] + 'v, lo: [i64; 
     })
 }
 
-fn add(a: [i64; 3], b: [i64; 3]) -> [i64; 3] {
-    [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
-}
-
 /// Random access to the stitched field through bounded caches of tile files and tile cores,
 /// plus what the stitch added (repairs, refined edges).
 struct View<'a> {
@@ -257,7 +254,7 @@ struct View<'a> {
     shells: Lru<TileResult>,
     cores: Lru<Core>,
     last: Option<(TileId, Arc<Core>)>,
-    rep_values: FxHashMap<[i64; 3], f32>,
+    rep_values: SparseField,
     rep_cells: CellSet,
     st_edges: FxHashMap<EdgeKey, f64>,
     file_reads: u64,
@@ -363,7 +360,7 @@ impl<'a> View<'a> {
 
     fn value(&mut self, p: [i64; 3]) -> Result<Option<f32>, Error> {
         let v = self.current(p)?.field.get(p);
-        Ok(v.or_else(|| self.rep_values.get(&p).copied()))
+        Ok(v.or_else(|| self.rep_values.get(p)))
     }
 
     fn is_cell(&mut self, c: [i64; 3]) -> Result<bool, Error> {
@@ -398,17 +395,9 @@ fn grow_edges(view: &mut View<'_>, c: [i64; 3], v: &[Option<f32>; 8], next: &mut
             (Some(x), Some(y)) if (x < 0.0) != (y < 0.0) => {}
             _ => continue,
         }
-        let lo = add(c, corner_offset(a));
-        let axis = edge_axis(e);
-        let (u, w) = ((axis + 1) % 3, (axis + 2) % 3);
-        for du in [-1i64, 0] {
-            for dw in [-1i64, 0] {
-                let mut n = lo;
-                n[u] += du;
-                n[w] += dw;
-                if !view.is_cell(n)? && view.rep_cells.insert(n) {
-                    next.push(n);
-                }
+        for n in cells_around_edge(add(c, corner_offset(a)), edge_axis(e)) {
+            if !view.is_cell(n)? && view.rep_cells.insert(n) {
+                next.push(n);
             }
         }
     }
@@ -491,8 +480,7 @@ impl Repairs<'_, '_> {
             }
         }
         for (p, v) in pts.iter().zip(out) {
-            // NaN is stored as outside, as the field does.
-            view.rep_values.insert(*p, if v.is_nan() { 1.0 } else { v });
+            view.rep_values.set(*p, v);
         }
         Ok(())
     }
@@ -584,7 +572,7 @@ pub fn stitch(
         shells: Lru::new(cfg.cache_bytes / 4 * 3),
         cores: Lru::new(cfg.cache_bytes / 4),
         last: None,
-        rep_values: FxHashMap::default(),
+        rep_values: SparseField::default(),
         rep_cells: CellSet::default(),
         st_edges: FxHashMap::default(),
         file_reads: 0,
@@ -665,7 +653,9 @@ pub fn stitch(
             let core = view.core(t)?;
             st.margin_filled += core.filled;
             st.lattice_points += core.points;
-            for c in view.owned_cells(t)? {
+            let own = view.owned_cells(t)?;
+            st.cells += own.len() as u64;
+            for c in own {
                 let v = view.corners(c)?;
                 if v.iter().all(Option::is_some) {
                     grow_edges(&mut view, c, &v, &mut next)?;
@@ -710,11 +700,8 @@ pub fn stitch(
     st.repair_evaluations = repair;
     st.capped_after_repair = capped;
     st.failed_tile_points = failed_points;
-    let mut repaired: BTreeMap<TileId, Vec<[i64; 3]>> = BTreeMap::new();
-    for c in view.rep_cells.sorted() {
-        repaired.entry(plan.owner(c)).or_default().push(c);
-    }
-    sweep.extend(repaired.keys().copied());
+    st.cells += view.rep_cells.len() as u64;
+    sweep.extend(view.rep_cells.sorted().into_iter().map(|c| plan.owner(c)));
     tracing::debug!(peak_rss_mb = super::peak_rss_bytes() >> 20, repaired_cells = view.rep_cells.len(), "stitch: repairs done");
     // One owner load per owner.
     for (t, mut keys) in todo {
@@ -747,7 +734,6 @@ pub fn stitch(
         rep_values: std::mem::take(&mut view.rep_values),
         rep_cells: std::mem::take(&mut view.rep_cells),
         st_edges: std::mem::take(&mut view.st_edges),
-        repaired,
     };
     let mut frontier: FxHashMap<EdgeKey, u32> = FxHashMap::default();
     let order = strip_order(plan, sweep.iter().copied());
@@ -765,7 +751,6 @@ pub fn stitch(
         for w in windows {
             let w = w?;
             let t = w.tile;
-            st.cells += w.cells;
             st.removed_components += w.removed;
             for (c, x) in clock.iter_mut().zip(w.secs) {
                 *c += x;
@@ -788,20 +773,12 @@ pub fn stitch(
                                 vertices += 1;
                                 st.linear_vertices += u64::from(w.linear[v as usize]);
                                 frontier.insert(key, id);
-                                // The four cells around the edge are the only ones that use it
+                                // Forgotten after the last tile owning a cell around the edge
                                 // (tiles outside the sweep own no cell).
-                                let (axis, mut last) = (key.1 as usize, rank[&t]);
-                                let (u, ww) = ((axis + 1) % 3, (axis + 2) % 3);
-                                for du in [-1i64, 0] {
-                                    for dw in [-1i64, 0] {
-                                        let mut n = key.0;
-                                        n[u] += du;
-                                        n[ww] += dw;
-                                        if let Some(&r) = rank.get(&plan.owner(n)) {
-                                            last = last.max(r);
-                                        }
-                                    }
-                                }
+                                let last = cells_around_edge(key.0, key.1 as usize)
+                                    .iter()
+                                    .filter_map(|n| rank.get(&plan.owner(*n)).copied())
+                                    .fold(rank[&t], usize::max);
                                 forget.entry(last).or_default().push(key);
                                 id
                             }
@@ -820,11 +797,7 @@ pub fn stitch(
                 }
                 sink.face(g)?;
                 faces += 1;
-                let [pa, pb, pc] = f.map(|v| w.positions[v as usize]).map(|q| [0, 1, 2].map(|k| q[k] - lattice.origin[k]));
-                checks.volume += (pa[0] * (pb[1] * pc[2] - pb[2] * pc[1])
-                    + pa[1] * (pb[2] * pc[0] - pb[0] * pc[2])
-                    + pa[2] * (pb[0] * pc[1] - pb[1] * pc[0]))
-                    / 6.0;
+                checks.volume += crate::mesh::tet_volume(f.map(|v| w.positions[v as usize]), lattice.origin);
             }
             while let Some(e) = forget.first_entry() {
                 if *e.key() > rank[&t] {
@@ -870,10 +843,9 @@ struct Frozen<'a> {
     spill: &'a Spill,
     cfg: &'a StitchConfig,
     rim: i64,
-    rep_values: FxHashMap<[i64; 3], f32>,
+    rep_values: SparseField,
     rep_cells: CellSet,
     st_edges: FxHashMap<EdgeKey, f64>,
-    repaired: BTreeMap<TileId, Vec<[i64; 3]>>,
 }
 
 /// One tile's share of the mesh: the faces of the cells it owns, with window-local vertices.
@@ -891,8 +863,6 @@ struct Window {
     report: Option<Report>,
     /// Small components removed (counted by the tile owning their lowest cell).
     removed: u64,
-    /// Grown cells the tile owns.
-    cells: u64,
     /// Seconds: window, polygons, components, validation.
     secs: [f64; 4],
 }
@@ -908,10 +878,6 @@ fn mesh_window(fz: &Frozen<'_>, t: TileId, core: &Core) -> Result<Window, Error>
     };
     let (lo, hi) = plan.core(t);
     let (wlo, whi) = (lo.map(|v| v - rim), hi.map(|v| v + rim));
-    let mut cells = core.cells.in_box(lo, hi).len() as u64;
-    if let Some(r) = fz.repaired.get(&t) {
-        cells += r.iter().filter(|c| !core.cells.contains(**c)).count() as u64;
-    }
     let mut w = GrownField::new(lattice, None);
     for c in core.cells.in_box(wlo, whi) {
         w.cells.insert(c);
@@ -923,7 +889,7 @@ fn mesh_window(fz: &Frozen<'_>, t: TileId, core: &Core) -> Result<Window, Error>
         for k in 0..8u8 {
             let p = add(c, corner_offset(k));
             if w.field.get(p).is_none() {
-                let v = core.field.get(p).or_else(|| fz.rep_values.get(&p).copied()).ok_or_else(|| {
+                let v = core.field.get(p).or_else(|| fz.rep_values.get(p)).ok_or_else(|| {
                     MeshError::Occupancy(format!("closure violated: lattice point {p:?} of grown cell {c:?} was never evaluated"))
                 })?;
                 w.field.set(p, v);
@@ -1022,7 +988,7 @@ fn mesh_window(fz: &Frozen<'_>, t: TileId, core: &Core) -> Result<Window, Error>
         }
         _ => None,
     };
-    Ok(Window { tile: t, faces, positions: window.positions, keys: polys.keys, linear: linear_of, colours, report, removed, cells, secs })
+    Ok(Window { tile: t, faces, positions: window.positions, keys: polys.keys, linear: linear_of, colours, report, removed, secs })
 }
 
 /// Linear interpolation of the zero crossing, kept strictly inside the edge.

@@ -14,7 +14,7 @@ use super::plan::{Plan, TileId};
 use super::spill::{Gathered, Spill};
 use crate::error::{Error, MeshError, WriteError};
 use crate::mesh::Occupancy;
-use crate::mesh::grow::{EdgeKey, EdgeVertex, GrowConfig, GrowRules, GrowStats, GrownField, grow_core, refine};
+use crate::mesh::grow::{EdgeKey, EdgeVertex, GrowConfig, GrowRules, GrowStats, GrownField, add, grow_core, refine};
 use crate::mesh::tables::{EDGE_CORNERS, corner_offset, edge_axis};
 
 /// Counters of one tile.
@@ -277,10 +277,6 @@ pub fn run_gathered(
         secs: t0.elapsed().as_secs_f64(),
     };
     Ok(TileResult { id: tile, key: 0, values, margin_values, cells, edges, stats })
-}
-
-fn add(a: [i64; 3], b: [i64; 3]) -> [i64; 3] {
-    [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
 }
 
 const MAGIC: &[u8; 8] = b"PPSTILE3";
