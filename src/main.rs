@@ -2,6 +2,12 @@
 
 use clap::Parser;
 
+// Freed buffers go back to the system instead of staying in per-thread arenas (peak RSS is a
+// hard budget, DESIGN.md §3).
+#[cfg(feature = "jemalloc")]
+#[global_allocator]
+static GLOBAL: tikv_jemallocator::Jemalloc = tikv_jemallocator::Jemalloc;
+
 fn main() -> std::process::ExitCode {
     let cli = match ppsurf_stream::cli::Cli::try_parse() {
         Ok(c) => c,

@@ -135,3 +135,48 @@ fn fused_encoder_matches_burn_on_random_weights_of_every_profile() {
         compare_encoder(&net, &cfg, 1000, name);
     }
 }
+
+#[test]
+fn block_rows_are_the_engines_rows_of_the_kept_points() {
+    let cfg = NetConfig::by_name("tiny").unwrap();
+    let net = PpsurfNet::new(&cfg, &Device::flex());
+    let pts = sphere(1200, 12);
+    let keys: Vec<u64> = (0..pts.len() as u64).map(|i| i.wrapping_mul(0x9e37_79b9_7f4a_7c15)).collect();
+    let e = Engine::new_keyed(&net, &cfg, pts.clone(), &keys, 2, 2, 5);
+    let all = e.projected_rows();
+    // A block keeps its core's rows only; the halo points are context.
+    let keep: Vec<usize> = (0..pts.len()).filter(|i| i % 3 != 1).collect();
+    let rows = Engine::keyed_rows(&net, &cfg, &pts, &keep, &keys, 2, 2, 5);
+    let l = cfg.latent;
+    let want: Vec<f32> = keep.iter().flat_map(|&i| all[i * l..(i + 1) * l].iter().copied()).collect();
+    assert_eq!(rows, want);
+}
+
+#[test]
+fn stored_rows_are_the_latents_projected_by_the_decoders_first_layer() {
+    use ppsurf_stream::model::batch::prepare_encoder;
+    use ppsurf_stream::model::fused_encoder::FusedEncoder;
+    let cfg = NetConfig::by_name("tiny").unwrap();
+    let net = burn::module::Module::valid(&PpsurfNet::new(&cfg, &Device::flex()));
+    // One round of random passes over exactly one subsample: each point's latent is the
+    // encoder's output for it in that pass (same seed, same draw).
+    let pts = sphere(cfg.subsample, 13);
+    let e = Engine::new(&net, &cfg, pts.clone(), 1, 21);
+    let mut rng = Rng(21);
+    let mut pool: Vec<u32> = (0..pts.len() as u32).collect();
+    rng.shuffle(&mut pool);
+    let sub: Vec<[f32; 3]> = pool.iter().map(|&i| pts[i as usize]).collect();
+    let z = FusedEncoder::new(&net, &cfg).forward(&prepare_encoder(sub, &cfg, &mut rng));
+    let l = cfg.latent;
+    let w: Vec<f32> = net.decoder.fc1.weight.val().into_data().try_to_vec::<f32>().unwrap(); // [L + 3, L]
+    let b: Vec<f32> = net.decoder.fc1.bias.as_ref().unwrap().val().into_data().try_to_vec::<f32>().unwrap();
+    let rows = e.projected_rows();
+    let mut worst = 0f32;
+    for (k, &i) in pool.iter().enumerate() {
+        for c in 0..l {
+            let want: f32 = b[c] + (0..l).map(|j| z[k * l + j] * w[j * l + c]).sum::<f32>();
+            worst = worst.max((rows[i as usize * l + c] - want).abs() / (1.0 + want.abs()));
+        }
+    }
+    assert!(worst < 1e-5, "projection differs by {worst}");
+}

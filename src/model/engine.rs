@@ -9,7 +9,7 @@ use burn::module::Module;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
 use super::batch::{Knn, QueryPrep, decoder_neighbours, patches, prepare_encoder, query_inputs};
-use super::fused::FusedNet;
+use super::fused::{Dense, FusedNet};
 use super::fused_encoder::FusedEncoder;
 use super::knn::Rng;
 use super::net::{NetConfig, PpsurfNet};
@@ -62,83 +62,27 @@ impl Engine {
         Engine::encode(model, cfg, points, Passes::Keyed { keys, classes: classes.max(1) }, rounds, seed)
     }
 
+    /// The `W_z·z + b` rows of the points `keep` (indices into `points`) encoded with all of
+    /// `points` in keyed passes (as [`Engine::new_keyed`]), in `keep`'s order, without the
+    /// engine's k-d tree and query kernels: what an encoder block stores of its core.
+    #[allow(clippy::too_many_arguments)]
+    pub fn keyed_rows(
+        model: &PpsurfNet,
+        cfg: &NetConfig,
+        points: &[[f32; 3]],
+        keep: &[usize],
+        keys: &[u64],
+        classes: usize,
+        rounds: usize,
+        seed: u64,
+    ) -> Vec<f32> {
+        encode_rows(&model.valid(), cfg, points, Some(keep), Passes::Keyed { keys, classes: classes.max(1) }, rounds, seed)
+    }
+
     fn encode(model: &PpsurfNet, cfg: &NetConfig, points: Vec<[f32; 3]>, passes: Passes<'_>, rounds: usize, seed: u64) -> Engine {
         let device = Device::flex();
         let model = model.valid().to_device(&device);
-        let n = points.len();
-        let l = cfg.latent;
-        let mut sum = vec![0f32; n * l];
-        let mut count = vec![0u32; n];
-        let mut rng = Rng(seed);
-        // The fused CPU encoder (tests/fused.rs compares it with burn's).
-        let encoder = FusedEncoder::new(&model, cfg);
-        let mut run = |pool: &[u32], rng: &mut Rng, count: &mut [u32]| {
-            // Encoder levels keep the subsample's order at level 0, so row k is pool[k].
-            let sub: Vec<[f32; 3]> = pool.iter().map(|&i| points[i as usize]).collect();
-            let prep = prepare_encoder(sub, cfg, rng);
-            let v = encoder.forward(&prep);
-            let mut seen = rustc_hash::FxHashSet::default();
-            for (k, &i) in pool.iter().enumerate() {
-                // A point drawn twice as padding counts once per pass.
-                if !seen.insert(i) {
-                    continue;
-                }
-                let i = i as usize;
-                for c in 0..l {
-                    sum[i * l + c] += v[k * l + c];
-                }
-                count[i] += 1;
-            }
-        };
-        for r in 0..rounds.max(1) as u32 {
-            match passes {
-                Passes::Random => loop {
-                    let mut pool: Vec<u32> = (0..n as u32).filter(|&i| count[i as usize] == r).collect();
-                    if pool.is_empty() {
-                        break;
-                    }
-                    rng.shuffle(&mut pool);
-                    pool.truncate(cfg.subsample);
-                    while pool.len() < cfg.subsample {
-                        pool.push(rng.below(n) as u32);
-                    }
-                    run(&pool, &mut rng, &mut count);
-                },
-                Passes::Keyed { keys, classes } => {
-                    let salt = super::knn::mix_seed(seed, u64::from(r));
-                    let mut by_class: Vec<Vec<u32>> = vec![Vec::new(); classes];
-                    for (i, &k) in keys.iter().enumerate().take(n) {
-                        by_class[(super::knn::mix_seed(salt, k) % classes as u64) as usize].push(i as u32);
-                    }
-                    for mut pool in by_class {
-                        if pool.is_empty() {
-                            continue;
-                        }
-                        // Small passes are padded with repeats, as training pads small clouds.
-                        let (m, min) = (pool.len(), cfg.subsample / 2);
-                        let mut pad = Rng(super::knn::mix_seed(salt, m as u64));
-                        while pool.len() < min {
-                            pool.push(pool[pad.below(m)]);
-                        }
-                        run(&pool, &mut rng, &mut count);
-                    }
-                }
-            }
-        }
-        for i in 0..n {
-            let c = count[i].max(1) as f32;
-            for v in &mut sum[i * l..(i + 1) * l] {
-                *v /= c;
-            }
-        }
-        let latents = Tensor::<2>::from_data(TensorData::new(sum, [n, l]), &device);
-        let w = model.decoder.fc1.weight.val(); // [L + 3, L]
-        let wz = w.slice([0..l, 0..l]);
-        let mut projected = latents.matmul(wz);
-        if let Some(b) = &model.decoder.fc1.bias {
-            projected = projected + b.val().reshape([1, l]);
-        }
-        let projected = projected.into_data().try_to_vec::<f32>().unwrap_or_default();
+        let projected = encode_rows(&model, cfg, &points, None, passes, rounds, seed);
         let tree = Knn::new(&points);
         let fused = FusedNet::new(&model, cfg);
         Engine { model, cfg: cfg.clone(), points, tree, projected, fused, device, evaluations: 0 }
@@ -227,4 +171,121 @@ impl Engine {
     pub fn is_empty(&self) -> bool {
         self.points.is_empty()
     }
+}
+
+/// Latents of `points` averaged over `rounds` of encoder passes, then projected in place to
+/// `W_z·z + b` (`[rows × L]` row-major), for the points `keep` (all when `None`). Only the kept
+/// rows are accumulated, and the projection runs 64 rows at a time into their own buffer: a
+/// block of a few 100k points with its halo holds one `core × L` buffer, not the three
+/// `all × L` ones that a tensor matmul and its copies took (BENCHMARKS.md, heaptrack).
+#[allow(clippy::too_many_arguments)]
+fn encode_rows(
+    model: &PpsurfNet,
+    cfg: &NetConfig,
+    points: &[[f32; 3]],
+    keep: Option<&[usize]>,
+    passes: Passes<'_>,
+    rounds: usize,
+    seed: u64,
+) -> Vec<f32> {
+    use rayon::prelude::*;
+    let n = points.len();
+    let l = cfg.latent;
+    // Row of each point in the output (u32::MAX: encoded as context only).
+    let slot: Vec<u32> = match keep {
+        None => (0..n as u32).collect(),
+        Some(k) => {
+            let mut s = vec![u32::MAX; n];
+            for (r, &i) in k.iter().enumerate() {
+                s[i] = r as u32;
+            }
+            s
+        }
+    };
+    let rows_out = keep.map_or(n, <[usize]>::len);
+    let mut sum = vec![0f32; rows_out * l];
+    // Passes per point (every point: the random passes draw from the least-encoded ones).
+    let mut count = vec![0u32; n];
+    let mut rng = Rng(seed);
+    // The fused CPU encoder (tests/fused.rs compares it with burn's).
+    let encoder = FusedEncoder::new(model, cfg);
+    let mut run = |pool: &[u32], rng: &mut Rng, count: &mut [u32]| {
+        // Encoder levels keep the subsample's order at level 0, so row k is pool[k].
+        let sub: Vec<[f32; 3]> = pool.iter().map(|&i| points[i as usize]).collect();
+        let prep = prepare_encoder(sub, cfg, rng);
+        let v = encoder.forward(&prep);
+        let mut seen = rustc_hash::FxHashSet::default();
+        for (k, &i) in pool.iter().enumerate() {
+            // A point drawn twice as padding counts once per pass.
+            if !seen.insert(i) {
+                continue;
+            }
+            let i = i as usize;
+            count[i] += 1;
+            let r = slot[i];
+            if r == u32::MAX {
+                continue;
+            }
+            let r = r as usize;
+            for c in 0..l {
+                sum[r * l + c] += v[k * l + c];
+            }
+        }
+    };
+    for r in 0..rounds.max(1) as u32 {
+        match passes {
+            Passes::Random => loop {
+                let mut pool: Vec<u32> = (0..n as u32).filter(|&i| count[i as usize] == r).collect();
+                if pool.is_empty() {
+                    break;
+                }
+                rng.shuffle(&mut pool);
+                pool.truncate(cfg.subsample);
+                while pool.len() < cfg.subsample {
+                    pool.push(rng.below(n) as u32);
+                }
+                run(&pool, &mut rng, &mut count);
+            },
+            Passes::Keyed { keys, classes } => {
+                let salt = super::knn::mix_seed(seed, u64::from(r));
+                let mut by_class: Vec<Vec<u32>> = vec![Vec::new(); classes];
+                for (i, &k) in keys.iter().enumerate().take(n) {
+                    by_class[(super::knn::mix_seed(salt, k) % classes as u64) as usize].push(i as u32);
+                }
+                for mut pool in by_class {
+                    if pool.is_empty() {
+                        continue;
+                    }
+                    // Small passes are padded with repeats, as training pads small clouds.
+                    let (m, min) = (pool.len(), cfg.subsample / 2);
+                    let mut pad = Rng(super::knn::mix_seed(salt, m as u64));
+                    while pool.len() < min {
+                        pool.push(pool[pad.below(m)]);
+                    }
+                    run(&pool, &mut rng, &mut count);
+                }
+            }
+        }
+    }
+    let fc1 = &model.decoder.fc1;
+    let w: Vec<f32> = fc1.weight.val().slice([0..l, 0..l]).into_data().convert::<f32>().try_to_vec::<f32>().unwrap_or_default(); // [L, L] of [L + 3, L]
+    let b =
+        fc1.bias.as_ref().map_or_else(|| vec![0.0; l], |b| b.val().into_data().convert::<f32>().try_to_vec::<f32>().unwrap_or_default());
+    let wz = Dense::new(l, l, w, b);
+    let kept_count: Vec<u32> = match keep {
+        None => count,
+        Some(k) => k.iter().map(|&i| count[i]).collect(),
+    };
+    sum.par_chunks_mut(64 * l).zip(kept_count.par_chunks(64)).for_each_init(Vec::new, |z, (rows, counts)| {
+        z.clear();
+        z.extend_from_slice(rows);
+        for (zi, &c) in z.chunks_exact_mut(l).zip(counts) {
+            let c = c.max(1) as f32;
+            for v in zi {
+                *v /= c;
+            }
+        }
+        wz.forward_rows(z, counts.len(), rows);
+    });
+    sum
 }

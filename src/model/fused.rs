@@ -67,6 +67,12 @@ impl Dense {
         });
     }
 
+    /// `y = x·W + b` for `rows` rows on the calling thread (the kernels [`Dense::forward`]
+    /// runs per 64-row chunk, so a row's result does not depend on which call computed it).
+    pub fn forward_rows(&self, x: &[f32], rows: usize, y: &mut [f32]) {
+        Isa::detect().dense(self, x, rows, false, y);
+    }
+
     /// From a burn `Linear` with an optional batch norm after it (inference statistics).
     pub(crate) fn from_linear(lin: &Linear, bn: Option<&BatchNorm>) -> Dense {
         let [k, n] = lin.weight.val().dims();

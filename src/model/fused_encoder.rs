@@ -154,32 +154,42 @@ impl Conv {
             })
             .collect();
         let (sc1, sh1) = self.in1.affine(&p1, rows);
-        // Pass 2: silu(norm), max over the weighted neighbours, fc2 on cat(a, g).
-        let mut b = vec![0f32; rows * ks];
+        // Pass 2: silu(norm), max over the weighted neighbours, fc2 on cat(a, g). Its output
+        // replaces `a` chunk by chunk (each chunk reads only its own rows), so the conv holds
+        // one `rows × ks` buffer, not two: at a block's pass size these buffers are most of
+        // the tile stage's peak heap (BENCHMARKS.md, heaptrack).
         let p2: Vec<Vec<f64>> = a
             .par_chunks_mut(CHUNK * k * ks)
-            .zip(b.par_chunks_mut(CHUNK * k * ks))
             .zip(w.par_chunks(CHUNK * k))
-            .map(|((ac, bc), wc)| {
+            .map_init(Vec::new, |tmp, (ac, wc)| {
                 let n = wc.len() / k;
+                tmp.clear();
+                tmp.extend_from_slice(ac);
                 let mix = Mix { k, ks, scale: &sc1, shift: &sh1, wa: &self.fc2_a, wg: &self.fc2_g };
-                activate_and_mix(isa, &mix, ac, wc, n, bc);
-                moments(bc, ks)
+                activate_and_mix(isa, &mix, &mut tmp[..], wc, n, ac);
+                moments(ac, ks)
             })
             .collect();
         let (sc2, sh2) = self.in2.affine(&p2, rows);
-        // Pass 3: silu(norm), fc3 on cat(b, g), kernel weights, aggregation of the features.
-        let mut agg = vec![0f32; m * cin * ks];
-        agg.par_chunks_mut(CHUNK * cin * ks).zip(b.par_chunks_mut(CHUNK * k * ks)).zip(w.par_chunks(CHUNK * k)).enumerate().for_each(
-            |(ci, ((gc, bc), wc))| {
+        // Pass 3: silu(norm), fc3 on cat(b, g), kernel weights, aggregation of the features,
+        // then `cv` on each chunk's aggregate (rows are independent in `cv`, and the chunks
+        // start at multiples of 64 rows as `dense_par`'s do, so the result is the same).
+        let cout = self.cv.dims().1;
+        let mut y = vec![0f32; m * cout];
+        y.par_chunks_mut(CHUNK * cout).zip(a.par_chunks_mut(CHUNK * k * ks)).zip(w.par_chunks(CHUNK * k)).enumerate().for_each_init(
+            Vec::new,
+            |agg, (ci, ((yc, bc), wc))| {
                 let m0 = ci * CHUNK;
                 let n = wc.len() / k;
+                agg.clear();
+                agg.resize(n * cin * ks, 0.0);
                 let mix = Mix { k, ks, scale: &sc2, shift: &sh2, wa: &self.fc3_a, wg: &self.fc3_g };
                 let c = Nbhd { src, support: &support[m0..m0 + n], idx: &idx[m0 * k..(m0 + n) * k], k };
-                kernel_and_aggregate(isa, &mix, &c, bc, wc, x, cin, gc);
+                kernel_and_aggregate(isa, &mix, &c, bc, wc, x, cin, agg);
+                isa.dense(&self.cv, agg, n, false, yc);
             },
         );
-        dense_par(isa, &self.cv, &agg, m)
+        y
     }
 }
 

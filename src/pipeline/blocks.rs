@@ -97,6 +97,20 @@ pub struct BlockStore {
     dir: PathBuf,
     slots: Mutex<Slots>,
     capacity_bytes: u64,
+    stats: Mutex<BlockStats>,
+}
+
+/// What the block store did (the run summary's `blocks`).
+#[derive(Debug, Clone, Copy, Default, serde::Serialize)]
+pub struct BlockStats {
+    /// Blocks encoded (and written).
+    pub encoded: u64,
+    /// Blocks read from their files (not in memory).
+    pub read: u64,
+    /// Thread-seconds spent reading them.
+    pub read_secs: f64,
+    /// Thread-seconds spent encoding.
+    pub encode_secs: f64,
 }
 
 /// The cache: slots by block, their order of first use, the bytes of those that are ready.
@@ -113,7 +127,12 @@ impl BlockStore {
     /// blocks in memory (at least the one just used). Blocks are dropped oldest first and read
     /// back from their files when asked for again.
     pub fn new(spill: Spill, dir: PathBuf, capacity_bytes: u64) -> BlockStore {
-        BlockStore { spill, dir, slots: Mutex::new(Slots::default()), capacity_bytes }
+        BlockStore { spill, dir, slots: Mutex::new(Slots::default()), capacity_bytes, stats: Mutex::default() }
+    }
+
+    /// Counters so far.
+    pub fn stats(&self) -> BlockStats {
+        *self.stats.lock().unwrap_or_else(|e| e.into_inner())
     }
 
     /// Bytes of blocks held in memory now.
@@ -136,8 +155,16 @@ impl BlockStore {
     ) -> Result<Arc<BlockRows>, Error> {
         let slot = {
             let mut g = self.slots.lock().unwrap_or_else(|e| e.into_inner());
-            match g.map.get(&b) {
-                Some(s) => s.clone(),
+            match g.map.get(&b).cloned() {
+                Some(s) => {
+                    // Least recently used first out: a block every tile of a neighbourhood
+                    // uses stays while they run.
+                    if let Some(i) = g.order.iter().position(|&o| o == b) {
+                        g.order.remove(i);
+                        g.order.push_back(b);
+                    }
+                    s
+                }
                 None => {
                     let s: Slot = Arc::default();
                     g.map.insert(b, s.clone());
@@ -148,11 +175,18 @@ impl BlockStore {
         };
         let r = slot.get_or_init(|| {
             let path = self.path(b, content());
+            let t = std::time::Instant::now();
             if let Some(rows) = read(&path) {
+                let mut st = self.stats.lock().unwrap_or_else(|e| e.into_inner());
+                st.read += 1;
+                st.read_secs += t.elapsed().as_secs_f64();
                 return Ok(Arc::new(rows));
             }
             let rows = compute().map_err(|e| e.to_string())?;
             write(&self.dir, &path, &rows).map_err(|e| e.to_string())?;
+            let mut st = self.stats.lock().unwrap_or_else(|e| e.into_inner());
+            st.encoded += 1;
+            st.encode_secs += t.elapsed().as_secs_f64();
             Ok(Arc::new(rows))
         });
         if let Ok(rows) = r {
@@ -235,6 +269,30 @@ mod tests {
         // Block 0 was dropped from memory; it comes back from its file, not from a new encode.
         assert_eq!(block(0).row([0.0; 3]).unwrap()[0], 0.0);
         assert_eq!(computed.get(), 10);
+        let st = store.stats();
+        assert_eq!((st.encoded, st.read), (10, 1));
+    }
+
+    #[test]
+    fn a_block_in_use_stays_while_older_ones_go() {
+        let dir = tempfile::tempdir().unwrap();
+        let spill_path = dir.path().join("s.spill");
+        let mut w = crate::pipeline::spill::SpillWriter::create(&spill_path, 1.0, 1 << 16, false).unwrap();
+        w.push(&[[0.5, 0.5, 0.5]], &[]).unwrap();
+        let spill = w.finish().unwrap();
+        let one = BlockRows::new(&[[0.0; 3]], vec![0.0; 250], 250).bytes();
+        let store = BlockStore::new(spill, dir.path().join("blocks"), 3 * one);
+        let block = |i: i64| {
+            store.get([i, 0, 0], || 7, || Ok(BlockRows::new(&[[i as f64; 3]], vec![i as f32; 250], 250))).unwrap();
+        };
+        // Block 0 is used between every new block (as the blocks around a strip are): least
+        // recently used goes first, so it is never dropped and never read back.
+        for i in 1..10 {
+            block(0);
+            block(i);
+        }
+        let st = store.stats();
+        assert_eq!((st.encoded, st.read), (10, 0), "{st:?}");
     }
 
     #[test]

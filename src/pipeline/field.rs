@@ -36,6 +36,11 @@ pub trait TileField: Sync {
     fn context_box(&self, _plan: &Plan, lo: [f64; 3], hi: [f64; 3]) -> ([f64; 3], [f64; 3]) {
         (lo, hi)
     }
+    /// What the encoder-block store of the last [`TileField::attach`] did (fields without
+    /// blocks: `None`).
+    fn block_stats(&self) -> Option<super::blocks::BlockStats> {
+        None
+    }
     /// Rough CPU-core seconds per input point (core points of a tile, halo work included), for
     /// `--dry-run` estimates.
     fn core_secs_per_point(&self) -> f64 {
@@ -237,12 +242,9 @@ impl Learned {
         let pts: Vec<[f32; 3]> = used.iter().map(|p| to_model(*p, centre, plan.model_unit)).collect();
         let keys: Vec<u64> = used.iter().map(|p| point_key(*p)).collect();
         let seed = crate::model::knn::mix_seed(self.seed, tile_hash(b));
-        let e = Engine::new_keyed(&self.model, &self.net, pts, &keys, self.classes(), self.tta_rounds, seed);
-        let all = e.projected_rows();
-        let l = self.net.latent;
-        let rows: Vec<f32> = own.iter().flat_map(|&i| all[i * l..(i + 1) * l].iter().copied()).collect();
+        let rows = Engine::keyed_rows(&self.model, &self.net, &pts, &own, &keys, self.classes(), self.tta_rounds, seed);
         let positions: Vec<[f64; 3]> = own.iter().map(|&i| used[i]).collect();
-        Ok(super::blocks::BlockRows::new(&positions, rows, l))
+        Ok(super::blocks::BlockRows::new(&positions, rows, self.net.latent))
     }
 
     /// The network's largest neighbourhood (points).
@@ -371,6 +373,10 @@ impl TileField for Learned {
         let store = super::blocks::BlockStore::new(spill, dir.join(sub), cache_bytes);
         *self.store.lock().unwrap_or_else(|e| e.into_inner()) = Some(std::sync::Arc::new(store));
         Ok(())
+    }
+
+    fn block_stats(&self) -> Option<super::blocks::BlockStats> {
+        self.block_store().map(|s| s.stats())
     }
 
     fn core_secs_per_point(&self) -> f64 {

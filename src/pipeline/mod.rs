@@ -108,6 +108,11 @@ pub struct RunSummary {
     pub tile_totals: TileStats,
     /// Stitch counters.
     pub stitch: StitchStats,
+    /// Encoder blocks of the tile stage (encoded, read back from their files); `None` for
+    /// fields without blocks or when no tile ran.
+    pub blocks_tiles: Option<blocks::BlockStats>,
+    /// Encoder blocks read by the stitch's owner reloads.
+    pub blocks_stitch: Option<blocks::BlockStats>,
     /// Per-stage metrics.
     pub stages: Vec<StageMetrics>,
     /// Output vertices.
@@ -443,11 +448,13 @@ fn split_tiles(plan: &mut Plan, spill: &Spill, cfg: &Config, workers: usize) -> 
     Ok(plan.splits.len())
 }
 
-/// Bytes of encoder blocks kept in memory between tiles: an eighth of the budget (256 MiB of
-/// the default 2 GiB). On the 10M block, 64 blocks kept regardless of size took the tile
-/// stage's peak to 2,597 MB; this bound brought it to 1,378 MB (BENCHMARKS.md).
+/// Bytes of encoder blocks kept in memory between tiles: a sixteenth of the budget (128 MiB
+/// of the default 2 GiB, about ten blocks of the 1M block's). Tiles run in strip order, so the
+/// blocks in use at once are the few around the strip, and the cache need not hold more: a
+/// larger one only fills up on larger scans, and the peak then grows with the scan (on the
+/// 10M block, 64 blocks kept regardless of size took the tile stage to 2,597 MB, BENCHMARKS.md).
 fn block_cache_bytes(cfg: &Config) -> u64 {
-    cfg.pipeline.memory_budget_bytes / 8
+    cfg.pipeline.memory_budget_bytes / 16
 }
 
 /// Estimated peak bytes of the tile stage: `workers` tiles running, two queued, the spill
@@ -771,7 +778,7 @@ pub fn stitch_dir(dir: &Path, field: &dyn TileField, ov: StitchOverrides, progre
     let spill = Spill::open(&spill_path(dir), &spill_index_path(dir))
         .ok_or_else(|| ReadError::BadData { path: spill_path(dir), what: "the spill is missing or incomplete; rerun `plan`".into() })?;
     let cfg = m.config.clone();
-    in_pool(&cfg, |_| stitch_in(&mut m, &spill, field, dir, Vec::new(), None, true, progress, t0))
+    in_pool(&cfg, |_| stitch_in(&mut m, &spill, field, dir, (Vec::new(), None), None, true, progress, t0))
 }
 
 fn apply_overrides(cfg: &mut Config, ov: StitchOverrides) {
@@ -792,31 +799,36 @@ pub fn run(ri: &RunInputs<'_>, cfg: &Config) -> Result<RunSummary, Error> {
         let mut stages = Vec::new();
         let Planned { mut manifest, spill, spill_reused } = plan_in(ri, cfg, &dir, &mut stages)?;
         check_budget(&manifest.plan, cfg, threads)?;
-        let todo: Vec<usize> = manifest.unfinished();
+        let mut todo: Vec<usize> = manifest.unfinished();
         let reused = manifest.tiles.len() - todo.len();
+        // The stitch's strip order: neighbours run close together and share encoder blocks.
+        todo.sort_by_key(|&i| stitch::strip_key(&manifest.plan, manifest.tiles[i].id));
         let (tile_m, infer_m) = run_tiles(&manifest, &spill, ri.field, &todo, &dir, threads, ri.progress)?;
+        let blocks_tiles = if todo.is_empty() { None } else { ri.field.block_stats() };
         push_stage(&mut stages, tile_m);
         push_stage(&mut stages, infer_m);
         crate::signal::check()?;
-        let mut s = stitch_in(&mut manifest, &spill, ri.field, &dir, stages, Some(reused), spill_reused, ri.progress, t0)?;
+        let mut s = stitch_in(&mut manifest, &spill, ri.field, &dir, (stages, blocks_tiles), Some(reused), spill_reused, ri.progress, t0)?;
         s.spill_reused = spill_reused;
         Ok(s)
     })
 }
 
-/// Stitch, validate, write, summary. The caller holds the lock.
+/// Stitch, validate, write, summary. The caller holds the lock. `earlier`: the stages run
+/// before and the tile stage's block counters.
 #[allow(clippy::too_many_arguments)]
 fn stitch_in(
     m: &mut Manifest,
     spill: &Spill,
     field: &dyn TileField,
     dir: &Path,
-    mut stages: Vec<StageMetrics>,
+    earlier: (Vec<StageMetrics>, Option<blocks::BlockStats>),
     reused: Option<usize>,
     spill_reused: bool,
     progress: &Progress,
     t0: Instant,
 ) -> Result<RunSummary, Error> {
+    let (mut stages, blocks_tiles) = earlier;
     refresh_states(m, dir);
     m.save(dir)?;
     let cfg = m.config.clone();
@@ -867,12 +879,13 @@ fn stitch_in(
     let grow = GrowConfig { max_evaluations: u64::MAX, ..grow_config(&cfg) };
     // All-zero colour fields (LAS formats with RGB that nobody filled) are no colour.
     let colors = (spill.has_rgb && spill.rgb_max > 0 && cfg.output.vertex_colors).then_some(spill.rgb_max);
-    // The stitch's caches: decoded tile files and tile cores, an eighth of the budget.
+    // The stitch's caches: decoded tile files and tile cores, a sixteenth of the budget (as
+    // the block cache: what the strip in hand uses, not what a large scan could fill).
     let scfg = StitchConfig {
         grow,
         max_repair_waves: cfg.pipeline.max_repair_waves,
         cached_tiles,
-        cache_bytes: cfg.pipeline.memory_budget_bytes / 8,
+        cache_bytes: cfg.pipeline.memory_budget_bytes / 16,
         failed: failed_ids,
         colors,
     };
@@ -922,6 +935,8 @@ fn stitch_in(
         spill_reused,
         tile_totals: totals,
         stitch: sstats,
+        blocks_tiles,
+        blocks_stitch: field.block_stats(),
         stages,
         vertices: report.vertices as u64,
         faces: report.faces as u64,

@@ -831,10 +831,15 @@ pub fn stitch(
 /// few strip widths (4 × 3 × the tiles along z), whatever the scan's extent; in plain id order
 /// they would be two whole columns of the tile grid, which grow with the scan.
 fn strip_order(plan: &Plan, tiles: impl Iterator<Item = TileId>) -> Vec<TileId> {
-    let width = 2 * plan.split_scale;
     let mut v: Vec<TileId> = tiles.collect();
-    v.sort_unstable_by_key(|t| (t[0].div_euclid(width), t[1], t[0], t[2]));
+    v.sort_unstable_by_key(|&t| strip_key(plan, t));
     v
+}
+
+/// The sort key of [`strip_order`] (the tile stage runs its tiles in this order too, so that
+/// consecutive tiles share their encoder blocks).
+pub(crate) fn strip_key(plan: &Plan, t: TileId) -> (i64, i64, i64, i64) {
+    (t[0].div_euclid(2 * plan.split_scale), t[1], t[0], t[2])
 }
 
 /// What the meshing reads besides a tile's core: the stitch's own additions, frozen.
