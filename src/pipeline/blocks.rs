@@ -109,11 +109,12 @@ pub struct BlockStats {
     pub read: u64,
     /// Thread-seconds spent reading them.
     pub read_secs: f64,
-    /// Thread-seconds spent encoding.
+    /// Thread-seconds spent on the blocks encoded (gathering their points, the encoder,
+    /// writing the file).
     pub encode_secs: f64,
 }
 
-/// The cache: slots by block, their order of first use, the bytes of those that are ready.
+/// The cache: slots by block, their order of last use, the bytes of those that are ready.
 #[derive(Default)]
 struct Slots {
     map: FxHashMap<BlockId, Slot>,
@@ -124,8 +125,8 @@ struct Slots {
 
 impl BlockStore {
     /// The store under `dir` (created on first write), keeping up to `capacity_bytes` of
-    /// blocks in memory (at least the one just used). Blocks are dropped oldest first and read
-    /// back from their files when asked for again.
+    /// blocks in memory (at least the one just used). The least recently used blocks are dropped
+    /// first and read back from their files when asked for again.
     pub fn new(spill: Spill, dir: PathBuf, capacity_bytes: u64) -> BlockStore {
         BlockStore { spill, dir, slots: Mutex::new(Slots::default()), capacity_bytes, stats: Mutex::default() }
     }
@@ -237,15 +238,17 @@ fn write(dir: &Path, path: &Path, rows: &BlockRows) -> Result<(), Error> {
 mod tests {
     use super::*;
 
+    /// A spill of one point under `dir` (the store needs one; these blocks do not read it).
+    fn one_point_spill(dir: &Path) -> Spill {
+        let mut w = crate::pipeline::spill::SpillWriter::create(&dir.join("s.spill"), 1.0, 1 << 16, false).unwrap();
+        w.push(&[[0.5, 0.5, 0.5]], &[]).unwrap();
+        w.finish().unwrap()
+    }
+
     #[test]
     fn the_cache_stays_within_its_bytes_and_reads_dropped_blocks_back() {
         let dir = tempfile::tempdir().unwrap();
-        let spill_path = dir.path().join("s.spill");
-        let idx_path = dir.path().join("s.idx");
-        let mut w = crate::pipeline::spill::SpillWriter::create(&spill_path, 1.0, 1 << 16, false).unwrap();
-        w.push(&[[0.5, 0.5, 0.5]], &[]).unwrap();
-        let spill = w.finish().unwrap();
-        spill.save_index(&idx_path).unwrap();
+        let spill = one_point_spill(dir.path());
         let one = BlockRows::new(&[[0.0; 3]], vec![0.0; 250], 250).bytes();
         let store = BlockStore::new(spill, dir.path().join("blocks"), 3 * one);
         let computed = std::cell::Cell::new(0);
@@ -276,10 +279,7 @@ mod tests {
     #[test]
     fn a_block_in_use_stays_while_older_ones_go() {
         let dir = tempfile::tempdir().unwrap();
-        let spill_path = dir.path().join("s.spill");
-        let mut w = crate::pipeline::spill::SpillWriter::create(&spill_path, 1.0, 1 << 16, false).unwrap();
-        w.push(&[[0.5, 0.5, 0.5]], &[]).unwrap();
-        let spill = w.finish().unwrap();
+        let spill = one_point_spill(dir.path());
         let one = BlockRows::new(&[[0.0; 3]], vec![0.0; 250], 250).bytes();
         let store = BlockStore::new(spill, dir.path().join("blocks"), 3 * one);
         let block = |i: i64| {
