@@ -50,36 +50,71 @@ impl BlockRows {
         Some(&self.rows[i * self.width..(i + 1) * self.width])
     }
 
-    fn to_bytes(&self) -> Vec<u8> {
+    /// Writes the rows: `n`, `width` (u64), `n` position-bit triples, `n × width` f32, all
+    /// little-endian, streamed (no copy of the block in memory).
+    fn write_to(&self, w: &mut impl std::io::Write) -> std::io::Result<()> {
         let mut pts: Vec<(&[u64; 3], &u32)> = self.index.iter().collect();
         pts.sort_unstable_by_key(|e| *e.1);
-        let mut out = Vec::with_capacity(16 + pts.len() * (24 + 4 * self.width));
-        out.extend_from_slice(&(pts.len() as u64).to_le_bytes());
-        out.extend_from_slice(&(self.width as u64).to_le_bytes());
+        w.write_all(&(pts.len() as u64).to_le_bytes())?;
+        w.write_all(&(self.width as u64).to_le_bytes())?;
+        let mut buf = Vec::with_capacity(1 << 16);
         for (b, _) in &pts {
             for v in b.iter() {
-                out.extend_from_slice(&v.to_le_bytes());
+                buf.extend_from_slice(&v.to_le_bytes());
+            }
+            if buf.len() >= 1 << 16 {
+                w.write_all(&buf)?;
+                buf.clear();
             }
         }
         for v in &self.rows {
-            out.extend_from_slice(&v.to_le_bytes());
+            buf.extend_from_slice(&v.to_le_bytes());
+            if buf.len() >= 1 << 16 {
+                w.write_all(&buf)?;
+                buf.clear();
+            }
         }
-        out
+        w.write_all(&buf)
     }
 
-    fn from_bytes(b: &[u8]) -> Option<BlockRows> {
-        let u = |i: usize| -> Option<u64> { Some(u64::from_le_bytes(b.get(i..i + 8)?.try_into().ok()?)) };
-        let (n, width) = (u(0)? as usize, u(8)? as usize);
-        let rows_at = 16 + n * 24;
-        if b.len() != rows_at + n * width * 4 {
+    /// Reads what [`BlockRows::write_to`] wrote, streamed (the rows are decoded straight into
+    /// their own vector: a block read costs the block, not twice it). `None` if the data is
+    /// short, long or inconsistent.
+    fn read_from(r: &mut impl std::io::Read) -> Option<BlockRows> {
+        let mut u = [0u8; 8];
+        let mut next = |r: &mut dyn std::io::Read| -> Option<u64> {
+            r.read_exact(&mut u).ok()?;
+            Some(u64::from_le_bytes(u))
+        };
+        let (n, width) = (next(r)? as usize, next(r)? as usize);
+        // A corrupt header must not allocate without bound: the rows must then be there.
+        if n.checked_mul(width.max(1))? > 1 << 34 {
             return None;
         }
         let mut index = FxHashMap::default();
-        for i in 0..n {
-            let o = 16 + i * 24;
-            index.insert([u(o)?, u(o + 8)?, u(o + 16)?], i as u32);
+        index.reserve(n);
+        let mut buf = vec![0u8; 24 * 2730];
+        let mut i = 0;
+        while i < n {
+            let m = (n - i).min(2730);
+            r.read_exact(&mut buf[..24 * m]).ok()?;
+            for (k, c) in buf[..24 * m].chunks_exact(24).enumerate() {
+                let w = |o: usize| u64::from_le_bytes(c[o..o + 8].try_into().expect("8 bytes"));
+                index.insert([w(0), w(8), w(16)], (i + k) as u32);
+            }
+            i += m;
         }
-        let rows = b[rows_at..].chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes"))).collect();
+        let total = n * width;
+        let mut rows = Vec::with_capacity(total);
+        while rows.len() < total {
+            let m = (total - rows.len()).min(buf.len() / 4);
+            r.read_exact(&mut buf[..4 * m]).ok()?;
+            rows.extend(buf[..4 * m].chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes"))));
+        }
+        // Nothing may follow.
+        if r.read(&mut u).ok()? != 0 {
+            return None;
+        }
         Some(BlockRows { index, rows, width })
     }
 }
@@ -98,6 +133,10 @@ pub struct BlockStore {
     slots: Mutex<Slots>,
     capacity_bytes: u64,
     stats: Mutex<BlockStats>,
+    /// Held while a block is encoded: one encode at a time. An encode is parallel inside (its
+    /// convolutions use every core), and its buffers are the largest of the tile stage
+    /// (hundreds of MB for an interior block), so two at once doubled the peak for no speed.
+    encoding: Mutex<()>,
 }
 
 /// What the block store did (the run summary's `blocks`).
@@ -109,8 +148,8 @@ pub struct BlockStats {
     pub read: u64,
     /// Thread-seconds spent reading them.
     pub read_secs: f64,
-    /// Thread-seconds spent on the blocks encoded (gathering their points, the encoder,
-    /// writing the file).
+    /// Seconds spent on the blocks encoded (gathering their points, the encoder, writing the
+    /// file; not the wait for the encoder, which takes one block at a time).
     pub encode_secs: f64,
 }
 
@@ -121,14 +160,18 @@ struct Slots {
     order: VecDeque<BlockId>,
     ready: FxHashMap<BlockId, u64>,
     bytes: u64,
+    /// The largest block seen: room for one more is made before a block is read or encoded.
+    largest: u64,
 }
 
 impl BlockStore {
     /// The store under `dir` (created on first write), keeping up to `capacity_bytes` of
-    /// blocks in memory (at least the one just used). The least recently used blocks are dropped
-    /// first and read back from their files when asked for again.
+    /// blocks in memory (at least the one just used), the block being read or encoded included:
+    /// room for one block as large as the largest seen is made before it comes in. The least
+    /// recently used blocks are dropped first and read back from their files when asked for
+    /// again.
     pub fn new(spill: Spill, dir: PathBuf, capacity_bytes: u64) -> BlockStore {
-        BlockStore { spill, dir, slots: Mutex::new(Slots::default()), capacity_bytes, stats: Mutex::default() }
+        BlockStore { spill, dir, slots: Mutex::new(Slots::default()), capacity_bytes, stats: Mutex::default(), encoding: Mutex::new(()) }
     }
 
     /// Counters so far.
@@ -175,6 +218,7 @@ impl BlockStore {
             }
         };
         let r = slot.get_or_init(|| {
+            self.evict(b, self.capacity_bytes.saturating_sub(self.largest()));
             let path = self.path(b, content());
             let t = std::time::Instant::now();
             if let Some(rows) = read(&path) {
@@ -183,11 +227,16 @@ impl BlockStore {
                 st.read_secs += t.elapsed().as_secs_f64();
                 return Ok(Arc::new(rows));
             }
-            let rows = compute().map_err(|e| e.to_string())?;
+            let (rows, secs) = {
+                let _one_at_a_time = self.encoding.lock().unwrap_or_else(|e| e.into_inner());
+                let t = std::time::Instant::now();
+                (compute().map_err(|e| e.to_string())?, t.elapsed().as_secs_f64())
+            };
+            let t = std::time::Instant::now();
             write(&self.dir, &path, &rows).map_err(|e| e.to_string())?;
             let mut st = self.stats.lock().unwrap_or_else(|e| e.into_inner());
             st.encoded += 1;
-            st.encode_secs += t.elapsed().as_secs_f64();
+            st.encode_secs += secs + t.elapsed().as_secs_f64();
             Ok(Arc::new(rows))
         });
         if let Ok(rows) = r {
@@ -206,8 +255,21 @@ impl BlockStore {
         }
         g.ready.insert(b, bytes);
         g.bytes += bytes;
+        g.largest = g.largest.max(bytes);
+        drop(g);
+        self.evict(b, self.capacity_bytes);
+    }
+
+    fn largest(&self) -> u64 {
+        self.slots.lock().unwrap_or_else(|e| e.into_inner()).largest
+    }
+
+    /// Drops the least recently used ready blocks other than `b` until at most `bytes` are
+    /// held.
+    fn evict(&self, b: BlockId, bytes: u64) {
+        let mut g = self.slots.lock().unwrap_or_else(|e| e.into_inner());
         let mut i = 0;
-        while g.bytes > self.capacity_bytes && i < g.order.len() {
+        while g.bytes > bytes && i < g.order.len() {
             let old = g.order[i];
             match g.ready.get(&old).copied() {
                 Some(n) if old != b => {
@@ -223,15 +285,28 @@ impl BlockStore {
 }
 
 fn read(path: &Path) -> Option<BlockRows> {
-    let raw = zstd::decode_all(&std::fs::read(path).ok()?[..]).ok()?;
-    BlockRows::from_bytes(&raw)
+    let f = std::fs::File::open(path).ok()?;
+    let mut d = zstd::Decoder::new(f).ok()?;
+    BlockRows::read_from(&mut d)
 }
 
+/// Writes a block file atomically (a temporary name, then renamed), compressing as it goes.
 fn write(dir: &Path, path: &Path, rows: &BlockRows) -> Result<(), Error> {
     std::fs::create_dir_all(dir).map_err(|e| WriteError::Create { path: dir.to_path_buf(), source: e })?;
-    let packed = zstd::bulk::compress(&rows.to_bytes(), 1).map_err(|e| WriteError::Io { path: path.to_path_buf(), source: e })?;
-    crate::io::atomic_write(path, &packed)?;
-    Ok(())
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let tmp = path.with_file_name(format!(".{name}.{}.tmp", std::process::id()));
+    let r = (|| -> std::io::Result<()> {
+        let f = std::fs::File::create(&tmp)?;
+        let mut z = zstd::Encoder::new(std::io::BufWriter::new(f), 1)?;
+        rows.write_to(&mut z)?;
+        let f = z.finish()?.into_inner().map_err(|e| e.into_error())?;
+        f.sync_all()?;
+        std::fs::rename(&tmp, path)
+    })();
+    r.map_err(|source| {
+        let _ = std::fs::remove_file(&tmp);
+        WriteError::Io { path: path.to_path_buf(), source }.into()
+    })
 }
 
 #[cfg(test)]
@@ -299,11 +374,26 @@ mod tests {
     fn rows_round_trip_through_bytes() {
         let pts = [[1.5, -2.0, 3.25], [1e6 + 0.1, 5e6, -7.0]];
         let r = BlockRows::new(&pts, vec![1.0, 2.0, 3.0, 4.0], 2);
-        let back = BlockRows::from_bytes(&r.to_bytes()).unwrap();
+        let mut bytes = Vec::new();
+        r.write_to(&mut bytes).unwrap();
+        let back = BlockRows::read_from(&mut &bytes[..]).unwrap();
         assert_eq!(back.row(pts[0]), Some(&[1.0f32, 2.0][..]));
         assert_eq!(back.row(pts[1]), Some(&[3.0f32, 4.0][..]));
         // Bit-exact keys: a nearby position is a different point.
         assert_eq!(back.row([1.5, -2.0, 3.2500000001]), None);
-        assert!(BlockRows::from_bytes(&r.to_bytes()[..20]).is_none());
+        assert!(BlockRows::read_from(&mut &bytes[..20]).is_none());
+        assert!(BlockRows::read_from(&mut &bytes[..bytes.len() - 1]).is_none());
+        let mut long = bytes.clone();
+        long.push(0);
+        assert!(BlockRows::read_from(&mut &long[..]).is_none());
+        // A block of many points crosses the read buffer's chunks.
+        let many: Vec<[f64; 3]> = (0..10_000).map(|i| [i as f64, 0.5, -1.0]).collect();
+        let vals: Vec<f32> = (0..30_000).map(|i| i as f32 * 0.25).collect();
+        let big = BlockRows::new(&many, vals, 3);
+        let mut bytes = Vec::new();
+        big.write_to(&mut bytes).unwrap();
+        let back = BlockRows::read_from(&mut &bytes[..]).unwrap();
+        assert_eq!(back.row(many[9_999]), Some(&[29_997.0 * 0.25, 29_998.0 * 0.25, 29_999.0 * 0.25][..]));
+        assert_eq!(back.rows, big.rows);
     }
 }

@@ -298,25 +298,52 @@ impl TileField for Learned {
             // Each point takes its row from the block that owns it; a point the block thinned
             // differently (one at the very edge of this tile's gather box, whose thinning cell
             // the tile saw only in part) is left out.
-            let mut blocks: rustc_hash::FxHashMap<super::blocks::BlockId, std::sync::Arc<super::blocks::BlockRows>> = Default::default();
-            let (mut pts, mut rows) = (Vec::with_capacity(points.len()), Vec::with_capacity(points.len() * self.net.latent));
-            for p in points {
-                let b = self.block_of(plan, *p);
-                let block = match blocks.entry(b) {
-                    std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
-                    std::collections::hash_map::Entry::Vacant(e) => {
-                        // The file name carries the content of the points the block reads, so a
-                        // changed input is encoded again.
-                        let (glo, ghi) = self.block_gather_box(plan, b);
-                        let r = store.get(b, || store.spill.content_key(glo, ghi), || self.encode_block(plan, &store.spill, b))?;
-                        e.insert(r)
-                    }
-                };
-                if let Some(r) = block.row(*p) {
-                    pts.push(to_model(*p, centre, unit));
-                    rows.extend_from_slice(r);
+            //
+            // One block is held at a time (blocks are tens of MB; a tile's gather box meets up
+            // to eight of them, and holding them all at once set the stitch's peak): the rows
+            // are filled block by block into the points' own order, then the points no block
+            // encoded are squeezed out.
+            let width = self.net.latent;
+            let ids: Vec<super::blocks::BlockId> = points.iter().map(|p| self.block_of(plan, *p)).collect();
+            let mut order: Vec<super::blocks::BlockId> = Vec::new();
+            let mut seen: rustc_hash::FxHashSet<super::blocks::BlockId> = Default::default();
+            for &b in &ids {
+                if seen.insert(b) {
+                    order.push(b);
                 }
             }
+            let mut rows = vec![0f32; points.len() * width];
+            let mut found = vec![false; points.len()];
+            for b in order {
+                // The file name carries the content of the points the block reads, so a changed
+                // input is encoded again.
+                let (glo, ghi) = self.block_gather_box(plan, b);
+                let block = store.get(b, || store.spill.content_key(glo, ghi), || self.encode_block(plan, &store.spill, b))?;
+                for (i, p) in points.iter().enumerate() {
+                    if ids[i] == b
+                        && let Some(r) = block.row(*p)
+                    {
+                        if r.len() != width {
+                            return Err(MeshError::Occupancy(format!(
+                                "encoder block {b:?} has rows of {} values, the network takes {width}",
+                                r.len()
+                            ))
+                            .into());
+                        }
+                        rows[i * width..(i + 1) * width].copy_from_slice(r);
+                        found[i] = true;
+                    }
+                }
+            }
+            let mut pts = Vec::with_capacity(points.len());
+            for (i, p) in points.iter().enumerate() {
+                if found[i] {
+                    let j = pts.len();
+                    rows.copy_within(i * width..(i + 1) * width, j * width);
+                    pts.push(to_model(*p, centre, unit));
+                }
+            }
+            rows.truncate(pts.len() * width);
             let engine = Engine::from_projected(&self.model, &self.net, pts, rows)
                 .ok_or_else(|| MeshError::Occupancy("encoder block rows do not fit the network".into()))?;
             return Ok(Box::new(LearnedField { engine, centre, unit, batch: self.batch, buf: Vec::new() }));

@@ -112,6 +112,11 @@ struct Owners<'a> {
 }
 
 impl<'a> Owners<'a> {
+    /// Whether `t` is loaded now.
+    fn holds(&self, t: TileId) -> bool {
+        self.cache.iter().any(|(id, _)| *id == t)
+    }
+
     fn get(&mut self, t: TileId) -> Result<&mut LoadedTile<'a>, Error> {
         if let Some(i) = self.cache.iter().position(|(id, _)| *id == t) {
             let e = self.cache.remove(i);
@@ -216,19 +221,30 @@ impl Core {
 /// faces, and all its margin values (they lie outside its core).
 fn shell_of(r: &TileResult, core: ([i64; 3], [i64; 3]), width: i64) -> TileResult {
     let deep = |p: &[i64; 3]| (0..3).all(|a| p[a] >= core.0[a] + width && p[a] <= core.1[a] - width);
+    // Exact capacities: a filtered `collect` keeps up to twice the length, and the cache
+    // counts what is held.
+    fn kept<T: Copy>(v: &[T], keep: impl Fn(&T) -> bool) -> Vec<T> {
+        let mut out: Vec<T> = v.iter().copied().filter(|e| keep(e)).collect();
+        out.shrink_to_fit();
+        out
+    }
     TileResult {
         id: r.id,
         key: r.key,
-        values: r.values.iter().copied().filter(|e| !deep(&e.0)).collect(),
+        values: kept(&r.values, |e| !deep(&e.0)),
         margin_values: r.margin_values.clone(),
-        cells: r.cells.iter().copied().filter(|c| !deep(c)).collect(),
-        edges: r.edges.iter().copied().filter(|e| !deep(&e.0.0)).collect(),
+        cells: kept(&r.cells, |c| !deep(c)),
+        edges: kept(&r.edges, |e| !deep(&e.0.0)),
         stats: r.stats.clone(),
     }
 }
 
+/// Heap bytes of a result (its vectors' capacities).
 fn result_bytes(r: &TileResult) -> u64 {
-    ((r.values.len() + r.margin_values.len()) * 16 + r.cells.len() * 24 + r.edges.len() * 40) as u64
+    fn heap<T>(v: &Vec<T>) -> usize {
+        v.capacity() * std::mem::size_of::<T>()
+    }
+    (heap(&r.values) + heap(&r.margin_values) + heap(&r.cells) + heap(&r.edges)) as u64
 }
 
 /// The range of a sorted slice whose keys lie in the inclusive box (by x, then filtered).
@@ -470,6 +486,11 @@ impl Repairs<'_, '_> {
             );
             let lattice = self.plan.lattice;
             let mut vals = Vec::new();
+            // Owners still loaded from the last wave first: the waves of one repair visit the
+            // same owners again and again, and in a fixed order a cache smaller than the wave
+            // would reload every one of them each wave.
+            let mut by_owner: Vec<(TileId, Vec<usize>)> = by_owner.into_iter().collect();
+            by_owner.sort_by_key(|(t, _)| !self.owners.holds(*t));
             for (t, idx) in by_owner {
                 let world: Vec<[f64; 3]> = idx.iter().map(|&i| lattice.world(pts[i])).collect();
                 let lt = self.owners.get(t).map_err(|e| MeshError::Occupancy(format!("loading owner tile {t:?}: {e}")))?;
@@ -1001,4 +1022,35 @@ fn linear(v: &EdgeVertex) -> f64 {
     let (a, b) = (v.fa as f64, v.fb as f64);
     let t = if a == b { 0.5 } else { a / (a - b) };
     if t.is_finite() { t.clamp(EDGE_EPS, 1.0 - EDGE_EPS) } else { 0.5 }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_shell_keeps_the_faces_of_its_core_and_counts_what_it_holds() {
+        // A 10³ core with one entry per lattice point; the shell keeps those within 2 of a face.
+        let core = ([0i64; 3], [9i64; 3]);
+        let pts: Vec<[i64; 3]> = (0..1000).map(|i| [i / 100, (i / 10) % 10, i % 10]).collect();
+        let r = TileResult {
+            values: pts.iter().map(|&p| (p, 1.0)).collect(),
+            cells: pts.clone(),
+            edges: pts.iter().map(|&p| ((p, 0u8), 0.5)).collect(),
+            ..Default::default()
+        };
+        let s = shell_of(&r, core, 2);
+        // 10³ minus the 6³ deep inside.
+        assert_eq!(s.values.len(), 1000 - 216);
+        assert_eq!(s.cells.len(), 1000 - 216);
+        assert_eq!(s.edges.len(), 1000 - 216);
+        assert!(s.values.iter().all(|e| (0..3).any(|a| e.0[a] < 2 || e.0[a] > 7)));
+        // The cache is charged for what the shell holds: exact capacities, true element sizes.
+        assert_eq!(s.values.capacity(), s.values.len());
+        let held = s.values.len() * std::mem::size_of::<([i64; 3], f32)>()
+            + s.cells.len() * std::mem::size_of::<[i64; 3]>()
+            + s.edges.len() * std::mem::size_of::<(EdgeKey, f64)>();
+        assert_eq!(result_bytes(&s), held as u64);
+        assert!(result_bytes(&s) >= (784 * (32 + 24 + 40)) as u64);
+    }
 }
