@@ -37,6 +37,13 @@ struct Pending {
     rgb: Vec<[u16; 3]>,
 }
 
+impl Pending {
+    /// Heap bytes held.
+    fn held(&self) -> usize {
+        self.pos.capacity() * 24 + self.rgb.capacity() * 6
+    }
+}
+
 /// Points gathered for one tile.
 #[derive(Debug, Default, Clone)]
 pub struct Gathered {
@@ -125,7 +132,6 @@ impl SpillWriter {
 
     /// Adds points (colours either empty or one per point).
     pub fn push(&mut self, positions: &[[f64; 3]], rgb: &[[u16; 3]]) -> Result<(), WriteError> {
-        let pb = self.point_bytes();
         for (i, p) in positions.iter().enumerate() {
             for a in 0..3 {
                 self.lo[a] = self.lo[a].min(p[a]);
@@ -146,11 +152,14 @@ impl SpillWriter {
             self.rgb_max = self.rgb_max.max(c[0]).max(c[1]).max(c[2]);
             add_point(self.hashes.entry(key).or_default(), p, c);
             let e = self.pending.entry(key).or_default();
+            // The buffer is charged what the cells hold (their capacities), not their points:
+            // vectors grow by doubling, and counting points let the buffer reach twice its share.
+            let before = e.held();
             e.pos.push(*p);
             if self.has_rgb {
                 e.rgb.push(c);
             }
-            self.pending_bytes += pb;
+            self.pending_bytes += e.held() - before;
             if e.pos.len() >= self.chunk_points {
                 self.flush_cell(key)?;
             }
@@ -192,7 +201,7 @@ impl SpillWriter {
         self.file.write_all(&comp).map_err(|e| io_err(&self.path, e))?;
         self.index.entry(key).or_default().push(Chunk { offset: self.offset, len: comp.len() as u32, points: p.pos.len() as u32 });
         self.offset += comp.len() as u64;
-        self.pending_bytes -= p.pos.len() * self.point_bytes();
+        self.pending_bytes -= p.held();
         Ok(())
     }
 
