@@ -347,11 +347,22 @@ impl<'a> ByteReader<'a> {
 /// removes the temporary file and leaves any previous `path` untouched.
 pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<(), crate::error::WriteError> {
     use std::io::Write;
+    atomic_write_with(path, |mut f| {
+        f.write_all(bytes)?;
+        Ok(f)
+    })
+}
+
+/// [`atomic_write`] for writers that stream: `write` gets the temporary file and hands it back
+/// once everything is in it; it is then synced and renamed over `path`.
+pub fn atomic_write_with(
+    path: &Path,
+    write: impl FnOnce(std::fs::File) -> std::io::Result<std::fs::File>,
+) -> Result<(), crate::error::WriteError> {
     let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "out".into());
     let tmp = path.with_file_name(format!(".{name}.{}.tmp", std::process::id()));
     let r = (|| -> std::io::Result<()> {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
+        let f = write(std::fs::File::create(&tmp)?)?;
         f.sync_all()?;
         std::fs::rename(&tmp, path)
     })();

@@ -293,20 +293,12 @@ fn read(path: &Path) -> Option<BlockRows> {
 /// Writes a block file atomically (a temporary name, then renamed), compressing as it goes.
 fn write(dir: &Path, path: &Path, rows: &BlockRows) -> Result<(), Error> {
     std::fs::create_dir_all(dir).map_err(|e| WriteError::Create { path: dir.to_path_buf(), source: e })?;
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    let tmp = path.with_file_name(format!(".{name}.{}.tmp", std::process::id()));
-    let r = (|| -> std::io::Result<()> {
-        let f = std::fs::File::create(&tmp)?;
+    crate::io::atomic_write_with(path, |f| {
         let mut z = zstd::Encoder::new(std::io::BufWriter::new(f), 1)?;
         rows.write_to(&mut z)?;
-        let f = z.finish()?.into_inner().map_err(|e| e.into_error())?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
-    })();
-    r.map_err(|source| {
-        let _ = std::fs::remove_file(&tmp);
-        WriteError::Io { path: path.to_path_buf(), source }.into()
-    })
+        z.finish()?.into_inner().map_err(|e| e.into_error())
+    })?;
+    Ok(())
 }
 
 #[cfg(test)]
