@@ -146,10 +146,28 @@ fn block_rows_are_the_engines_rows_of_the_kept_points() {
     let all = e.projected_rows();
     // A block keeps its core's rows only; the halo points are context.
     let keep: Vec<usize> = (0..pts.len()).filter(|i| i % 3 != 1).collect();
-    let rows = Engine::keyed_rows(&net, &cfg, &pts, &keep, &keys, 2, 2, 5);
+    let rows = Engine::keyed_rows(&net, &cfg, &pts, &keep, &keys, 2, 2, 5, 0);
     let l = cfg.latent;
     let want: Vec<f32> = keep.iter().flat_map(|&i| all[i * l..(i + 1) * l].iter().copied()).collect();
     assert_eq!(rows, want);
+}
+
+#[test]
+fn a_bounded_encoder_budget_gives_the_same_rows() {
+    // A budget of one byte runs every conv one chunk of support points at a time, recomputing
+    // the earlier passes: the rows must be the same bits as with unbounded buffers.
+    let cfg = NetConfig::by_name("tiny").unwrap();
+    let net = PpsurfNet::new(&cfg, &Device::flex());
+    let pts = sphere(1500, 31);
+    let keys: Vec<u64> = (0..pts.len() as u64).map(|i| i.wrapping_mul(0x9e37_79b9_7f4a_7c15)).collect();
+    let keep: Vec<usize> = (0..pts.len()).filter(|i| i % 4 != 0).collect();
+    let free = Engine::keyed_rows(&net, &cfg, &pts, &keep, &keys, 1, 2, 9, 0);
+    let small = Engine::keyed_rows(&net, &cfg, &pts, &keep, &keys, 1, 2, 9, 1);
+    let medium = Engine::keyed_rows(&net, &cfg, &pts, &keep, &keys, 1, 2, 9, 200_000);
+    assert_eq!(free.len(), keep.len() * cfg.latent);
+    assert!(free.iter().all(|v| v.is_finite()));
+    assert!(free == small, "one-chunk groups changed the rows");
+    assert!(free == medium, "a few groups changed the rows");
 }
 
 #[test]

@@ -65,6 +65,8 @@ impl Engine {
     /// The `W_z·z + b` rows of the points `keep` (indices into `points`) encoded with all of
     /// `points` in keyed passes (as [`Engine::new_keyed`]), in `keep`'s order, without the
     /// engine's k-d tree and query kernels: what an encoder block stores of its core.
+    /// `row_bytes` bounds the encoder's convolution buffers (0: unbounded); the rows do not
+    /// depend on it.
     #[allow(clippy::too_many_arguments)]
     pub fn keyed_rows(
         model: &PpsurfNet,
@@ -75,14 +77,15 @@ impl Engine {
         classes: usize,
         rounds: usize,
         seed: u64,
+        row_bytes: usize,
     ) -> Vec<f32> {
-        encode_rows(&model.valid(), cfg, points, Some(keep), Passes::Keyed { keys, classes: classes.max(1) }, rounds, seed)
+        encode_rows(&model.valid(), cfg, points, Some(keep), Passes::Keyed { keys, classes: classes.max(1) }, rounds, seed, row_bytes)
     }
 
     fn encode(model: &PpsurfNet, cfg: &NetConfig, points: Vec<[f32; 3]>, passes: Passes<'_>, rounds: usize, seed: u64) -> Engine {
         let device = Device::flex();
         let model = model.valid().to_device(&device);
-        let projected = encode_rows(&model, cfg, &points, None, passes, rounds, seed);
+        let projected = encode_rows(&model, cfg, &points, None, passes, rounds, seed, 0);
         let tree = Knn::new(&points);
         let fused = FusedNet::new(&model, cfg);
         Engine { model, cfg: cfg.clone(), points, tree, projected, fused, device, evaluations: 0 }
@@ -187,6 +190,7 @@ fn encode_rows(
     passes: Passes<'_>,
     rounds: usize,
     seed: u64,
+    row_bytes: usize,
 ) -> Vec<f32> {
     use rayon::prelude::*;
     let n = points.len();
@@ -203,17 +207,18 @@ fn encode_rows(
         }
     };
     let rows_out = keep.map_or(n, <[usize]>::len);
-    let mut sum = vec![0f32; rows_out * l];
+    let mut sum = super::fused::zeros(rows_out * l);
     // Passes per point (every point: the random passes draw from the least-encoded ones).
     let mut count = vec![0u32; n];
     let mut rng = Rng(seed);
     // The fused CPU encoder (tests/fused.rs compares it with burn's).
     let encoder = FusedEncoder::new(model, cfg);
+    let mut ws = super::fused_encoder::Workspace::with_budget(row_bytes);
     let mut run = |pool: &[u32], rng: &mut Rng, count: &mut [u32]| {
         // Encoder levels keep the subsample's order at level 0, so row k is pool[k].
         let sub: Vec<[f32; 3]> = pool.iter().map(|&i| points[i as usize]).collect();
         let prep = prepare_encoder(sub, cfg, rng);
-        let v = encoder.forward(&prep);
+        let v = encoder.forward_in(&prep, &mut ws);
         let mut seen = rustc_hash::FxHashSet::default();
         for (k, &i) in pool.iter().enumerate() {
             // A point drawn twice as padding counts once per pass.

@@ -21,6 +21,16 @@ use super::net::{NetConfig, PpsurfNet};
 /// Columns per kernel block: one AVX-512 register, two AVX2 registers.
 const NC: usize = 16;
 
+/// `n` zeros, written rather than requested zeroed from the allocator: jemalloc zeroes a
+/// reused large extent with `madvise(MADV_DONTNEED)`, so every `vec![0f32; n]` of 16 KiB or more
+/// in a hot loop cost a purge and a page fault per 4 KiB on first write (the encoder's per-chunk
+/// buffers: 980k faults on the README sample, BENCHMARKS.md). Same values, reused pages.
+pub(crate) fn zeros(n: usize) -> Vec<f32> {
+    let mut v = Vec::with_capacity(n);
+    v.resize(n, 0.0);
+    v
+}
+
 /// A 1-D burn tensor as `f32`s (also what the fused encoder copies its scalars with).
 pub(crate) fn vec1(t: Tensor<1>) -> Vec<f32> {
     t.into_data().convert::<f32>().try_to_vec::<f32>().unwrap_or_default()

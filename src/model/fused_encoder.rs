@@ -13,7 +13,7 @@ use burn::module::Module;
 use rayon::prelude::*;
 
 use super::batch::EncoderPrep;
-use super::fused::{Dense, Isa, vec1};
+use super::fused::{Dense, Isa, vec1, zeros};
 use super::net::{Encoder, FkaConv, InstanceNorm, NetConfig, PpsurfNet, ResBlock};
 
 /// Support points per parallel chunk.
@@ -91,6 +91,34 @@ fn moments(v: &[f32], c: usize) -> Vec<f64> {
     s
 }
 
+/// The row buffers of the point convolutions (`[M·K]` weights and `[M·K × ks]` activations),
+/// reused by every conv of an encode (fresh ones cost a page fault per 4 KiB each time), and
+/// their budget.
+#[derive(Default)]
+pub struct Workspace {
+    w: Vec<f32>,
+    a: Vec<f32>,
+    /// Most bytes of rows a conv holds at once (0: all of them).
+    cap_bytes: usize,
+}
+
+impl Workspace {
+    /// A workspace whose buffers stay within about `bytes` (0: unbounded; at least one chunk
+    /// of support points is always held); a conv with more rows runs in groups and recomputes
+    /// (see `Conv::forward`).
+    pub fn with_budget(bytes: usize) -> Workspace {
+        Workspace { cap_bytes: bytes, ..Workspace::default() }
+    }
+}
+
+/// `v[..n]`, grown (never shrunk) to at least `n` values; the callers overwrite every value.
+fn sized(v: &mut Vec<f32>, n: usize) -> &mut [f32] {
+    if v.len() < n {
+        v.resize(n, 0.0);
+    }
+    &mut v[..n]
+}
+
 /// One FKAConv (reference §1.1), inference mode.
 struct Conv {
     ks: usize,
@@ -134,62 +162,130 @@ impl Conv {
 
     /// `x`: `[Nsrc × cin]` at `src`; `idx`: `[M·k]` rows of `src` around each `support` point
     /// → `[M × cout]` (batch norm applied, no activation).
-    fn forward(&self, isa: Isa, x: &[f32], nb: &Nbhd<'_>) -> Vec<f32> {
-        let Nbhd { src, support, idx, k } = *nb;
-        let (ks, cin, m) = (self.ks, self.cin, support.len());
+    ///
+    /// The three passes work on `[M·k × ks]` neighbour rows, and the two instance norms need
+    /// statistics over all of them before the next pass. A block's keyed pass can hold a few
+    /// hundred thousand support points (224 MB of rows at level 0, heaptrack), so when the rows
+    /// exceed the workspace's budget the support points run in groups of whole chunks and a
+    /// group's earlier passes are recomputed instead of kept. The chunks, their moments and
+    /// their order are those of the ungrouped conv, so the result is the same bits.
+    fn forward(&self, isa: Isa, x: &[f32], nb: &Nbhd<'_>, ws: &mut Workspace) -> Vec<f32> {
+        let Nbhd { support, idx, k, .. } = *nb;
+        let (ks, m) = (self.ks, support.len());
         assert_eq!(idx.len(), m * k, "neighbour rows");
         let rows = m * k;
-        let mut w = vec![0f32; rows];
-        let mut a = vec![0f32; rows * ks];
-        // Pass 1: normalised offsets, distance weights, fc1; moments for the first norm.
-        let p1: Vec<Vec<f64>> = a
+        let cout = self.cv.dims().1;
+        let mut y = zeros(m * cout);
+        if m == 0 {
+            return y;
+        }
+        // Support points per group: whole chunks, one weight and `ks` values per row.
+        let group = match ws.cap_bytes {
+            0 => m,
+            cap => ((cap / (4 * (1 + ks) * k.max(1) * CHUNK)).max(1) * CHUNK).min(m),
+        };
+        let groups: Vec<(usize, usize)> = (0..m).step_by(group).map(|s| (s, (s + group).min(m))).collect();
+        let Workspace { w, a, .. } = ws;
+        let w = sized(w, group * k);
+        let a = sized(a, group * k * ks);
+        // Sweep 1: moments of fc1 (the last group's output stays in the buffers).
+        let mut p1 = Vec::with_capacity(m.div_ceil(CHUNK));
+        for &g in &groups {
+            p1.extend(self.offsets_pass(isa, nb, g, w, a));
+        }
+        let (sc1, sh1) = self.in1.affine(&p1, rows);
+        // Sweep 2, last group first (its fc1 output is still there): moments of fc2.
+        let mut p2: Vec<Vec<Vec<f64>>> = vec![Vec::new(); groups.len()];
+        for (gi, &g) in groups.iter().enumerate().rev() {
+            if gi + 1 != groups.len() {
+                self.offsets_pass(isa, nb, g, w, a);
+            }
+            p2[gi] = self.mix_pass(isa, k, g, (&sc1, &sh1), w, a);
+        }
+        let p2: Vec<Vec<f64>> = p2.into_iter().flatten().collect();
+        let (sc2, sh2) = self.in2.affine(&p2, rows);
+        // Sweep 3, first group first (its fc2 output is still there): kernel, aggregate, cv.
+        for (gi, &g) in groups.iter().enumerate() {
+            if gi != 0 {
+                self.offsets_pass(isa, nb, g, w, a);
+                self.mix_pass(isa, k, g, (&sc1, &sh1), w, a);
+            }
+            self.kernel_pass(isa, x, nb, g, (&sc2, &sh2), w, a, &mut y);
+        }
+        y
+    }
+
+    /// Pass 1 on support points `s..e`: normalised offsets, distance weights and fc1 into the
+    /// group buffers; the chunks' moments for the first norm.
+    fn offsets_pass(&self, isa: Isa, nb: &Nbhd<'_>, (s, e): (usize, usize), w: &mut [f32], a: &mut [f32]) -> Vec<Vec<f64>> {
+        let Nbhd { src, support, idx, k } = *nb;
+        let (ks, n) = (self.ks, e - s);
+        a[..n * k * ks]
             .par_chunks_mut(CHUNK * k * ks)
-            .zip(w.par_chunks_mut(CHUNK * k))
+            .zip(w[..n * k].par_chunks_mut(CHUNK * k))
             .enumerate()
             .map(|(ci, (ac, wc))| {
-                let m0 = ci * CHUNK;
+                let m0 = s + ci * CHUNK;
                 let n = wc.len() / k;
                 let c = Nbhd { src, support: &support[m0..m0 + n], idx: &idx[m0 * k..(m0 + n) * k], k };
                 offsets_weights(isa, self, &c, wc, ac)
             })
-            .collect();
-        let (sc1, sh1) = self.in1.affine(&p1, rows);
-        // Pass 2: silu(norm), max over the weighted neighbours, fc2 on cat(a, g). Its output
-        // replaces `a` chunk by chunk (each chunk reads only its own rows), so the conv holds
-        // one `rows × ks` buffer, not two: at a block's pass size these buffers are most of
-        // the tile stage's peak heap (BENCHMARKS.md, heaptrack).
-        let p2: Vec<Vec<f64>> = a
+            .collect()
+    }
+
+    /// Pass 2 on a group: silu(norm), max over the weighted neighbours, fc2 on cat(a, g). Its
+    /// output replaces `a` chunk by chunk (each chunk reads only its own rows), so the conv
+    /// holds one rows × ks buffer, not two. Returns the chunks' moments for the second norm.
+    fn mix_pass(&self, isa: Isa, k: usize, (s, e): (usize, usize), (sc, sh): (&[f32], &[f32]), w: &[f32], a: &mut [f32]) -> Vec<Vec<f64>> {
+        let (ks, n) = (self.ks, e - s);
+        a[..n * k * ks]
             .par_chunks_mut(CHUNK * k * ks)
-            .zip(w.par_chunks(CHUNK * k))
+            .zip(w[..n * k].par_chunks(CHUNK * k))
             .map_init(Vec::new, |tmp, (ac, wc)| {
                 let n = wc.len() / k;
                 tmp.clear();
                 tmp.extend_from_slice(ac);
-                let mix = Mix { k, ks, scale: &sc1, shift: &sh1, wa: &self.fc2_a, wg: &self.fc2_g };
+                let mix = Mix { k, ks, scale: sc, shift: sh, wa: &self.fc2_a, wg: &self.fc2_g };
                 activate_and_mix(isa, &mix, &mut tmp[..], wc, n, ac);
                 moments(ac, ks)
             })
-            .collect();
-        let (sc2, sh2) = self.in2.affine(&p2, rows);
-        // Pass 3: silu(norm), fc3 on cat(b, g), kernel weights, aggregation of the features,
-        // then `cv` on each chunk's aggregate (rows are independent in `cv`, and the chunks
-        // start at multiples of 64 rows as `dense_par`'s do, so the result is the same).
+            .collect()
+    }
+
+    /// Pass 3 on a group: silu(norm), fc3 on cat(b, g), kernel weights, aggregation of the
+    /// features, then `cv` on each chunk's aggregate into `y` (rows are independent in `cv`,
+    /// and the chunks start at multiples of 64 rows as `dense_par`'s do, so the result is the
+    /// same).
+    #[allow(clippy::too_many_arguments)]
+    fn kernel_pass(
+        &self,
+        isa: Isa,
+        x: &[f32],
+        nb: &Nbhd<'_>,
+        (s, e): (usize, usize),
+        (sc, sh): (&[f32], &[f32]),
+        w: &[f32],
+        a: &mut [f32],
+        y: &mut [f32],
+    ) {
+        let Nbhd { src, support, idx, k } = *nb;
+        let (ks, cin, n) = (self.ks, self.cin, e - s);
         let cout = self.cv.dims().1;
-        let mut y = vec![0f32; m * cout];
-        y.par_chunks_mut(CHUNK * cout).zip(a.par_chunks_mut(CHUNK * k * ks)).zip(w.par_chunks(CHUNK * k)).enumerate().for_each_init(
-            Vec::new,
-            |agg, (ci, ((yc, bc), wc))| {
-                let m0 = ci * CHUNK;
+        y[s * cout..e * cout]
+            .par_chunks_mut(CHUNK * cout)
+            .zip(a[..n * k * ks].par_chunks_mut(CHUNK * k * ks))
+            .zip(w[..n * k].par_chunks(CHUNK * k))
+            .enumerate()
+            .for_each_init(Vec::new, |agg, (ci, ((yc, bc), wc))| {
+                let m0 = s + ci * CHUNK;
                 let n = wc.len() / k;
                 agg.clear();
                 agg.resize(n * cin * ks, 0.0);
-                let mix = Mix { k, ks, scale: &sc2, shift: &sh2, wa: &self.fc3_a, wg: &self.fc3_g };
+                let mix = Mix { k, ks, scale: sc, shift: sh, wa: &self.fc3_a, wg: &self.fc3_g };
                 let c = Nbhd { src, support: &support[m0..m0 + n], idx: &idx[m0 * k..(m0 + n) * k], k };
                 kernel_and_aggregate(isa, &mix, &c, bc, wc, x, cin, agg);
                 isa.dense(&self.cv, agg, n, false, yc);
-            },
-        );
-        y
+            });
     }
 }
 
@@ -257,7 +353,7 @@ dispatched!(kernel_and_aggregate, kernel_and_aggregate_body, kernel_and_aggregat
 fn offsets_weights_body(isa: Isa, conv: &Conv, c: &Nbhd<'_>, wc: &mut [f32], ac: &mut [f32]) -> Vec<f64> {
     let k = c.k;
     let n = c.support.len();
-    let mut local = vec![0f32; n * k * 3];
+    let mut local = zeros(n * k * 3);
     for (i, s) in c.support.iter().enumerate() {
         let mut wsum = 0f32;
         for j in 0..k {
@@ -301,7 +397,7 @@ fn activate_and_mix_body(isa: Isa, mix: &Mix<'_>, a: &mut [f32], w: &[f32], n: u
         }
     }
     isa.dense(mix.wa, a, n * k, false, out);
-    let mut gw = vec![0f32; n * ks];
+    let mut gw = zeros(n * ks);
     isa.dense(mix.wg, &g, n, false, &mut gw);
     for (oi, gwi) in out.chunks_exact_mut(k * ks).zip(gw.chunks_exact(ks)) {
         for row in oi.chunks_exact_mut(ks) {
@@ -318,7 +414,7 @@ fn activate_and_mix_body(isa: Isa, mix: &Mix<'_>, a: &mut [f32], w: &[f32], n: u
 fn kernel_and_aggregate_body(isa: Isa, mix: &Mix<'_>, c: &Nbhd<'_>, b: &mut [f32], w: &[f32], x: &[f32], cin: usize, agg: &mut [f32]) {
     let (k, ks) = (mix.k, mix.ks);
     let n = c.support.len();
-    let mut kern = vec![0f32; n * k * ks];
+    let mut kern = zeros(n * k * ks);
     activate_and_mix_body(isa, mix, b, w, n, &mut kern);
     for (v, &wr) in kern.chunks_exact_mut(ks).zip(w) {
         for e in v {
@@ -326,7 +422,7 @@ fn kernel_and_aggregate_body(isa: Isa, mix: &Mix<'_>, c: &Nbhd<'_>, b: &mut [f32
         }
     }
     // Channel-outer, so each output row accumulates in registers over the k neighbours.
-    let mut xs = vec![0f32; k * cin];
+    let mut xs = zeros(k * cin);
     for (i, out) in agg.chunks_exact_mut(cin * ks).enumerate() {
         for (j, xj) in xs.chunks_exact_mut(cin).enumerate() {
             xj.copy_from_slice(&x[c.idx[i * k + j] as usize * cin..][..cin]);
@@ -358,7 +454,7 @@ fn kernel_and_aggregate_body(isa: Isa, mix: &Mix<'_>, c: &Nbhd<'_>, b: &mut [f32
 
 /// `y = x·W + b` over `rows` rows, parallel over row chunks.
 fn dense_par(isa: Isa, d: &Dense, x: &[f32], rows: usize) -> Vec<f32> {
-    let mut y = vec![0f32; rows * d.dims().1];
+    let mut y = zeros(rows * d.dims().1);
     d.forward_with(isa, x, rows, &mut y);
     y
 }
@@ -387,12 +483,12 @@ impl Res {
         }
     }
 
-    fn forward(&self, isa: Isa, x: &[f32], nb: &Nbhd<'_>, downsample: bool) -> Vec<f32> {
+    fn forward(&self, isa: Isa, x: &[f32], nb: &Nbhd<'_>, downsample: bool, ws: &mut Workspace) -> Vec<f32> {
         let Nbhd { src, support, idx, k } = *nb;
         let nsrc = src.len();
         let mut h = dense_par(isa, &self.cv0, x, nsrc);
         relu_in_place(&mut h);
-        let mut h = self.conv.forward(isa, &h, nb);
+        let mut h = self.conv.forward(isa, &h, nb, ws);
         relu_in_place(&mut h);
         let mut out = dense_par(isa, &self.cv2, &h, support.len());
         let cout = self.cv2.dims().1;
@@ -460,20 +556,26 @@ impl FusedEncoder {
 
     /// Latents `[N0 × latent]` of one prepared input (the rows follow level 0's order).
     pub fn forward(&self, prep: &EncoderPrep) -> Vec<f32> {
+        self.forward_in(prep, &mut Workspace::default())
+    }
+
+    /// [`FusedEncoder::forward`] with the convolutions' row buffers kept in `ws`, so that the
+    /// passes of one encode reuse their pages instead of faulting fresh ones in per conv.
+    pub fn forward_in(&self, prep: &EncoderPrep, ws: &mut Workspace) -> Vec<f32> {
         let isa = if self.portable { Isa::Portable } else { Isa::detect() };
         let lv = &prep.levels;
         let k = |l: usize| prep.same[l].len() / lv[l].len().max(1);
         let p0 = &lv[0];
         let ones = vec![1f32; p0.len() * 3];
         let same = |l: usize| Nbhd { src: &lv[l], support: &lv[l], idx: &prep.same[l], k: k(l) };
-        let mut x0 = self.cv0.forward(isa, &ones, &same(0));
+        let mut x0 = self.cv0.forward(isa, &ones, &same(0), ws);
         relu_in_place(&mut x0);
-        let mut skips = vec![self.res_same0.forward(isa, &x0, &same(0), false)];
+        let mut skips = vec![self.res_same0.forward(isa, &x0, &same(0), false, ws)];
         for l in 1..lv.len() {
             let kd = prep.down[l - 1].len() / lv[l].len().max(1);
             let down = Nbhd { src: &lv[l - 1], support: &lv[l], idx: &prep.down[l - 1], k: kd };
-            let x = self.res_down[l - 1].forward(isa, &skips[l - 1], &down, true);
-            let x = self.res_same[l - 1].forward(isa, &x, &same(l), false);
+            let x = self.res_down[l - 1].forward(isa, &skips[l - 1], &down, true, ws);
+            let x = self.res_same[l - 1].forward(isa, &x, &same(l), false, ws);
             skips.push(x);
         }
         let top = skips.pop().expect("levels >= 1");

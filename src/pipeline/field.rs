@@ -168,6 +168,8 @@ pub struct Learned {
     /// the tile's own points as context).
     block_units: f64,
     block_halo_units: f64,
+    /// Budget of the encoder's convolution buffers (0: unbounded).
+    encoder_row_bytes: usize,
     store: std::sync::Mutex<Option<std::sync::Arc<super::blocks::BlockStore>>>,
     /// Content hash of the weights file (manifest).
     pub weights_hash: String,
@@ -187,6 +189,7 @@ impl Learned {
             batch,
             block_units: 0.0,
             block_halo_units: 0.0,
+            encoder_row_bytes: 0,
             store: Default::default(),
             weights_hash: format!("{:016x}", super::fnv64(&bytes)),
         })
@@ -197,6 +200,13 @@ impl Learned {
     pub fn with_blocks(mut self, edge: f64, halo: f64) -> Learned {
         self.block_units = edge.max(0.0);
         self.block_halo_units = halo.max(0.0);
+        self
+    }
+
+    /// Bounds the encoder's convolution buffers to about `bytes` (0: unbounded); the field
+    /// does not depend on it.
+    pub fn with_encoder_budget(mut self, bytes: usize) -> Learned {
+        self.encoder_row_bytes = bytes;
         self
     }
 
@@ -234,6 +244,9 @@ impl Learned {
         let (glo, ghi) = self.block_gather_box(plan, b);
         let g = spill.gather(glo, ghi).map_err(|e| crate::error::WriteError::Io { path: spill.path().to_path_buf(), source: e })?;
         let used = super::tile::thin(&g.positions, plan.thin_spacing);
+        // An interior block gathers about a million points: what the encoder does not read is
+        // dropped before it runs (its buffers peak during the passes).
+        drop(g);
         let own: Vec<usize> = (0..used.len()).filter(|&i| self.block_of(plan, used[i]) == b).collect();
         if own.is_empty() {
             return Ok(super::blocks::BlockRows::new(&[], Vec::new(), self.net.latent));
@@ -241,9 +254,11 @@ impl Learned {
         let centre = [0, 1, 2].map(|a| 0.5 * (glo[a] + ghi[a]));
         let pts: Vec<[f32; 3]> = used.iter().map(|p| to_model(*p, centre, plan.model_unit)).collect();
         let keys: Vec<u64> = used.iter().map(|p| point_key(*p)).collect();
-        let seed = crate::model::knn::mix_seed(self.seed, tile_hash(b));
-        let rows = Engine::keyed_rows(&self.model, &self.net, &pts, &own, &keys, self.classes(), self.tta_rounds, seed);
         let positions: Vec<[f64; 3]> = own.iter().map(|&i| used[i]).collect();
+        drop(used);
+        let seed = crate::model::knn::mix_seed(self.seed, tile_hash(b));
+        let rows =
+            Engine::keyed_rows(&self.model, &self.net, &pts, &own, &keys, self.classes(), self.tta_rounds, seed, self.encoder_row_bytes);
         Ok(super::blocks::BlockRows::new(&positions, rows, self.net.latent))
     }
 

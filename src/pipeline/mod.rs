@@ -457,6 +457,15 @@ fn block_cache_bytes(cfg: &Config) -> u64 {
     cfg.pipeline.memory_budget_bytes / 16
 }
 
+/// Bytes of neighbour rows an encoder convolution holds at once: a thirty-second of the budget
+/// (64 MiB of the default 2 GiB). A block's keyed pass grows with the points the scan puts in
+/// the block (an interior block of the 10M block: 224 MB of rows at level 0), so without a
+/// bound the encoder, not `--memory`, set the tile stage's peak; past the bound a conv
+/// recomputes its earlier passes group by group (same rows, more encoder time).
+pub fn encoder_row_bytes(cfg: &Config) -> usize {
+    (cfg.pipeline.memory_budget_bytes / 32) as usize
+}
+
 /// Estimated peak bytes of the tile stage: `workers` tiles running, two queued, the spill
 /// buffer.
 fn tile_stage_bytes(plan: &Plan, cfg: &Config, workers: usize) -> u64 {
