@@ -74,14 +74,29 @@ fn fused_kernels_match_burn_on_the_shipped_model() {
 fn fused_kernels_match_burn_on_random_weights_of_every_profile() {
     for name in ["tiny", "cpu", "paper"] {
         let cfg = NetConfig::by_name(name).unwrap();
-        let net = PpsurfNet::new(&cfg, &Device::flex());
-        let pts = sphere(1500, 3);
-        // Stored rows of a plausible scale stand in for the encoder (not what is tested here).
-        let mut r = Rng(5);
-        let rows: Vec<f32> = (0..pts.len() * cfg.latent).map(|_| (r.f64() as f32 - 0.5) * 2.0).collect();
-        let mut e = Engine::from_projected(&net, &cfg, pts, rows).expect("rows fit");
+        let qs = queries(37, 4);
+        // Random weights can give an almost constant field (the deep paper profile now and
+        // then does), which would compare nothing: seeded draws until one varies.
+        let mut engine = None;
+        for attempt in 0..8u64 {
+            let device = Device::flex();
+            device.seed(1000 + attempt);
+            let net = PpsurfNet::new(&cfg, &device);
+            let pts = sphere(1500, 3);
+            // Stored rows of a plausible scale stand in for the encoder (not what is tested here).
+            let mut r = Rng(5);
+            let rows: Vec<f32> = (0..pts.len() * cfg.latent).map(|_| (r.f64() as f32 - 0.5) * 2.0).collect();
+            let mut e = Engine::from_projected(&net, &cfg, pts, rows).expect("rows fit");
+            let mut reference = Vec::new();
+            e.occupancy_reference(&qs, &mut reference, 97);
+            if reference.iter().fold(0f32, |m, v| m.max(v.abs())) > 1e-3 {
+                engine = Some(e);
+                break;
+            }
+        }
+        let mut e = engine.unwrap_or_else(|| panic!("{name}: eight random draws gave a flat field"));
         // 37 queries: a partial last block of 16 and of the row-blocking.
-        compare(&mut e, &queries(37, 4), name);
+        compare(&mut e, &qs, name);
     }
 }
 

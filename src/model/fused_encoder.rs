@@ -459,6 +459,25 @@ fn dense_par(isa: Isa, d: &Dense, x: &[f32], rows: usize) -> Vec<f32> {
     y
 }
 
+/// `relu(cat_i · W + b)` for `rows` rows whose concatenated inputs `fill(i, row)` writes,
+/// built 64 rows at a time (the chunks of [`dense_par`], so the same bits) instead of as one
+/// `rows × k` matrix: at level 0 of a block's pass that matrix was tens of MB.
+fn dense_cat_relu(isa: Isa, d: &Dense, rows: usize, fill: impl Fn(usize, &mut [f32]) + Sync) -> Vec<f32> {
+    let (k, n) = d.dims();
+    let mut y = zeros(rows * n);
+    y.par_chunks_mut(64 * n).enumerate().for_each_init(Vec::new, |buf, (ci, yc)| {
+        let nr = yc.len() / n;
+        buf.clear();
+        buf.resize(nr * k, 0.0);
+        for (r, row) in buf.chunks_exact_mut(k).enumerate() {
+            fill(ci * 64 + r, row);
+        }
+        isa.dense(d, buf, nr, false, yc);
+        relu_in_place(yc);
+    });
+    y
+}
+
 fn relu_in_place(v: &mut [f32]) {
     for x in v {
         *x = x.max(0.0);
@@ -486,15 +505,22 @@ impl Res {
     fn forward(&self, isa: Isa, x: &[f32], nb: &Nbhd<'_>, downsample: bool, ws: &mut Workspace) -> Vec<f32> {
         let Nbhd { src, support, idx, k } = *nb;
         let nsrc = src.len();
-        let mut h = dense_par(isa, &self.cv0, x, nsrc);
-        relu_in_place(&mut h);
-        let mut h = self.conv.forward(isa, &h, nb, ws);
+        let mut h0 = dense_par(isa, &self.cv0, x, nsrc);
+        relu_in_place(&mut h0);
+        let mut h = self.conv.forward(isa, &h0, nb, ws);
+        // Freed as soon as they are read: at level 0 of a block's pass each is megabytes.
+        drop(h0);
         relu_in_place(&mut h);
         let mut out = dense_par(isa, &self.cv2, &h, support.len());
+        drop(h);
         let cout = self.cv2.dims().1;
-        let s = match &self.short {
-            Some(d) => dense_par(isa, d, x, nsrc),
-            None => x.to_vec(),
+        let projected;
+        let s: &[f32] = match &self.short {
+            Some(d) => {
+                projected = dense_par(isa, d, x, nsrc);
+                &projected
+            }
+            None => x,
         };
         if downsample {
             for (i, o) in out.chunks_exact_mut(cout).enumerate() {
@@ -510,7 +536,7 @@ impl Res {
                 }
             }
         } else {
-            for (v, sv) in out.iter_mut().zip(&s) {
+            for (v, sv) in out.iter_mut().zip(s) {
                 *v = (*v + sv).max(0.0);
             }
         }
@@ -571,6 +597,7 @@ impl FusedEncoder {
         let mut x0 = self.cv0.forward(isa, &ones, &same(0), ws);
         relu_in_place(&mut x0);
         let mut skips = vec![self.res_same0.forward(isa, &x0, &same(0), false, ws)];
+        drop((x0, ones));
         for l in 1..lv.len() {
             let kd = prep.down[l - 1].len() / lv[l].len().max(1);
             let down = Nbhd { src: &lv[l - 1], support: &lv[l], idx: &prep.down[l - 1], k: kd };
@@ -587,19 +614,22 @@ impl FusedEncoder {
                 *g = g.max(v);
             }
         }
-        let cat: Vec<f32> = top.chunks_exact(ct).flat_map(|r| r.iter().chain(&gmax).copied()).collect();
-        let mut x = dense_par(isa, &self.cv5, &cat, nt);
-        relu_in_place(&mut x);
+        let mut x = dense_cat_relu(isa, &self.cv5, nt, |i, row| {
+            row[..ct].copy_from_slice(&top[i * ct..(i + 1) * ct]);
+            row[ct..].copy_from_slice(&gmax);
+        });
+        drop(top);
         for (step, l) in (0..lv.len() - 1).rev().enumerate() {
             let c = x.len() / lv[l + 1].len().max(1);
-            let skip = &skips[l];
+            // Each skip is used once, on the way up: freed as soon as its level is done.
+            let skip = skips.pop().expect("one skip per level below the top");
             let cs = skip.len() / lv[l].len().max(1);
             let up = &prep.up[l];
-            let cat: Vec<f32> = (0..lv[l].len())
-                .flat_map(|i| x[up[i] as usize * c..(up[i] as usize + 1) * c].iter().chain(&skip[i * cs..(i + 1) * cs]).copied())
-                .collect();
-            x = dense_par(isa, &self.up[step], &cat, lv[l].len());
-            relu_in_place(&mut x);
+            x = dense_cat_relu(isa, &self.up[step], lv[l].len(), |i, row| {
+                let u = up[i] as usize;
+                row[..c].copy_from_slice(&x[u * c..(u + 1) * c]);
+                row[c..].copy_from_slice(&skip[i * cs..(i + 1) * cs]);
+            });
         }
         let out = dense_par(isa, &self.fcout, &x, p0.len());
         debug_assert_eq!(out.len(), p0.len() * self.latent);
