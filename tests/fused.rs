@@ -151,12 +151,18 @@ fn fused_encoder_matches_burn_on_random_weights_of_every_profile() {
     }
 }
 
-#[test]
-fn block_rows_are_the_engines_rows_of_the_kept_points() {
+/// A random tiny network, `n` sphere points and their stable keys: the keyed-encoder tests' set-up.
+fn keyed_setup(n: usize, seed: u64) -> (NetConfig, PpsurfNet, Vec<[f32; 3]>, Vec<u64>) {
     let cfg = NetConfig::by_name("tiny").unwrap();
     let net = PpsurfNet::new(&cfg, &Device::flex());
-    let pts = sphere(1200, 12);
+    let pts = sphere(n, seed);
     let keys: Vec<u64> = (0..pts.len() as u64).map(|i| i.wrapping_mul(0x9e37_79b9_7f4a_7c15)).collect();
+    (cfg, net, pts, keys)
+}
+
+#[test]
+fn block_rows_are_the_engines_rows_of_the_kept_points() {
+    let (cfg, net, pts, keys) = keyed_setup(1200, 12);
     let e = Engine::new_keyed(&net, &cfg, pts.clone(), &keys, 2, 2, 5);
     let all = e.projected_rows();
     // A block keeps its core's rows only; the halo points are context.
@@ -171,10 +177,7 @@ fn block_rows_are_the_engines_rows_of_the_kept_points() {
 fn a_bounded_encoder_budget_gives_the_same_rows() {
     // A budget of one byte runs every conv one chunk of support points at a time, recomputing
     // the earlier passes: the rows must be the same bits as with unbounded buffers.
-    let cfg = NetConfig::by_name("tiny").unwrap();
-    let net = PpsurfNet::new(&cfg, &Device::flex());
-    let pts = sphere(1500, 31);
-    let keys: Vec<u64> = (0..pts.len() as u64).map(|i| i.wrapping_mul(0x9e37_79b9_7f4a_7c15)).collect();
+    let (cfg, net, pts, keys) = keyed_setup(1500, 31);
     let keep: Vec<usize> = (0..pts.len()).filter(|i| i % 4 != 0).collect();
     let free = Engine::keyed_rows(&net, &cfg, &pts, &keep, &keys, 1, 2, 9, 0);
     let small = Engine::keyed_rows(&net, &cfg, &pts, &keep, &keys, 1, 2, 9, 1);

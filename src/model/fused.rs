@@ -339,7 +339,8 @@ struct Scratch {
     col: Vec<f32>,
 }
 
-fn sized(v: &mut Vec<f32>, n: usize) -> &mut [f32] {
+/// `v[..n]`, grown (never shrunk) to at least `n` values (the fused encoder's workspace too).
+pub(crate) fn sized(v: &mut Vec<f32>, n: usize) -> &mut [f32] {
     if v.len() < n {
         v.resize(n, 0.0);
     }

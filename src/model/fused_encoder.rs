@@ -13,7 +13,7 @@ use burn::module::Module;
 use rayon::prelude::*;
 
 use super::batch::EncoderPrep;
-use super::fused::{Dense, Isa, vec1, zeros};
+use super::fused::{Dense, Isa, sized, vec1, zeros};
 use super::net::{Encoder, FkaConv, InstanceNorm, NetConfig, PpsurfNet, ResBlock};
 
 /// Support points per parallel chunk.
@@ -109,14 +109,6 @@ impl Workspace {
     pub fn with_budget(bytes: usize) -> Workspace {
         Workspace { cap_bytes: bytes, ..Workspace::default() }
     }
-}
-
-/// `v[..n]`, grown (never shrunk) to at least `n` values; the callers overwrite every value.
-fn sized(v: &mut Vec<f32>, n: usize) -> &mut [f32] {
-    if v.len() < n {
-        v.resize(n, 0.0);
-    }
-    &mut v[..n]
 }
 
 /// One FKAConv (reference §1.1), inference mode.
