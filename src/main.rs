@@ -8,6 +8,14 @@ use clap::Parser;
 #[global_allocator]
 static GLOBAL: tikv_jemallocator::Jemalloc = tikv_jemallocator::Jemalloc;
 
+// One arena instead of jemalloc's four per CPU: the workers' encoder and tile buffers come and
+// go in turns, and with an arena per thread each arena kept its own freed pages (1M block:
+// 414 → 395 MB peak, the same mesh; BENCHMARKS.md). `_RJEM_MALLOC_CONF` still overrides it.
+#[cfg(feature = "jemalloc")]
+#[allow(non_upper_case_globals, unsafe_code)]
+#[unsafe(export_name = "_rjem_malloc_conf")]
+static malloc_conf: &[u8; 10] = b"narenas:1\0";
+
 fn main() -> std::process::ExitCode {
     let cli = match ppsurf_stream::cli::Cli::try_parse() {
         Ok(c) => c,

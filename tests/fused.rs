@@ -151,6 +151,28 @@ fn fused_encoder_matches_burn_on_random_weights_of_every_profile() {
     }
 }
 
+#[test]
+fn encoder_latents_handed_out_in_slabs_match_burn() {
+    // 40,000 points: the latents leave the encoder in three slabs of whole 64-row chunks
+    // (`forward_each`); in order, complete, and equal to burn's encoder on the whole input.
+    use ppsurf_stream::model::batch::prepare_encoder;
+    use ppsurf_stream::model::fused_encoder::{FusedEncoder, Workspace};
+    let cfg = NetConfig::by_name("tiny").unwrap();
+    let net = PpsurfNet::new(&cfg, &Device::flex());
+    compare_encoder(&net, &cfg, 40_000, "tiny, 40k points");
+    let prep = prepare_encoder(sphere(40_000, 11), &cfg, &mut Rng(9));
+    let fe = FusedEncoder::new(&burn::module::Module::valid(&net), &cfg);
+    let mut starts = Vec::new();
+    let mut rows = Vec::new();
+    fe.forward_each(&prep, &mut Workspace::default(), |first, v| {
+        starts.push(first);
+        rows.extend_from_slice(v);
+    });
+    assert!(starts.len() >= 2 && starts[0] == 0, "slabs start at {starts:?}");
+    assert!(starts.windows(2).all(|w| w[1] > w[0] && w[1] % 64 == 0), "slabs start at {starts:?}");
+    assert_eq!(rows.len(), 40_000 * cfg.latent, "every point's latent, once");
+}
+
 /// A random tiny network, `n` sphere points and their stable keys: the keyed-encoder tests' set-up.
 fn keyed_setup(n: usize, seed: u64) -> (NetConfig, PpsurfNet, Vec<[f32; 3]>, Vec<u64>) {
     let cfg = NetConfig::by_name("tiny").unwrap();

@@ -218,24 +218,29 @@ fn encode_rows(
         // Encoder levels keep the subsample's order at level 0, so row k is pool[k].
         let sub: Vec<[f32; 3]> = pool.iter().map(|&i| points[i as usize]).collect();
         let prep = prepare_encoder(sub, cfg, rng);
-        let v = encoder.forward_in(&prep, &mut ws);
+        // A point drawn twice as padding counts once per pass: its first row.
         let mut seen = rustc_hash::FxHashSet::default();
-        for (k, &i) in pool.iter().enumerate() {
-            // A point drawn twice as padding counts once per pass.
-            if !seen.insert(i) {
-                continue;
-            }
-            let i = i as usize;
-            count[i] += 1;
-            let r = slot[i];
-            if r == u32::MAX {
-                continue;
-            }
-            let r = r as usize;
-            for c in 0..l {
-                sum[r * l + c] += v[k * l + c];
+        let first: Vec<bool> = pool.iter().map(|&i| seen.insert(i)).collect();
+        drop(seen);
+        for (&i, &f) in pool.iter().zip(&first) {
+            if f {
+                count[i as usize] += 1;
             }
         }
+        // The latents arrive slab by slab and go straight into the sums.
+        encoder.forward_each(&prep, &mut ws, |k0, v| {
+            for (dk, vk) in v.chunks_exact(l).enumerate() {
+                let k = k0 + dk;
+                let r = slot[pool[k] as usize];
+                if !first[k] || r == u32::MAX {
+                    continue;
+                }
+                let r = r as usize;
+                for c in 0..l {
+                    sum[r * l + c] += vk[c];
+                }
+            }
+        });
     };
     for r in 0..rounds.max(1) as u32 {
         match passes {

@@ -19,6 +19,10 @@ use super::net::{Encoder, FkaConv, InstanceNorm, NetConfig, PpsurfNet, ResBlock}
 /// Support points per parallel chunk.
 const CHUNK: usize = 64;
 
+/// Rows of latents the encoder hands out at a time ([`FusedEncoder::forward_each`]): whole
+/// 64-row chunks, 4 MiB at 64 latents.
+const SLAB: usize = 64 * 256;
+
 /// `eˣ` to ~2e-7 relative error without a libm call, so that loops over it vectorise:
 /// `2ⁿ·2ᶠ` with `n` rounded by the 1.5·2²³ trick and a degree-6 Taylor polynomial of `2ᶠ` on
 /// `|f| ≤ ½`.
@@ -455,18 +459,41 @@ fn dense_par(isa: Isa, d: &Dense, x: &[f32], rows: usize) -> Vec<f32> {
 /// built 64 rows at a time (the chunks of [`dense_par`], so the same bits) instead of as one
 /// `rows × k` matrix: at level 0 of a block's pass that matrix was tens of MB.
 fn dense_cat_relu(isa: Isa, d: &Dense, rows: usize, fill: impl Fn(usize, &mut [f32]) + Sync) -> Vec<f32> {
+    dense_cat_relu_then(isa, d, None, rows, fill)
+}
+
+/// [`dense_cat_relu`], then `then` (no activation) on each chunk of its output when given: the
+/// last up-sampling layer and `fcout` run chunk by chunk, so level 0's `rows × n` activations
+/// are never held whole (56 MB at a block pass of 218k points). The chunks start at multiples
+/// of 64 rows, as [`dense_par`]'s do, so the result is the same bits.
+fn dense_cat_relu_then(isa: Isa, d: &Dense, then: Option<&Dense>, rows: usize, fill: impl Fn(usize, &mut [f32]) + Sync) -> Vec<f32> {
     let (k, n) = d.dims();
-    let mut y = zeros(rows * n);
-    y.par_chunks_mut(64 * n).enumerate().for_each_init(Vec::new, |buf, (ci, yc)| {
-        let nr = yc.len() / n;
-        buf.clear();
-        buf.resize(nr * k, 0.0);
-        for (r, row) in buf.chunks_exact_mut(k).enumerate() {
-            fill(ci * 64 + r, row);
-        }
-        isa.dense(d, buf, nr, false, yc);
-        relu_in_place(yc);
-    });
+    let out_cols = then.map_or(n, |t| t.dims().1);
+    let mut y = zeros(rows * out_cols);
+    y.par_chunks_mut(64 * out_cols).enumerate().for_each_init(
+        || (Vec::new(), Vec::new()),
+        |(buf, mid), (ci, yc)| {
+            let nr = yc.len() / out_cols;
+            buf.clear();
+            buf.resize(nr * k, 0.0);
+            for (r, row) in buf.chunks_exact_mut(k).enumerate() {
+                fill(ci * 64 + r, row);
+            }
+            match then {
+                None => {
+                    isa.dense(d, buf, nr, false, yc);
+                    relu_in_place(yc);
+                }
+                Some(t) => {
+                    mid.clear();
+                    mid.resize(nr * n, 0.0);
+                    isa.dense(d, buf, nr, false, mid);
+                    relu_in_place(mid);
+                    isa.dense(t, mid, nr, false, yc);
+                }
+            }
+        },
+    );
     y
 }
 
@@ -580,6 +607,16 @@ impl FusedEncoder {
     /// [`FusedEncoder::forward`] with the convolutions' row buffers kept in `ws`, so that the
     /// passes of one encode reuse their pages instead of faulting fresh ones in per conv.
     pub fn forward_in(&self, prep: &EncoderPrep, ws: &mut Workspace) -> Vec<f32> {
+        let mut out = Vec::with_capacity(prep.levels[0].len() * self.latent);
+        self.forward_each(prep, ws, |_, rows| out.extend_from_slice(rows));
+        out
+    }
+
+    /// [`FusedEncoder::forward_in`] handing the latents to `sink(first_row, rows)` in order, a
+    /// slab of [`SLAB`] rows at a time, instead of returning `[N0 × latent]`: a block's pass of
+    /// 218k points would hold 56 MB of latents only to add them into the block's sums. The
+    /// slabs are whole 64-row chunks, so the rows are the same bits as [`FusedEncoder::forward`].
+    pub fn forward_each(&self, prep: &EncoderPrep, ws: &mut Workspace, mut sink: impl FnMut(usize, &[f32])) {
         let isa = if self.portable { Isa::Portable } else { Isa::detect() };
         let lv = &prep.levels;
         let k = |l: usize| prep.same[l].len() / lv[l].len().max(1);
@@ -611,7 +648,12 @@ impl FusedEncoder {
             row[ct..].copy_from_slice(&gmax);
         });
         drop(top);
-        for (step, l) in (0..lv.len() - 1).rev().enumerate() {
+        if lv.len() == 1 {
+            let out = dense_par(isa, &self.fcout, &x, p0.len());
+            sink(0, &out);
+            return;
+        }
+        for (step, l) in (1..lv.len() - 1).rev().enumerate() {
             let c = x.len() / lv[l + 1].len().max(1);
             // Each skip is used once, on the way up: freed as soon as its level is done.
             let skip = skips.pop().expect("one skip per level below the top");
@@ -623,8 +665,21 @@ impl FusedEncoder {
                 row[c..].copy_from_slice(&skip[i * cs..(i + 1) * cs]);
             });
         }
-        let out = dense_par(isa, &self.fcout, &x, p0.len());
-        debug_assert_eq!(out.len(), p0.len() * self.latent);
-        out
+        // Level 0: the last up-sampling layer and `fcout`, one slab at a time.
+        let step = lv.len() - 2;
+        let c = x.len() / lv[1].len().max(1);
+        let skip = skips.pop().expect("one skip per level below the top");
+        let cs = skip.len() / p0.len().max(1);
+        let up = &prep.up[0];
+        for s0 in (0..p0.len()).step_by(SLAB) {
+            let n = SLAB.min(p0.len() - s0);
+            let out = dense_cat_relu_then(isa, &self.up[step], Some(&self.fcout), n, |i, row| {
+                let u = up[s0 + i] as usize;
+                row[..c].copy_from_slice(&x[u * c..(u + 1) * c]);
+                row[c..].copy_from_slice(&skip[(s0 + i) * cs..(s0 + i + 1) * cs]);
+            });
+            debug_assert_eq!(out.len(), n * self.latent);
+            sink(s0, &out);
+        }
     }
 }
