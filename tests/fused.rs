@@ -118,6 +118,12 @@ fn fused_output_is_independent_of_the_batch_split() {
 
 /// The fused encoder against burn's on one prepared input.
 fn compare_encoder(net: &PpsurfNet, cfg: &NetConfig, n: usize, what: &str) {
+    compare_encoder_within(net, cfg, n, 3e-5, what);
+}
+
+/// [`compare_encoder`] within `rel` (burn sums an instance norm's rows in f32, so its rounding
+/// grows with the rows).
+fn compare_encoder_within(net: &PpsurfNet, cfg: &NetConfig, n: usize, rel: f32, what: &str) {
     use ppsurf_stream::model::batch::{encoder_batch, prepare_encoder};
     use ppsurf_stream::model::fused_encoder::FusedEncoder;
     let device = Device::flex();
@@ -130,7 +136,7 @@ fn compare_encoder(net: &PpsurfNet, cfg: &NetConfig, n: usize, what: &str) {
     fe.force_portable(true);
     let portable = fe.forward(&prep);
     assert_eq!(fused.len(), reference.len(), "{what}: latent shape");
-    assert_close(&fused, &portable, &reference, 3e-5, &format!("{what}: encoder latent"));
+    assert_close(&fused, &portable, &reference, rel, &format!("{what}: encoder latent"));
 }
 
 #[test]
@@ -158,8 +164,12 @@ fn encoder_latents_handed_out_in_slabs_match_burn() {
     use ppsurf_stream::model::batch::prepare_encoder;
     use ppsurf_stream::model::fused_encoder::{FusedEncoder, Workspace};
     let cfg = NetConfig::by_name("tiny").unwrap();
-    let net = PpsurfNet::new(&cfg, &Device::flex());
-    compare_encoder(&net, &cfg, 40_000, "tiny, 40k points");
+    let device = Device::flex();
+    device.seed(40);
+    let net = PpsurfNet::new(&cfg, &device);
+    // 1e-4 of the spread: burn's f32 norm sums over 320k rows round at about 4e-5 (a slab out
+    // of place or a row lost would be off by the spread itself).
+    compare_encoder_within(&net, &cfg, 40_000, 1e-4, "tiny, 40k points");
     let prep = prepare_encoder(sphere(40_000, 11), &cfg, &mut Rng(9));
     let fe = FusedEncoder::new(&burn::module::Module::valid(&net), &cfg);
     let mut starts = Vec::new();
