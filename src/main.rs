@@ -9,8 +9,8 @@ use clap::Parser;
 static GLOBAL: tikv_jemallocator::Jemalloc = tikv_jemallocator::Jemalloc;
 
 // One arena instead of jemalloc's four per CPU: the workers' encoder and tile buffers come and
-// go in turns, and with an arena per thread each arena kept its own freed pages (1M block:
-// 414 → 395 MB peak, the same mesh; BENCHMARKS.md). `_RJEM_MALLOC_CONF` still overrides it.
+// go in turns, and with several arenas the peak was higher (1M block: 414 → 395 MB, the same
+// mesh; BENCHMARKS.md). `_RJEM_MALLOC_CONF` still overrides it.
 #[cfg(feature = "jemalloc")]
 #[allow(non_upper_case_globals, unsafe_code)]
 #[unsafe(export_name = "_rjem_malloc_conf")]
