@@ -497,6 +497,14 @@ fn dense_cat_relu_then(isa: Isa, d: &Dense, then: Option<&Dense>, rows: usize, f
     y
 }
 
+/// The input row `i` of an up-sampling layer: the coarse level's features `x` (`c` wide) at the
+/// point's parent `up[i]`, then its own skip features (`cs` wide).
+fn up_row(x: &[f32], c: usize, skip: &[f32], cs: usize, up: &[u32], i: usize, row: &mut [f32]) {
+    let u = up[i] as usize;
+    row[..c].copy_from_slice(&x[u * c..(u + 1) * c]);
+    row[c..].copy_from_slice(&skip[i * cs..(i + 1) * cs]);
+}
+
 fn relu_in_place(v: &mut [f32]) {
     for x in v {
         *x = x.max(0.0);
@@ -659,11 +667,7 @@ impl FusedEncoder {
             let skip = skips.pop().expect("one skip per level below the top");
             let cs = skip.len() / lv[l].len().max(1);
             let up = &prep.up[l];
-            x = dense_cat_relu(isa, &self.up[step], lv[l].len(), |i, row| {
-                let u = up[i] as usize;
-                row[..c].copy_from_slice(&x[u * c..(u + 1) * c]);
-                row[c..].copy_from_slice(&skip[i * cs..(i + 1) * cs]);
-            });
+            x = dense_cat_relu(isa, &self.up[step], lv[l].len(), |i, row| up_row(&x, c, &skip, cs, up, i, row));
         }
         // Level 0: the last up-sampling layer and `fcout`, one slab at a time.
         let step = lv.len() - 2;
@@ -673,11 +677,7 @@ impl FusedEncoder {
         let up = &prep.up[0];
         for s0 in (0..p0.len()).step_by(SLAB) {
             let n = SLAB.min(p0.len() - s0);
-            let out = dense_cat_relu_then(isa, &self.up[step], Some(&self.fcout), n, |i, row| {
-                let u = up[s0 + i] as usize;
-                row[..c].copy_from_slice(&x[u * c..(u + 1) * c]);
-                row[c..].copy_from_slice(&skip[(s0 + i) * cs..(s0 + i + 1) * cs]);
-            });
+            let out = dense_cat_relu_then(isa, &self.up[step], Some(&self.fcout), n, |i, row| up_row(&x, c, &skip, cs, up, s0 + i, row));
             debug_assert_eq!(out.len(), n * self.latent);
             sink(s0, &out);
         }
