@@ -1,14 +1,16 @@
 //! Encoder cost per pass (one `subsample`-point input): level hierarchy and kNN preparation,
 //! the burn forward (1, 2 and 4 subsamples per call) and the fused CPU encoder, same run.
 //!
-//! `cargo run --release --example bench_encoder [-- cpu|paper [fused-only]]`
+//! `cargo run --release --example bench_encoder [-- cpu|paper [fused-only [POINTS [BUDGET_BYTES]]]]`:
+//! POINTS sets the points per pass (a tiled run's keyed passes hold a third of a block, about
+//! 200k), BUDGET_BYTES the conv workspace (a run's is `--memory` / 32).
 
 use std::time::Instant;
 
 use burn::module::Module;
 use burn::tensor::Device;
 use ppsurf_stream::model::batch::{encoder_batch, prepare_encoder};
-use ppsurf_stream::model::fused_encoder::FusedEncoder;
+use ppsurf_stream::model::fused_encoder::{FusedEncoder, Workspace};
 use ppsurf_stream::model::knn::Rng;
 use ppsurf_stream::model::net::{NetConfig, PpsurfNet};
 
@@ -23,28 +25,44 @@ fn main() {
     let device = Device::flex();
     let model = PpsurfNet::new(&cfg, &device).valid();
     let mut rng = Rng(3);
-    // A unit sphere of the subsample's size: the cost does not depend on the shape.
+    let args: Vec<String> = std::env::args().collect();
+    let points: usize = args.get(3).and_then(|v| v.parse().ok()).unwrap_or(cfg.subsample);
+    let budget: usize = args.get(4).and_then(|v| v.parse().ok()).unwrap_or(0);
+    // A sphere of the pass's size: the cost does not depend on the shape, but the gathers do
+    // depend on the order, so the points are sorted by position as a tiled run's blocks are
+    // (`Spill::gather`): random order made every neighbour a cache miss.
     let cloud = |rng: &mut Rng| -> Vec<[f32; 3]> {
-        (0..cfg.subsample)
+        let mut v: Vec<[f32; 3]> = (0..points)
             .map(|_| {
                 let v = [rng.normal(), rng.normal(), rng.normal()];
                 let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
                 v.map(|c| (0.4 * c / n) as f32)
             })
-            .collect()
+            .collect();
+        v.sort_by(|p, q| p[0].total_cmp(&q[0]).then(p[1].total_cmp(&q[1])).then(p[2].total_cmp(&q[2])));
+        v
     };
-    println!("profile {profile}, {} points per pass", cfg.subsample);
+    println!("profile {profile}, {points} points per pass, conv workspace budget {budget} bytes (0: unbounded)");
     let fused = FusedEncoder::new(&model, &cfg);
-    let mut fused_s = Vec::new();
-    for _ in 0..7 {
-        let prep = prepare_encoder(cloud(&mut rng), &cfg, &mut rng);
+    let mut ws = Workspace::with_budget(budget);
+    let (mut prep_s, mut fused_s) = (Vec::new(), Vec::new());
+    let reps = if points > 50_000 { 3 } else { 7 };
+    for _ in 0..reps {
+        let c = cloud(&mut rng);
         let t = Instant::now();
-        let v = fused.forward(&prep);
+        let prep = prepare_encoder(c, &cfg, &mut rng);
+        prep_s.push(t.elapsed().as_secs_f64());
+        let t = Instant::now();
+        let v = fused.forward_in(&prep, &mut ws);
         fused_s.push(t.elapsed().as_secs_f64());
-        assert_eq!(v.len(), cfg.subsample * cfg.latent);
+        assert_eq!(v.len(), points * cfg.latent);
     }
     let fused_ms = median(fused_s) * 1e3;
-    println!("fused: forward {fused_ms:.1} ms / pass (median of 7)");
+    println!(
+        "fused: prepare {:.1} ms, forward {fused_ms:.1} ms / pass (medians of {reps}); {:.0} points/s through the forward",
+        median(prep_s) * 1e3,
+        points as f64 / (fused_ms * 1e-3)
+    );
     if std::env::args().nth(2).as_deref() == Some("fused-only") {
         return;
     }

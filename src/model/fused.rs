@@ -21,6 +21,9 @@ use super::net::{NetConfig, PpsurfNet};
 /// Columns per kernel block: one AVX-512 register, two AVX2 registers.
 const NC: usize = 16;
 
+/// Columns per block of layers with 8 outputs (see [`block_width`]).
+const NC_HALF: usize = NC / 2;
+
 /// `n` zeros, written rather than requested zeroed from the allocator: jemalloc zeroes a
 /// reused large extent with `madvise(MADV_DONTNEED)`, so every `vec![0f32; n]` of 16 KiB or more
 /// in a hot loop cost a purge and a page fault per 4 KiB on first write (the encoder's per-chunk
@@ -47,7 +50,8 @@ pub struct Dense {
     n: usize,
     /// Row-major `[k, n]` (kept for the per-query product and the narrow path).
     w: Vec<f32>,
-    /// `n` divisible by [`NC`]: `[n / NC][k][NC]`, so a column block's rows are contiguous.
+    /// `[n / nc][k][nc]` with `nc` = [`block_width`] of `n`, so a column block's rows are
+    /// contiguous (empty for the narrow path).
     packed: Vec<f32>,
     b: Vec<f32>,
 }
@@ -161,15 +165,29 @@ fn pack(w: &[f32], k: usize, n: usize) -> Vec<f32> {
     p
 }
 
-/// Column blocks of [`NC`], each `[k][NC]`; empty when `n` is not divisible by [`NC`].
+/// Columns per kernel block for `n` outputs: [`NC`], or half of it (one AVX2 register) for the
+/// encoder's bottleneck layers of 8 outputs, which ran as scalar dot products before (a quarter
+/// of the dense kernel's time on a block's pass, `perf`); 0 = the narrow path.
+fn block_width(n: usize) -> usize {
+    if n.is_multiple_of(NC) {
+        NC
+    } else if n.is_multiple_of(NC_HALF) {
+        NC_HALF
+    } else {
+        0
+    }
+}
+
+/// Column blocks of [`block_width`], each `[k][width]`; empty when `n` has no block width.
 fn pack_into(w: &[f32], k: usize, n: usize, p: &mut Vec<f32>) {
     p.clear();
-    if !n.is_multiple_of(NC) {
+    let nc = block_width(n);
+    if nc == 0 {
         return;
     }
-    for c0 in (0..n).step_by(NC) {
+    for c0 in (0..n).step_by(nc) {
         for r in 0..k {
-            p.extend_from_slice(&w[r * n + c0..r * n + c0 + NC]);
+            p.extend_from_slice(&w[r * n + c0..r * n + c0 + nc]);
         }
     }
 }
@@ -448,52 +466,70 @@ fn dense<const R: usize, const FMA: bool>(d: &Dense, x: &[f32], rows: usize, rel
 fn dense_view<const R: usize, const FMA: bool>(d: View, x: &[f32], rows: usize, relu: bool, y: &mut [f32]) {
     let (k, n) = (d.k, d.n);
     assert!(x.len() >= rows * k && y.len() >= rows * n, "dense buffers");
-    if !n.is_multiple_of(NC) {
-        // Narrow outputs (attention scores, logits): dot products.
-        for r in 0..rows {
-            let xr = &x[r * k..(r + 1) * k];
-            for c in 0..n {
-                let mut acc = d.b[c];
-                for (kk, &xv) in xr.iter().enumerate() {
-                    acc = madd::<FMA>(xv, d.w[kk * n + c], acc);
-                }
-                y[r * n + c] = if relu { acc.max(0.0) } else { acc };
-            }
-        }
-        return;
+    match block_width(n) {
+        NC => dense_blocks::<R, NC, FMA>(d, x, rows, relu, y),
+        NC_HALF => dense_blocks::<R, NC_HALF, FMA>(d, x, rows, relu, y),
+        _ => dense_narrow::<FMA>(d, x, rows, relu, y),
     }
+}
+
+/// Narrow outputs (attention scores, logits): dot products.
+#[inline(always)]
+fn dense_narrow<const FMA: bool>(d: View, x: &[f32], rows: usize, relu: bool, y: &mut [f32]) {
+    let (k, n) = (d.k, d.n);
+    for r in 0..rows {
+        let xr = &x[r * k..(r + 1) * k];
+        for c in 0..n {
+            let mut acc = d.b[c];
+            for (kk, &xv) in xr.iter().enumerate() {
+                acc = madd::<FMA>(xv, d.w[kk * n + c], acc);
+            }
+            y[r * n + c] = if relu { acc.max(0.0) } else { acc };
+        }
+    }
+}
+
+/// Column blocks of `W` outputs, `R` rows sharing each loaded weight row. Each output adds its
+/// `k` products in order onto the bias, as [`dense_narrow`] does, so both give the same bits.
+#[inline(always)]
+fn dense_blocks<const R: usize, const W: usize, const FMA: bool>(d: View, x: &[f32], rows: usize, relu: bool, y: &mut [f32]) {
+    let (k, n) = (d.k, d.n);
     let mut r0 = 0;
     while r0 < rows {
         if r0 + R <= rows {
-            rows_block::<R, FMA>(d, &x[r0 * k..(r0 + R) * k], relu, &mut y[r0 * n..(r0 + R) * n]);
+            rows_block::<R, W, FMA>(d, &x[r0 * k..(r0 + R) * k], relu, &mut y[r0 * n..(r0 + R) * n]);
             r0 += R;
         } else {
-            rows_block::<1, FMA>(d, &x[r0 * k..(r0 + 1) * k], relu, &mut y[r0 * n..(r0 + 1) * n]);
+            rows_block::<1, W, FMA>(d, &x[r0 * k..(r0 + 1) * k], relu, &mut y[r0 * n..(r0 + 1) * n]);
             r0 += 1;
         }
     }
 }
 
+/// `R` rows of outputs. The rows are read through `R` slices: interleaving them into one
+/// buffer (one pointer) let the compiler vectorise across the rows instead of the columns once
+/// inlined into the query path (`perf annotate`: 8-lane multiply-adds on stack operands), and
+/// the README sample took 164 s instead of 21 s.
 #[inline(always)]
-fn rows_block<const R: usize, const FMA: bool>(d: View, x: &[f32], relu: bool, y: &mut [f32]) {
+fn rows_block<const R: usize, const W: usize, const FMA: bool>(d: View, x: &[f32], relu: bool, y: &mut [f32]) {
     let (k, n) = (d.k, d.n);
     let x: [&[f32]; R] = std::array::from_fn(|r| &x[r * k..(r + 1) * k]);
-    for (cb, wblock) in d.packed.chunks_exact(k * NC).enumerate() {
-        let c0 = cb * NC;
-        let bias: &[f32; NC] = d.b[c0..c0 + NC].try_into().expect("bias block");
+    for (cb, wblock) in d.packed.chunks_exact(k * W).enumerate() {
+        let c0 = cb * W;
+        let bias: &[f32; W] = d.b[c0..c0 + W].try_into().expect("bias block");
         let mut acc = [*bias; R];
-        for (kk, wrow) in wblock.chunks_exact(NC).enumerate() {
-            let wrow: &[f32; NC] = wrow.try_into().expect("weight row");
+        for (kk, wrow) in wblock.chunks_exact(W).enumerate() {
+            let wrow: &[f32; W] = wrow.try_into().expect("weight row");
             for r in 0..R {
                 let xv = x[r][kk];
-                for c in 0..NC {
+                for c in 0..W {
                     acc[r][c] = madd::<FMA>(xv, wrow[c], acc[r][c]);
                 }
             }
         }
         for r in 0..R {
-            let dst = &mut y[r * n + c0..r * n + c0 + NC];
-            for c in 0..NC {
+            let dst = &mut y[r * n + c0..r * n + c0 + W];
+            for c in 0..W {
                 dst[c] = if relu { acc[r][c].max(0.0) } else { acc[r][c] };
             }
         }
@@ -647,5 +683,45 @@ fn block<const R: usize, const FMA: bool>(job: &Job, s: &mut Scratch, out: &mut 
     dense::<R, FMA>(&net.out, cur, nq, false, logits);
     for (o, lg) in out.iter_mut().zip(logits.chunks_exact(2)) {
         *o = lg[0] - lg[1];
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Values with full mantissas, so that a different order or a fused multiply-add shows.
+    fn values(n: usize, seed: u64) -> Vec<f32> {
+        let mut r = super::super::knn::Rng(seed);
+        (0..n).map(|_| (r.f64() * 2.0 - 1.0) as f32 * 1.37).collect()
+    }
+
+    #[test]
+    fn column_blocks_give_the_dot_products_bits() {
+        // 8 outputs take the half-width blocks, 16 and 32 the full ones, 3 and 12 the narrow path.
+        for n in [3usize, 8, 12, 16, 24, 32] {
+            for k in [1usize, 3, 17, 128] {
+                let d = Dense::new(k, n, values(k * n, 1 + n as u64), values(n, 2 + k as u64));
+                for rows in [1usize, 7, 8, 9, 64] {
+                    let x = values(rows * k, 3 + rows as u64);
+                    for relu in [false, true] {
+                        let mut want = vec![0f32; rows * n];
+                        dense_narrow::<false>(d.view(), &x, rows, relu, &mut want);
+                        let mut got = vec![0f32; rows * n];
+                        dense::<4, false>(&d, &x, rows, relu, &mut got);
+                        let same = want.iter().zip(&got).all(|(a, b)| a.to_bits() == b.to_bits());
+                        assert!(same, "n {n}, k {k}, rows {rows}, relu {relu}: blocks differ from the dot products");
+                        // The detected SIMD kernels against the dot products with multiply-adds.
+                        let isa = Isa::detect();
+                        if isa.name() != "portable" {
+                            dense_narrow::<true>(d.view(), &x, rows, relu, &mut want);
+                            isa.dense(&d, &x, rows, relu, &mut got);
+                            let same = want.iter().zip(&got).all(|(a, b)| a.to_bits() == b.to_bits());
+                            assert!(same, "n {n}, k {k}, rows {rows}, relu {relu}: {} blocks differ", isa.name());
+                        }
+                    }
+                }
+            }
+        }
     }
 }

@@ -83,7 +83,13 @@ impl Norm {
 }
 
 /// `(Σx, Σx²)` per channel of `rows × c` values, in f64.
-fn moments(v: &[f32], c: usize) -> Vec<f64> {
+#[inline(always)]
+fn moments_body(_isa: Isa, v: &[f32], c: usize) -> Vec<f64> {
+    if c == 16 { moments_fixed::<16>(v) } else { moments_general(v, c) }
+}
+
+#[inline(always)]
+fn moments_general(v: &[f32], c: usize) -> Vec<f64> {
     let mut s = vec![0f64; 2 * c];
     for row in v.chunks_exact(c) {
         for (ch, &x) in row.iter().enumerate() {
@@ -92,6 +98,25 @@ fn moments(v: &[f32], c: usize) -> Vec<f64> {
             s[c + ch] += x * x;
         }
     }
+    s
+}
+
+/// [`moments_general`] for `C` channels, the sums in fixed arrays so that they stay in vector
+/// registers (the general loop was 8 % of a block's encode, `perf`). Each channel still adds
+/// its rows in order, so the sums are the same bits.
+#[inline(always)]
+fn moments_fixed<const C: usize>(v: &[f32]) -> Vec<f64> {
+    let (mut s1, mut s2) = ([0f64; C], [0f64; C]);
+    for row in v.chunks_exact(C) {
+        let row: &[f32; C] = row.try_into().expect("row of C channels");
+        for ch in 0..C {
+            let x = row[ch] as f64;
+            s1[ch] += x;
+            s2[ch] += x * x;
+        }
+    }
+    let mut s = s1.to_vec();
+    s.extend_from_slice(&s2);
     s
 }
 
@@ -243,7 +268,7 @@ impl Conv {
                 tmp.extend_from_slice(ac);
                 let mix = Mix { k, ks, scale: sc, shift: sh, wa: &self.fc2_a, wg: &self.fc2_g };
                 activate_and_mix(isa, &mix, &mut tmp[..], wc, n, ac);
-                moments(ac, ks)
+                moments(isa, ac, ks)
             })
             .collect()
     }
@@ -336,6 +361,7 @@ macro_rules! dispatched {
     };
 }
 
+dispatched!(moments, moments_body, moments_avx512, moments_avx2, (v: &[f32], c: usize) -> Vec<f64>);
 dispatched!(offsets_weights, offsets_weights_body, offsets_weights_avx512, offsets_weights_avx2,
     (conv: &Conv, c: &Nbhd<'_>, wc: &mut [f32], ac: &mut [f32]) -> Vec<f64>);
 dispatched!(activate_and_mix, activate_and_mix_body, activate_and_mix_avx512, activate_and_mix_avx2,
@@ -371,7 +397,7 @@ fn offsets_weights_body(isa: Isa, conv: &Conv, c: &Nbhd<'_>, wc: &mut [f32], ac:
         }
     }
     isa.dense(&conv.fc1, &local, n * k, false, ac);
-    moments(ac, conv.ks)
+    moments(isa, ac, conv.ks)
 }
 
 /// `a ← silu(a·scale + shift)`; `g_i = max_j a_ij·w_ij`; `out_ij = a_ij·Wa + g_i·Wg` for `n`
@@ -680,6 +706,23 @@ impl FusedEncoder {
             let out = dense_cat_relu_then(isa, &self.up[step], Some(&self.fcout), n, |i, row| up_row(&x, c, &skip, cs, up, s0 + i, row));
             debug_assert_eq!(out.len(), n * self.latent);
             sink(s0, &out);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sixteen_channel_moments_are_the_general_loops_bits() {
+        let mut r = super::super::knn::Rng(5);
+        for rows in [0usize, 1, 63, 1024] {
+            let v: Vec<f32> = (0..rows * 16).map(|_| (r.normal() * 3.1) as f32).collect();
+            let want = moments_general(&v, 16);
+            let got = moments(Isa::detect(), &v, 16);
+            assert_eq!(want.len(), got.len());
+            assert!(want.iter().zip(&got).all(|(a, b)| a.to_bits() == b.to_bits()), "{rows} rows");
         }
     }
 }
