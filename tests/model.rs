@@ -113,35 +113,44 @@ mod model_io {
     #[test]
     fn moving_points_outside_a_patch_keeps_the_local_feature_and_changes_the_global_one() {
         use ppsurf_stream::model::batch::{Sample, prepare_training};
-        let d = Device::flex();
         let cfg = tiny();
-        let net = PpsurfNet::new(&cfg, &d).valid();
         let pts = cloud(300, 5); // = subsample size: every point is encoded
         let q = vec![[0.0f32, 0.0, 0.05]];
-        let feats = |pts: &[[f32; 3]]| {
-            let s = Sample { points: pts.to_vec(), queries: q.clone(), labels: vec![0] };
-            let (enc, qp) = prepare_training(&s, &cfg, 11);
-            let e = ppsurf_stream::model::batch::encoder_batch(&[&enc], &d);
-            let lat = net.encoder.forward(&e);
-            let [b, n, l] = lat.dims();
-            let (idx, off, pat) = ppsurf_stream::model::batch::query_batch(&[&qp], n, &cfg, &d);
-            let z = lat.reshape([b * n, l]).select(0, idx).reshape([1, cfg.k_decoder, l]);
-            (vec2(net.local.forward(pat)), vec2(net.decoder.forward(z, off)), qp.patches.clone())
-        };
-        let (l0, g0, _) = feats(&pts);
-        // The farthest point from the query is outside its patch.
+        // The farthest point from the query is outside its patch, the nearest inside.
         let far = (0..pts.len()).max_by(|&a, &b| dist(pts[a], q[0]).total_cmp(&dist(pts[b], q[0]))).unwrap();
-        let mut moved = pts.clone();
-        moved[far][2] += 0.05;
-        let (l1, g1, _) = feats(&moved);
-        assert_eq!(l0, l1, "local feature changed although the patch did not");
-        assert_ne!(g0, g1, "global feature did not see the moved point");
-        // Moving a patch point changes the local feature.
         let near = (0..pts.len()).min_by(|&a, &b| dist(pts[a], q[0]).total_cmp(&dist(pts[b], q[0]))).unwrap();
-        let mut moved = pts.clone();
-        moved[near][0] += 0.01;
-        let (l2, _, _) = feats(&moved);
-        assert_ne!(l0, l2);
+        // Seeded draws of the weights: an unseeded one now and then gave a local branch whose
+        // max-pool ignored the nearest point (CI, session 13), so the last check compared
+        // nothing. Every draw must pass the first two checks; the last needs one draw that
+        // sees the nearest point.
+        for attempt in 0..8u64 {
+            let d = Device::flex();
+            d.seed(300 + attempt);
+            let net = PpsurfNet::new(&cfg, &d).valid();
+            let feats = |pts: &[[f32; 3]]| {
+                let s = Sample { points: pts.to_vec(), queries: q.clone(), labels: vec![0] };
+                let (enc, qp) = prepare_training(&s, &cfg, 11);
+                let e = ppsurf_stream::model::batch::encoder_batch(&[&enc], &d);
+                let lat = net.encoder.forward(&e);
+                let [b, n, l] = lat.dims();
+                let (idx, off, pat) = ppsurf_stream::model::batch::query_batch(&[&qp], n, &cfg, &d);
+                let z = lat.reshape([b * n, l]).select(0, idx).reshape([1, cfg.k_decoder, l]);
+                (vec2(net.local.forward(pat)), vec2(net.decoder.forward(z, off)))
+            };
+            let (l0, g0) = feats(&pts);
+            let mut moved = pts.clone();
+            moved[far][2] += 0.05;
+            let (l1, g1) = feats(&moved);
+            assert_eq!(l0, l1, "draw {attempt}: local feature changed although the patch did not");
+            assert_ne!(g0, g1, "draw {attempt}: global feature did not see the moved point");
+            // Moving a patch point changes the local feature.
+            let mut moved = pts.clone();
+            moved[near][0] += 0.01;
+            if feats(&moved).0 != l0 {
+                return;
+            }
+        }
+        panic!("in eight seeded draws the local feature never saw its nearest patch point move");
     }
 
     fn dist(a: [f32; 3], b: [f32; 3]) -> f32 {
