@@ -1,4 +1,4 @@
-//! Encoder cost per pass (one `subsample`-point input): level hierarchy and kNN preparation,
+//! Encoder cost per pass (the profile's `subsample` points, or POINTS): level hierarchy and kNN preparation,
 //! the burn forward (1, 2 and 4 subsamples per call) and the fused CPU encoder, same run.
 //!
 //! `cargo run --release --example bench_encoder [-- cpu|paper [fused-only [POINTS [BUDGET_BYTES]]]]`:
@@ -63,7 +63,7 @@ fn main() {
         median(prep_s) * 1e3,
         points as f64 / (fused_ms * 1e-3)
     );
-    if std::env::args().nth(2).as_deref() == Some("fused-only") {
+    if args.get(2).map(String::as_str) == Some("fused-only") {
         return;
     }
     for b in [1usize, 2, 4] {

@@ -699,6 +699,7 @@ mod tests {
     #[test]
     fn column_blocks_give_the_dot_products_bits() {
         // 8 outputs take the half-width blocks, 16 and 32 the full ones, 3 and 12 the narrow path.
+        let isa = Isa::detect();
         for n in [3usize, 8, 12, 16, 24, 32] {
             for k in [1usize, 3, 17, 128] {
                 let d = Dense::new(k, n, values(k * n, 1 + n as u64), values(n, 2 + k as u64));
@@ -712,7 +713,6 @@ mod tests {
                         let same = want.iter().zip(&got).all(|(a, b)| a.to_bits() == b.to_bits());
                         assert!(same, "n {n}, k {k}, rows {rows}, relu {relu}: blocks differ from the dot products");
                         // The detected SIMD kernels against the dot products with multiply-adds.
-                        let isa = Isa::detect();
                         if isa.name() != "portable" {
                             dense_narrow::<true>(d.view(), &x, rows, relu, &mut want);
                             isa.dense(&d, &x, rows, relu, &mut got);
