@@ -6,9 +6,12 @@
 //! tile its own crop as context, and tiles disagreed on inside/outside at 10–27 % of seam
 //! samples).
 //!
-//! Blocks are computed on first use by whichever tile needs them, stored in the work directory
-//! (one zstd file per block, written atomically, so concurrent array jobs at worst compute one
-//! twice) and kept in an in-memory cache bounded in bytes (a share of `--memory`).
+//! Blocks are computed on first use by whichever tile needs them and stored in the work
+//! directory (one file per block, written atomically, so concurrent array jobs at worst
+//! compute one twice). A block just computed stays in a small in-memory cache bounded in bytes
+//! (a share of `--memory`) while its neighbours ask for it; any other block is streamed from its
+//! file straight into the asking tile's rows, so a block that is read is never held whole (an
+//! interior block is ~40 MB, and a tile meets up to eight).
 
 use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
@@ -77,53 +80,153 @@ impl BlockRows {
         w.write_all(&buf)
     }
 
-    /// Reads what [`BlockRows::write_to`] wrote, streamed (the rows are decoded straight into
-    /// their own vector: a block read costs the block, not twice it). `None` if the data is
-    /// short, long or inconsistent.
-    fn read_from(r: &mut impl std::io::Read) -> Option<BlockRows> {
-        let mut u = [0u8; 8];
-        let mut next = |r: &mut dyn std::io::Read| -> Option<u64> {
-            r.read_exact(&mut u).ok()?;
-            Some(u64::from_le_bytes(u))
-        };
-        let (n, width) = (next(r)? as usize, next(r)? as usize);
-        // A corrupt header must not allocate without bound: the rows must then be there.
-        if n.checked_mul(width.max(1))? > 1 << 34 {
-            return None;
+    /// Copies the rows of the points in `want` into `out`.
+    fn copy_into(&self, b: BlockId, want: &Wanted, out: &mut Fill<'_>) -> Result<(), Error> {
+        if self.width != out.width && !self.rows.is_empty() {
+            return Err(width_error(b, self.width, out.width));
         }
-        let mut index = FxHashMap::default();
-        index.reserve(n);
-        let mut buf = vec![0u8; 24 * 2730];
-        let mut i = 0;
-        while i < n {
-            let m = (n - i).min(2730);
-            r.read_exact(&mut buf[..24 * m]).ok()?;
-            for (k, c) in buf[..24 * m].chunks_exact(24).enumerate() {
-                let w = |o: usize| u64::from_le_bytes(c[o..o + 8].try_into().expect("8 bytes"));
-                index.insert([w(0), w(8), w(16)], (i + k) as u32);
+        let w = out.width;
+        for (k, &slot) in &want.slots {
+            if let Some(&i) = self.index.get(k) {
+                let (i, slot) = (i as usize, slot as usize);
+                out.values[slot * w..(slot + 1) * w].copy_from_slice(&self.rows[i * w..(i + 1) * w]);
+                out.found[slot] = true;
             }
-            i += m;
         }
-        let total = n * width;
-        let mut rows = Vec::with_capacity(total);
-        while rows.len() < total {
-            let m = (total - rows.len()).min(buf.len() / 4);
-            r.read_exact(&mut buf[..4 * m]).ok()?;
-            rows.extend(buf[..4 * m].chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes"))));
-        }
-        // Nothing may follow.
-        if r.read(&mut u).ok()? != 0 {
-            return None;
-        }
-        Some(BlockRows { index, rows, width })
+        out.copy_duplicates(want);
+        Ok(())
     }
+}
+
+/// The points whose rows a block is asked for: position bits → destination row. Points at a
+/// position already wanted (exact duplicates) take the same row.
+#[derive(Debug, Default)]
+pub struct Wanted {
+    slots: FxHashMap<[u64; 3], u32>,
+    /// (duplicate's row, first row at its position).
+    dups: Vec<(u32, u32)>,
+}
+
+impl Wanted {
+    /// Asks for the row of the point at `p` into destination row `slot`.
+    pub fn push(&mut self, p: [f64; 3], slot: u32) {
+        match self.slots.entry(bits(p)) {
+            std::collections::hash_map::Entry::Occupied(e) => self.dups.push((slot, *e.get())),
+            std::collections::hash_map::Entry::Vacant(e) => {
+                e.insert(slot);
+            }
+        }
+    }
+
+    /// Forgets every point (keeps the allocation).
+    pub fn clear(&mut self) {
+        self.slots.clear();
+        self.dups.clear();
+    }
+}
+
+/// Destination rows: `[n × width]` values and whether each row was found.
+pub struct Fill<'a> {
+    /// `[n × width]`, row-major.
+    pub values: &'a mut [f32],
+    /// Row `i` was filled.
+    pub found: &'a mut [bool],
+    /// Values per row (the network's).
+    pub width: usize,
+}
+
+impl Fill<'_> {
+    fn copy_duplicates(&mut self, want: &Wanted) {
+        let w = self.width;
+        for &(d, f) in &want.dups {
+            let (d, f) = (d as usize, f as usize);
+            if self.found[f] {
+                self.values.copy_within(f * w..(f + 1) * w, d * w);
+                self.found[d] = true;
+            }
+        }
+    }
+}
+
+fn width_error(b: BlockId, have: usize, want: usize) -> Error {
+    MeshError::Occupancy(format!("encoder block {b:?} has rows of {have} values, the network takes {want}")).into()
+}
+
+/// Streams what [`BlockRows::write_to`] wrote into the rows of the points in `want`, holding
+/// only the matches (8 bytes each) and a read buffer, not the block. `None` if the data is short,
+/// long or inconsistent; `Some(Err(width))` if its rows do not have `out.width` values. Rows
+/// are flagged found only once the whole block has been read and checked.
+fn stream_from(r: &mut impl std::io::Read, want: &Wanted, out: &mut Fill<'_>) -> Option<Result<(), usize>> {
+    let mut u = [0u8; 8];
+    let mut next = |r: &mut dyn std::io::Read| -> Option<u64> {
+        r.read_exact(&mut u).ok()?;
+        Some(u64::from_le_bytes(u))
+    };
+    let (n, width) = (next(r)? as usize, next(r)? as usize);
+    // A corrupt header must not loop without bound: the rows must then be there.
+    if n.checked_mul(width.max(1))? > 1 << 34 {
+        return None;
+    }
+    if width != out.width && n > 0 {
+        return Some(Err(width));
+    }
+    // (row in the block, destination row), in block order.
+    let mut hits: Vec<(u32, u32)> = Vec::with_capacity(want.slots.len());
+    let mut buf = vec![0u8; 24 * 2730];
+    let mut i = 0;
+    while i < n {
+        let m = (n - i).min(2730);
+        r.read_exact(&mut buf[..24 * m]).ok()?;
+        for (k, c) in buf[..24 * m].chunks_exact(24).enumerate() {
+            let w = |o: usize| u64::from_le_bytes(c[o..o + 8].try_into().expect("8 bytes"));
+            if let Some(&slot) = want.slots.get(&[w(0), w(8), w(16)]) {
+                hits.push(((i + k) as u32, slot));
+            }
+        }
+        i += m;
+    }
+    let row_bytes = 4 * width;
+    let per_read = (buf.len() / row_bytes.max(1)).max(1);
+    if buf.len() < per_read * row_bytes {
+        buf.resize(per_read * row_bytes, 0);
+    }
+    let (mut row, mut h) = (0usize, 0usize);
+    while row < n {
+        let m = (n - row).min(per_read);
+        r.read_exact(&mut buf[..m * row_bytes]).ok()?;
+        while h < hits.len() && (hits[h].0 as usize) < row + m {
+            let (src, slot) = (hits[h].0 as usize - row, hits[h].1 as usize);
+            let bytes = &buf[src * row_bytes..(src + 1) * row_bytes];
+            for (v, c) in out.values[slot * width..(slot + 1) * width].iter_mut().zip(bytes.chunks_exact(4)) {
+                *v = f32::from_le_bytes(c.try_into().expect("4 bytes"));
+            }
+            h += 1;
+        }
+        row += m;
+    }
+    // Nothing may follow.
+    if r.read(&mut u).ok()? != 0 {
+        return None;
+    }
+    for &(_, slot) in &hits {
+        out.found[slot as usize] = true;
+    }
+    out.copy_duplicates(want);
+    Some(Ok(()))
 }
 
 fn bits(p: [f64; 3]) -> [u64; 3] {
     p.map(f64::to_bits)
 }
 
-type Slot = Arc<OnceLock<Result<Arc<BlockRows>, String>>>;
+/// Where a block's rows are: in memory (just computed) or in its file (streamed on each use).
+#[derive(Clone)]
+enum Held {
+    Memory(Arc<BlockRows>),
+    File(PathBuf),
+}
+
+type Slot = Arc<OnceLock<Result<Held, String>>>;
 
 /// The blocks of one work directory: the spill they gather from, their files, a cache.
 pub struct BlockStore {
@@ -144,9 +247,9 @@ pub struct BlockStore {
 pub struct BlockStats {
     /// Blocks encoded (and written).
     pub encoded: u64,
-    /// Blocks read from their files (not in memory).
+    /// Times a block was streamed from its file (it was not in memory).
     pub read: u64,
-    /// Thread-seconds spent reading them.
+    /// Thread-seconds spent streaming them.
     pub read_secs: f64,
     /// Seconds spent on the blocks encoded (gathering their points, the encoder, writing the
     /// file; not the wait for the encoder, which takes one block at a time).
@@ -160,15 +263,15 @@ struct Slots {
     order: VecDeque<BlockId>,
     ready: FxHashMap<BlockId, u64>,
     bytes: u64,
-    /// The largest block seen: room for one more is made before a block is read or encoded.
+    /// The largest block seen: room for one more is made before a block is encoded.
     largest: u64,
 }
 
 impl BlockStore {
     /// The store under `dir` (created on first write), keeping up to `capacity_bytes` of
-    /// blocks in memory (at least the one just used), the block being read or encoded included:
-    /// room for one block as large as the largest seen is made before it comes in. The least
-    /// recently used blocks are dropped first and read back from their files when asked for
+    /// just-computed blocks in memory (at least the one just used), the block being encoded
+    /// included: room for one block as large as the largest seen is made before an encode. The
+    /// least recently used blocks are dropped first and streamed from their files when asked for
     /// again.
     pub fn new(spill: Spill, dir: PathBuf, capacity_bytes: u64) -> BlockStore {
         BlockStore { spill, dir, slots: Mutex::new(Slots::default()), capacity_bytes, stats: Mutex::default(), encoding: Mutex::new(()) }
@@ -185,18 +288,22 @@ impl BlockStore {
     }
 
     fn path(&self, b: BlockId, content: u64) -> PathBuf {
-        self.dir.join(format!("block_{}_{}_{}_{content:016x}.zst", b[0], b[1], b[2]))
+        self.dir.join(format!("block_{}_{}_{}_{content:016x}.rows", b[0], b[1], b[2]))
     }
 
-    /// Block `b`: from memory, else its file (named by `content`, the key of the points it
-    /// reads), else `compute` (then written). Threads asking for a block being computed wait
-    /// for it instead of computing it again.
-    pub fn get(
+    /// Fills the rows of the points in `want` from block `b`: from memory, else streamed from
+    /// its file (named by `content`, the key of the points it reads; the block is not kept),
+    /// else `compute`d, written and kept in the cache. Threads asking for a block being
+    /// computed wait for it instead of computing it again. A file that cannot be read is
+    /// computed again and rewritten.
+    pub fn fill(
         &self,
         b: BlockId,
         content: impl FnOnce() -> u64,
         compute: impl FnOnce() -> Result<BlockRows, Error>,
-    ) -> Result<Arc<BlockRows>, Error> {
+        want: &Wanted,
+        out: &mut Fill<'_>,
+    ) -> Result<(), Error> {
         let slot = {
             let mut g = self.slots.lock().unwrap_or_else(|e| e.into_inner());
             match g.map.get(&b).cloned() {
@@ -217,32 +324,75 @@ impl BlockStore {
                 }
             }
         };
-        let r = slot.get_or_init(|| {
-            self.evict(b, self.capacity_bytes.saturating_sub(self.largest()));
-            let path = self.path(b, content());
-            let t = std::time::Instant::now();
-            if let Some(rows) = read(&path) {
-                let mut st = self.stats.lock().unwrap_or_else(|e| e.into_inner());
-                st.read += 1;
-                st.read_secs += t.elapsed().as_secs_f64();
-                return Ok(Arc::new(rows));
+        let mut compute = Some(compute);
+        let r = slot
+            .get_or_init(|| {
+                let path = self.path(b, content());
+                if path.is_file() {
+                    return Ok(Held::File(path));
+                }
+                let compute = compute.take().expect("the slot is initialised once");
+                self.encode(b, &path, compute).map(Held::Memory).map_err(|e| e.to_string())
+            })
+            .clone();
+        let fail = |e: String| -> Error { MeshError::Occupancy(format!("encoder block {b:?}: {e}")).into() };
+        match r.map_err(fail)? {
+            Held::Memory(rows) => {
+                self.account(b, rows.bytes());
+                rows.copy_into(b, want, out)
             }
-            let (rows, secs) = {
-                let _one_at_a_time = self.encoding.lock().unwrap_or_else(|e| e.into_inner());
+            Held::File(path) => {
+                // Files are streamed on each use: the slot is not kept.
+                self.forget(b, &slot);
                 let t = std::time::Instant::now();
-                (compute().map_err(|e| e.to_string())?, t.elapsed().as_secs_f64())
-            };
-            let t = std::time::Instant::now();
-            write(&self.dir, &path, &rows).map_err(|e| e.to_string())?;
-            let mut st = self.stats.lock().unwrap_or_else(|e| e.into_inner());
-            st.encoded += 1;
-            st.encode_secs += secs + t.elapsed().as_secs_f64();
-            Ok(Arc::new(rows))
-        });
-        if let Ok(rows) = r {
-            self.account(b, rows.bytes());
+                let streamed = std::fs::File::open(&path).ok().and_then(|mut f| stream_from(&mut f, want, out));
+                match streamed {
+                    Some(Ok(())) => {
+                        let mut st = self.stats.lock().unwrap_or_else(|e| e.into_inner());
+                        st.read += 1;
+                        st.read_secs += t.elapsed().as_secs_f64();
+                        Ok(())
+                    }
+                    Some(Err(width)) => Err(width_error(b, width, out.width)),
+                    None => {
+                        // This thread did not initialise the slot from a computation, so its
+                        // `compute` is still there.
+                        let compute = compute.take().ok_or_else(|| fail("computed twice".into()))?;
+                        let rows = self.encode(b, &path, compute).map_err(|e| fail(e.to_string()))?;
+                        rows.copy_into(b, want, out)
+                    }
+                }
+            }
         }
-        r.clone().map_err(|e| MeshError::Occupancy(format!("encoder block {b:?}: {e}")).into())
+    }
+
+    /// Computes block `b` (one encode at a time) after making room for it in the cache, and
+    /// writes its file.
+    fn encode(&self, b: BlockId, path: &Path, compute: impl FnOnce() -> Result<BlockRows, Error>) -> Result<Arc<BlockRows>, Error> {
+        self.evict(b, self.capacity_bytes.saturating_sub(self.largest()));
+        let (rows, secs) = {
+            let _one_at_a_time = self.encoding.lock().unwrap_or_else(|e| e.into_inner());
+            let t = std::time::Instant::now();
+            (compute()?, t.elapsed().as_secs_f64())
+        };
+        let t = std::time::Instant::now();
+        write(&self.dir, path, &rows)?;
+        let mut st = self.stats.lock().unwrap_or_else(|e| e.into_inner());
+        st.encoded += 1;
+        st.encode_secs += secs + t.elapsed().as_secs_f64();
+        Ok(Arc::new(rows))
+    }
+
+    /// Drops `b`'s slot if it is still `slot` and holds no rows in memory.
+    fn forget(&self, b: BlockId, slot: &Slot) {
+        let mut g = self.slots.lock().unwrap_or_else(|e| e.into_inner());
+        if g.ready.contains_key(&b) || !g.map.get(&b).is_some_and(|s| Arc::ptr_eq(s, slot)) {
+            return;
+        }
+        g.map.remove(&b);
+        if let Some(i) = g.order.iter().position(|&o| o == b) {
+            g.order.remove(i);
+        }
     }
 
     /// Counts a ready block's bytes once, then drops the oldest ready blocks other than `b`
@@ -284,19 +434,15 @@ impl BlockStore {
     }
 }
 
-fn read(path: &Path) -> Option<BlockRows> {
-    let f = std::fs::File::open(path).ok()?;
-    let mut d = zstd::Decoder::new(f).ok()?;
-    BlockRows::read_from(&mut d)
-}
-
-/// Writes a block file atomically (a temporary name, then renamed), compressing as it goes.
+/// Writes a block file atomically (a temporary name, then renamed). Not compressed: zstd took
+/// 9 % off an interior block of the 10M block (its rows are f32 latents, 42.5 → 38.6 MB) and
+/// its decoding was most of a block read, which every tile now does (blocks are streamed).
 fn write(dir: &Path, path: &Path, rows: &BlockRows) -> Result<(), Error> {
     std::fs::create_dir_all(dir).map_err(|e| WriteError::Create { path: dir.to_path_buf(), source: e })?;
     crate::io::atomic_write_with(path, |f| {
-        let mut z = zstd::Encoder::new(std::io::BufWriter::new(f), 1)?;
-        rows.write_to(&mut z)?;
-        z.finish()?.into_inner().map_err(|e| e.into_error())
+        let mut w = std::io::BufWriter::with_capacity(1 << 20, f);
+        rows.write_to(&mut w)?;
+        w.into_inner().map_err(|e| e.into_error())
     })?;
     Ok(())
 }
@@ -312,33 +458,49 @@ mod tests {
         w.finish().unwrap()
     }
 
+    /// Fills the rows of `points` (width `w`) from block `i` of `store`, computing it as
+    /// `compute` says; returns the rows and which were found.
+    fn fill_from(
+        store: &BlockStore,
+        i: i64,
+        points: &[[f64; 3]],
+        w: usize,
+        compute: impl FnOnce() -> Result<BlockRows, Error>,
+    ) -> (Vec<f32>, Vec<bool>) {
+        let mut want = Wanted::default();
+        for (k, p) in points.iter().enumerate() {
+            want.push(*p, k as u32);
+        }
+        let (mut values, mut found) = (vec![f32::NAN; points.len() * w], vec![false; points.len()]);
+        store.fill([i, 0, 0], || 7, compute, &want, &mut Fill { values: &mut values, found: &mut found, width: w }).unwrap();
+        (values, found)
+    }
+
     #[test]
-    fn the_cache_stays_within_its_bytes_and_reads_dropped_blocks_back() {
+    fn the_cache_stays_within_its_bytes_and_streams_dropped_blocks_back() {
         let dir = tempfile::tempdir().unwrap();
         let spill = one_point_spill(dir.path());
         let one = BlockRows::new(&[[0.0; 3]], vec![0.0; 250], 250).bytes();
         let store = BlockStore::new(spill, dir.path().join("blocks"), 3 * one);
         let computed = std::cell::Cell::new(0);
         let block = |i: i64| {
-            store
-                .get(
-                    [i, 0, 0],
-                    || 7,
-                    || {
-                        computed.set(computed.get() + 1);
-                        Ok(BlockRows::new(&[[i as f64; 3]], vec![i as f32; 250], 250))
-                    },
-                )
-                .unwrap()
+            fill_from(&store, i, &[[i as f64; 3]], 250, || {
+                computed.set(computed.get() + 1);
+                Ok(BlockRows::new(&[[i as f64; 3]], vec![i as f32; 250], 250))
+            })
         };
         for i in 0..10 {
-            assert_eq!(block(i).row([i as f64; 3]).unwrap()[0], i as f32);
+            let (v, found) = block(i);
+            assert_eq!((v[0], v[249], found[0]), (i as f32, i as f32, true));
             assert!(store.cached_bytes() <= 3 * one, "cache holds {} bytes", store.cached_bytes());
         }
         assert_eq!(computed.get(), 10);
-        // Block 0 was dropped from memory; it comes back from its file, not from a new encode.
-        assert_eq!(block(0).row([0.0; 3]).unwrap()[0], 0.0);
+        // Block 0 was dropped from memory; it comes back from its file, not from a new encode,
+        // and is not cached again.
+        let before = store.cached_bytes();
+        assert_eq!(block(0).0[0], 0.0);
         assert_eq!(computed.get(), 10);
+        assert_eq!(store.cached_bytes(), before);
         let st = store.stats();
         assert_eq!((st.encoded, st.read), (10, 1));
     }
@@ -350,7 +512,7 @@ mod tests {
         let one = BlockRows::new(&[[0.0; 3]], vec![0.0; 250], 250).bytes();
         let store = BlockStore::new(spill, dir.path().join("blocks"), 3 * one);
         let block = |i: i64| {
-            store.get([i, 0, 0], || 7, || Ok(BlockRows::new(&[[i as f64; 3]], vec![i as f32; 250], 250))).unwrap();
+            fill_from(&store, i, &[[i as f64; 3]], 250, || Ok(BlockRows::new(&[[i as f64; 3]], vec![i as f32; 250], 250)));
         };
         // Block 0 is used between every new block (as the blocks around a strip are): least
         // recently used goes first, so it is never dropped and never read back.
@@ -363,29 +525,77 @@ mod tests {
     }
 
     #[test]
+    fn a_streamed_block_gives_the_computed_rows_bits_and_duplicates_share_them() {
+        let dir = tempfile::tempdir().unwrap();
+        let spill = one_point_spill(dir.path());
+        // More points than one read buffer holds, rows of 3 values, a cache that keeps nothing.
+        let pts: Vec<[f64; 3]> = (0..10_000).map(|i| [i as f64 * 0.1, 0.5, -1.0]).collect();
+        let vals: Vec<f32> = (0..30_000).map(|i| (i as f32).sin()).collect();
+        let make = || Ok(BlockRows::new(&pts, vals.clone(), 3));
+        let store = BlockStore::new(spill, dir.path().join("blocks"), 0);
+        // Ask for every third point, one of them twice, and a point the block does not have.
+        let mut ask: Vec<[f64; 3]> = pts.iter().step_by(3).copied().collect();
+        ask.push(pts[9_999]);
+        ask.push(pts[9_999]);
+        ask.push([0.1, 0.5, -1.0000000001]);
+        let (computed, found_c) = fill_from(&store, 0, &ask, 3, make);
+        // Another block takes the cache's place.
+        fill_from(&store, 1, &[[0.0; 3]], 3, || Ok(BlockRows::new(&[[0.0; 3]], vec![0.0; 3], 3)));
+        let (streamed, found_s) = fill_from(&store, 0, &ask, 3, || panic!("the file is there"));
+        assert_eq!(store.stats().read, 1);
+        assert_eq!(found_c, found_s);
+        assert!(found_s[..ask.len() - 1].iter().all(|&f| f) && !found_s[ask.len() - 1]);
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        let n = ask.len() - 1;
+        assert_eq!(bits(&computed[..3 * n]), bits(&streamed[..3 * n]));
+        assert_eq!(streamed[3 * 3_333..3 * 3_334], vals[3 * 9_999..]);
+        assert_eq!(streamed[3 * (n - 2)..3 * (n - 1)], streamed[3 * (n - 1)..3 * n]);
+    }
+
+    #[test]
+    fn an_unreadable_block_file_is_computed_again() {
+        let dir = tempfile::tempdir().unwrap();
+        let spill = one_point_spill(dir.path());
+        let store = BlockStore::new(spill, dir.path().join("blocks"), 0);
+        fill_from(&store, 0, &[[1.0; 3]], 2, || Ok(BlockRows::new(&[[1.0; 3]], vec![4.0, 5.0], 2)));
+        // Another block takes the cache's place.
+        fill_from(&store, 1, &[[0.0; 3]], 2, || Ok(BlockRows::new(&[[0.0; 3]], vec![0.0; 2], 2)));
+        let file = std::fs::read_dir(dir.path().join("blocks"))
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .find(|p| p.file_name().unwrap().to_string_lossy().starts_with("block_0_0_0_"))
+            .unwrap();
+        std::fs::write(&file, b"not a block").unwrap();
+        let (v, found) = fill_from(&store, 0, &[[1.0; 3]], 2, || Ok(BlockRows::new(&[[1.0; 3]], vec![4.0, 5.0], 2)));
+        assert_eq!((v, found), (vec![4.0, 5.0], vec![true]));
+        assert_eq!(store.stats().encoded, 3);
+        // The rewritten file streams.
+        let (v, _) = fill_from(&store, 0, &[[1.0; 3]], 2, || panic!("the file was rewritten"));
+        assert_eq!(v, vec![4.0, 5.0]);
+    }
+
+    #[test]
     fn rows_round_trip_through_bytes() {
         let pts = [[1.5, -2.0, 3.25], [1e6 + 0.1, 5e6, -7.0]];
         let r = BlockRows::new(&pts, vec![1.0, 2.0, 3.0, 4.0], 2);
         let mut bytes = Vec::new();
         r.write_to(&mut bytes).unwrap();
-        let back = BlockRows::read_from(&mut &bytes[..]).unwrap();
-        assert_eq!(back.row(pts[0]), Some(&[1.0f32, 2.0][..]));
-        assert_eq!(back.row(pts[1]), Some(&[3.0f32, 4.0][..]));
         // Bit-exact keys: a nearby position is a different point.
-        assert_eq!(back.row([1.5, -2.0, 3.2500000001]), None);
-        assert!(BlockRows::read_from(&mut &bytes[..20]).is_none());
-        assert!(BlockRows::read_from(&mut &bytes[..bytes.len() - 1]).is_none());
+        let mut want = Wanted::default();
+        for (k, p) in [pts[1], pts[0], [1.5, -2.0, 3.2500000001]].iter().enumerate() {
+            want.push(*p, k as u32);
+        }
+        let stream = |bytes: &[u8], width: usize| {
+            let (mut values, mut found) = (vec![0f32; 3 * width], vec![false; 3]);
+            let r = stream_from(&mut &bytes[..], &want, &mut Fill { values: &mut values, found: &mut found, width });
+            r.map(|r| r.map(|()| (values, found)))
+        };
+        assert_eq!(stream(&bytes, 2), Some(Ok((vec![3.0, 4.0, 1.0, 2.0, 0.0, 0.0], vec![true, true, false]))));
+        assert_eq!(stream(&bytes, 3), Some(Err(2)));
+        assert!(stream(&bytes[..20], 2).is_none());
+        assert!(stream(&bytes[..bytes.len() - 1], 2).is_none());
         let mut long = bytes.clone();
         long.push(0);
-        assert!(BlockRows::read_from(&mut &long[..]).is_none());
-        // A block of many points crosses the read buffer's chunks.
-        let many: Vec<[f64; 3]> = (0..10_000).map(|i| [i as f64, 0.5, -1.0]).collect();
-        let vals: Vec<f32> = (0..30_000).map(|i| i as f32 * 0.25).collect();
-        let big = BlockRows::new(&many, vals, 3);
-        let mut bytes = Vec::new();
-        big.write_to(&mut bytes).unwrap();
-        let back = BlockRows::read_from(&mut &bytes[..]).unwrap();
-        assert_eq!(back.row(many[9_999]), Some(&[29_997.0 * 0.25, 29_998.0 * 0.25, 29_999.0 * 0.25][..]));
-        assert_eq!(back.rows, big.rows);
+        assert!(stream(&long, 2).is_none());
     }
 }

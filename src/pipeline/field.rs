@@ -314,10 +314,10 @@ impl TileField for Learned {
             // differently (one at the very edge of this tile's gather box, whose thinning cell
             // the tile saw only in part) is left out.
             //
-            // One block is held at a time (blocks are tens of MB; a tile's gather box meets up
-            // to eight of them, and holding them all at once set the stitch's peak): the rows
-            // are filled block by block into the points' own order, then the points no block
-            // encoded are squeezed out.
+            // No block is held whole (blocks are tens of MB; a tile's gather box meets up to
+            // eight of them, and holding them all at once set the stitch's peak): the rows are
+            // filled block by block into the points' own order, straight from the block's file
+            // unless it was just computed, then the points no block encoded are squeezed out.
             let width = self.net.latent;
             let ids: Vec<super::blocks::BlockId> = points.iter().map(|p| self.block_of(plan, *p)).collect();
             let mut order: Vec<super::blocks::BlockId> = Vec::new();
@@ -329,26 +329,19 @@ impl TileField for Learned {
             }
             let mut rows = vec![0f32; points.len() * width];
             let mut found = vec![false; points.len()];
+            let mut want = super::blocks::Wanted::default();
             for b in order {
+                want.clear();
+                for (i, p) in points.iter().enumerate() {
+                    if ids[i] == b {
+                        want.push(*p, i as u32);
+                    }
+                }
                 // The file name carries the content of the points the block reads, so a changed
                 // input is encoded again.
                 let (glo, ghi) = self.block_gather_box(plan, b);
-                let block = store.get(b, || store.spill.content_key(glo, ghi), || self.encode_block(plan, &store.spill, b))?;
-                for (i, p) in points.iter().enumerate() {
-                    if ids[i] == b
-                        && let Some(r) = block.row(*p)
-                    {
-                        if r.len() != width {
-                            return Err(MeshError::Occupancy(format!(
-                                "encoder block {b:?} has rows of {} values, the network takes {width}",
-                                r.len()
-                            ))
-                            .into());
-                        }
-                        rows[i * width..(i + 1) * width].copy_from_slice(r);
-                        found[i] = true;
-                    }
-                }
+                let mut fill = super::blocks::Fill { values: &mut rows, found: &mut found, width };
+                store.fill(b, || store.spill.content_key(glo, ghi), || self.encode_block(plan, &store.spill, b), &want, &mut fill)?;
             }
             let mut pts = Vec::with_capacity(points.len());
             for (i, p) in points.iter().enumerate() {

@@ -448,13 +448,15 @@ fn split_tiles(plan: &mut Plan, spill: &Spill, cfg: &Config, workers: usize) -> 
     Ok(plan.splits.len())
 }
 
-/// Bytes of encoder blocks kept in memory between tiles: a sixteenth of the budget (128 MiB
-/// of the default 2 GiB, about ten blocks of the 1M block's). Tiles run in strip order, so the
-/// blocks in use at once are the few around the strip, and the cache need not hold more: a
-/// larger one only fills up on larger scans, and the peak then grows with the scan (on the
+/// Bytes of just-computed encoder blocks kept in memory for the tiles around them: a
+/// sixty-fourth of the budget (32 MiB of the default 2 GiB: a few edge blocks, or the one
+/// interior block just computed, which is always kept until the next). Any other block is
+/// streamed from its file into the tile that asks (`BlockStore::fill`), so the cache saves
+/// only a file read (~40 MB from the page cache for an interior block of the 10M block). A
+/// larger cache fills up on larger scans only, and the peak then grows with the scan (on the
 /// 10M block, 64 blocks kept regardless of size took the tile stage to 2,597 MB, BENCHMARKS.md).
 fn block_cache_bytes(cfg: &Config) -> u64 {
-    cfg.pipeline.memory_budget_bytes / 16
+    cfg.pipeline.memory_budget_bytes / 64
 }
 
 /// Bytes of neighbour rows an encoder convolution holds at once: a thirty-second of the budget
@@ -888,8 +890,8 @@ fn stitch_in(
     let grow = GrowConfig { max_evaluations: u64::MAX, ..grow_config(&cfg) };
     // All-zero colour fields (LAS formats with RGB that nobody filled) are no colour.
     let colors = (spill.has_rgb && spill.rgb_max > 0 && cfg.output.vertex_colors).then_some(spill.rgb_max);
-    // The stitch's caches: decoded tile files and tile cores, a sixteenth of the budget (as
-    // the block cache: what the strip in hand uses, not what a large scan could fill).
+    // The stitch's caches: decoded tile files and tile cores, a sixteenth of the budget (what
+    // the strip in hand uses, not what a large scan could fill).
     let scfg = StitchConfig {
         grow,
         max_repair_waves: cfg.pipeline.max_repair_waves,
