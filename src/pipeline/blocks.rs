@@ -33,6 +33,9 @@ pub struct BlockRows {
     /// `[n × width]` rows (the decoder's `W_z·z + b`).
     rows: Vec<f32>,
     width: usize,
+    /// Points the encoder read to compute these rows (core plus halo, after thinning; 0 when
+    /// not computed here). Counted in [`BlockStats`], not stored in the file.
+    context_points: u64,
 }
 
 impl BlockRows {
@@ -44,7 +47,23 @@ impl BlockRows {
     /// Rows of `positions` (`[n × width]` row-major).
     pub fn new(positions: &[[f64; 3]], rows: Vec<f32>, width: usize) -> BlockRows {
         let index = positions.iter().enumerate().map(|(i, p)| (bits(*p), i as u32)).collect();
-        BlockRows { index, rows, width }
+        BlockRows { index, rows, width, context_points: 0 }
+    }
+
+    /// The same rows, noting that the encoder read `n` points (core plus halo) for them.
+    pub fn with_context_points(mut self, n: u64) -> BlockRows {
+        self.context_points = n;
+        self
+    }
+
+    /// Points with a row.
+    pub fn len(&self) -> usize {
+        self.index.len()
+    }
+
+    /// Whether no point has a row.
+    pub fn is_empty(&self) -> bool {
+        self.index.is_empty()
     }
 
     /// The row of the point at exactly `p`, if the block encoded it.
@@ -254,6 +273,11 @@ pub struct BlockStats {
     /// Seconds spent on the blocks encoded (gathering their points, the encoder, writing the
     /// file; not the wait for the encoder, which takes one block at a time).
     pub encode_secs: f64,
+    /// Points the encoded blocks own (one row each).
+    pub own_points: u64,
+    /// Points the encoder read for them (own plus halo, after thinning): each is in every TTA
+    /// round, so a row costs `rounds × context_points / own_points` point-passes.
+    pub context_points: u64,
 }
 
 /// The cache: slots by block, their order of last use, the bytes of those that are ready.
@@ -380,6 +404,8 @@ impl BlockStore {
         let mut st = self.stats.lock().unwrap_or_else(|e| e.into_inner());
         st.encoded += 1;
         st.encode_secs += secs + t.elapsed().as_secs_f64();
+        st.own_points += rows.len() as u64;
+        st.context_points += rows.context_points;
         Ok(Arc::new(rows))
     }
 
@@ -486,7 +512,7 @@ mod tests {
         let block = |i: i64| {
             fill_from(&store, i, &[[i as f64; 3]], 250, || {
                 computed.set(computed.get() + 1);
-                Ok(BlockRows::new(&[[i as f64; 3]], vec![i as f32; 250], 250))
+                Ok(BlockRows::new(&[[i as f64; 3]], vec![i as f32; 250], 250).with_context_points(4))
             })
         };
         for i in 0..10 {
@@ -503,6 +529,8 @@ mod tests {
         assert_eq!(store.cached_bytes(), before);
         let st = store.stats();
         assert_eq!((st.encoded, st.read), (10, 1));
+        // Only encodes count points: one own and four read per block, not the read-back.
+        assert_eq!((st.own_points, st.context_points), (10, 40));
     }
 
     #[test]

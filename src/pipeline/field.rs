@@ -255,11 +255,12 @@ impl Learned {
         let pts: Vec<[f32; 3]> = used.iter().map(|p| to_model(*p, centre, plan.model_unit)).collect();
         let keys: Vec<u64> = used.iter().map(|p| point_key(*p)).collect();
         let positions: Vec<[f64; 3]> = own.iter().map(|&i| used[i]).collect();
+        let context = used.len() as u64;
         drop(used);
         let seed = crate::model::knn::mix_seed(self.seed, tile_hash(b));
         let rows =
             Engine::keyed_rows(&self.model, &self.net, &pts, &own, &keys, self.classes(), self.tta_rounds, seed, self.encoder_row_bytes);
-        Ok(super::blocks::BlockRows::new(&positions, rows, self.net.latent))
+        Ok(super::blocks::BlockRows::new(&positions, rows, self.net.latent).with_context_points(context))
     }
 
     /// The network's largest neighbourhood (points).
