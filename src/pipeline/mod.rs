@@ -249,8 +249,7 @@ fn bin(
             crs = src.info().crs_wkt.clone();
         }
     }
-    // A tenth of the budget buffers points before they are compressed into the spill.
-    let buffer = (cfg.pipeline.memory_budget_bytes / 10) as usize;
+    let buffer = spill_buffer_bytes(cfg) as usize;
     let mut writer = SpillWriter::create(spill_path, cell, buffer, has_rgb)?;
     // Full batches go down `tx`; emptied ones come back on `free_tx`, so three batches are
     // all the reading ever allocates.
@@ -403,8 +402,7 @@ fn largest_tile(plan: &Plan) -> (TileId, u64, u64) {
 /// Bytes one tile may take: the budget less the spill buffer, shared by `workers` running
 /// tiles and two queued.
 fn tile_byte_budget(cfg: &Config, workers: usize) -> u64 {
-    let b = cfg.pipeline.memory_budget_bytes;
-    (b - b / 10) / (workers as u64 + 2)
+    (cfg.pipeline.memory_budget_bytes - spill_buffer_bytes(cfg)) / (workers as u64 + 2)
 }
 
 /// Whether a tile is over its budgets: estimated bytes or `max_tile_points` core points.
@@ -471,7 +469,17 @@ pub fn encoder_row_bytes(cfg: &Config) -> usize {
 /// Estimated peak bytes of the tile stage: `workers` tiles running, two queued, the spill
 /// buffer.
 fn tile_stage_bytes(plan: &Plan, cfg: &Config, workers: usize) -> u64 {
-    largest_tile(plan).2 * (workers as u64 + 2) + cfg.pipeline.memory_budget_bytes / 10
+    largest_tile(plan).2 * (workers as u64 + 2) + spill_buffer_bytes(cfg)
+}
+
+/// Bytes of points the bin stage buffers before it compresses them into the spill: a
+/// thirty-second of the budget (64 MiB of the default 2 GiB). The buffer fills on any scan
+/// larger than it, so its share is what the bin stage adds to the peak however large the scan;
+/// at a tenth (214 MB) the 50M block's bin stage set the stand-in run's peak (337 MB against
+/// 279 MB for its stitch), above the network's tile stage (BENCHMARKS.md, session 16). A
+/// smaller buffer only cuts the chunks smaller (the fullest cells are flushed first).
+fn spill_buffer_bytes(cfg: &Config) -> u64 {
+    cfg.pipeline.memory_budget_bytes / 32
 }
 
 /// Refuses a budget too small for the largest tile (exit 64) before any tile runs: what
@@ -881,10 +889,12 @@ fn stitch_in(
     };
     // The largest tile's point count sizes the repair cache (from the manifest: no file read).
     let max_seen = m.tiles.iter().map(|t| tile_bytes(plan, t.id, t.core_points) / TILE_BYTES_PER_POINT).max().unwrap_or(1);
-    // Owner tiles reloaded for repairs stay cached within a quarter of the budget (a loaded
-    // tile costs roughly 600 bytes per point it sees: points, k-d trees, latents).
+    // Owner tiles reloaded for repairs stay cached within a sixteenth of the budget (a loaded
+    // tile costs roughly 600 bytes per point it sees: points, k-d trees, latents), at least
+    // two. A larger share fills only on scans with many large tiles, so the stitch's peak then
+    // grows with the scan.
     let per_tile = max_seen.max(1) * TILE_BYTES_PER_POINT;
-    let cached_tiles = ((cfg.pipeline.memory_budget_bytes / 4) / per_tile).clamp(2, 256) as usize;
+    let cached_tiles = ((cfg.pipeline.memory_budget_bytes / 16) / per_tile).clamp(2, 256) as usize;
     let failed_ids: BTreeSet<TileId> = failed.iter().map(|t| t.id).collect();
     // The per-tile cap is the tiles' own; repairs are bounded by their waves.
     let grow = GrowConfig { max_evaluations: u64::MAX, ..grow_config(&cfg) };
