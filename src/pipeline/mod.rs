@@ -889,12 +889,12 @@ fn stitch_in(
     };
     // The largest tile's point count sizes the repair cache (from the manifest: no file read).
     let max_seen = m.tiles.iter().map(|t| tile_bytes(plan, t.id, t.core_points) / TILE_BYTES_PER_POINT).max().unwrap_or(1);
-    // Owner tiles reloaded for repairs stay cached within a sixteenth of the budget (a loaded
-    // tile costs roughly 600 bytes per point it sees: points, k-d trees, latents), at least
-    // two. A larger share fills only on scans with many large tiles, so the stitch's peak then
-    // grows with the scan.
+    // Owner tiles reloaded for repairs stay cached within a quarter of the budget (a loaded
+    // tile costs roughly 600 bytes per point it sees: points, k-d trees, latents). A sixteenth
+    // (two tiles on the 4M block instead of four) saved 12 MB of the stitch's 300 MB and
+    // cost 82 more owner loads (BENCHMARKS.md, session 16); the tile stage sets the peak anyway.
     let per_tile = max_seen.max(1) * TILE_BYTES_PER_POINT;
-    let cached_tiles = ((cfg.pipeline.memory_budget_bytes / 16) / per_tile).clamp(2, 256) as usize;
+    let cached_tiles = ((cfg.pipeline.memory_budget_bytes / 4) / per_tile).clamp(2, 256) as usize;
     let failed_ids: BTreeSet<TileId> = failed.iter().map(|t| t.id).collect();
     // The per-tile cap is the tiles' own; repairs are bounded by their waves.
     let grow = GrowConfig { max_evaluations: u64::MAX, ..grow_config(&cfg) };
