@@ -477,7 +477,8 @@ fn tile_stage_bytes(plan: &Plan, cfg: &Config, workers: usize) -> u64 {
 /// larger than it, so its share is what the bin stage adds to the peak however large the scan;
 /// at a tenth (214 MB) the 50M block's bin stage set the stand-in run's peak (337 MB against
 /// 279 MB for its stitch), above the network's tile stage (BENCHMARKS.md, session 16). A
-/// smaller buffer only cuts the chunks smaller (the fullest cells are flushed first).
+/// smaller buffer cuts the chunks smaller (the fullest cells are flushed first): the 50M bin
+/// stage took 24.4 s against 22.8 s, the mesh the same bytes.
 fn spill_buffer_bytes(cfg: &Config) -> u64 {
     cfg.pipeline.memory_budget_bytes / 32
 }
@@ -892,7 +893,8 @@ fn stitch_in(
     // Owner tiles reloaded for repairs stay cached within a quarter of the budget (a loaded
     // tile costs roughly 600 bytes per point it sees: points, k-d trees, latents). A sixteenth
     // (two tiles on the 4M block instead of four) saved 12 MB of the stitch's 300 MB and
-    // cost 82 more owner loads (BENCHMARKS.md, session 16); the tile stage sets the peak anyway.
+    // cost 82 more owner loads (BENCHMARKS.md, session 16); at 1M and 4M the tile stage sets the
+    // peak anyway.
     let per_tile = max_seen.max(1) * TILE_BYTES_PER_POINT;
     let cached_tiles = ((cfg.pipeline.memory_budget_bytes / 4) / per_tile).clamp(2, 256) as usize;
     let failed_ids: BTreeSet<TileId> = failed.iter().map(|t| t.id).collect();
