@@ -193,6 +193,28 @@ mod tests {
     use super::*;
 
     #[test]
+    fn the_lattice_survives_the_manifest_bit_for_bit_at_utm_like_coordinates() {
+        // serde_json's default float parser can be one unit in the last place off; the
+        // 2M-point block's origin (x = 511999.93335420685) came back one ulp high, so a
+        // separate `stitch` placed every vertex 5.8e-11 m off the run's (BENCHMARKS.md,
+        // session 17). Manifests are written and read as below (`save`, `load`).
+        let mut x = 0x2545_f491_4f6c_dd1d_u64;
+        let mut values = vec![511_999.933_354_206_85];
+        for _ in 0..20_000 {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            values.push(5e5 + (x >> 11) as f64 / (1u64 << 53) as f64 * 5e6);
+        }
+        for v in values {
+            let l = crate::mesh::Lattice { origin: [v, v * 10.0, v / 1e3], h: v / 1e7 };
+            let back: crate::mesh::Lattice = serde_json::from_slice(&serde_json::to_vec_pretty(&l).unwrap()).unwrap();
+            assert_eq!(back.origin.map(f64::to_bits), l.origin.map(f64::to_bits), "{v:e}");
+            assert_eq!(back.h.to_bits(), l.h.to_bits(), "{v:e}");
+        }
+    }
+
+    #[test]
     fn fast_hash_sees_a_change_in_the_middle_of_a_large_file() {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("a.bin");
