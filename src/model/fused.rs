@@ -514,6 +514,19 @@ fn dense_blocks<const R: usize, const W: usize, const FMA: bool>(d: View, x: &[f
 fn rows_block<const R: usize, const W: usize, const FMA: bool>(d: View, x: &[f32], relu: bool, y: &mut [f32]) {
     let (k, n) = (d.k, d.n);
     let x: [&[f32]; R] = std::array::from_fn(|r| &x[r * k..(r + 1) * k]);
+    // The AVX2 blocks (R ≤ 4; AVX-512 runs R = 8 and vectorises well as written) and the
+    // AVX-512 path's single-row tails. `FMA` is set only by the AVX2 and AVX-512 entry points,
+    // which `Isa::detect` chose after checking AVX2 and FMA on this CPU.
+    #[cfg(target_arch = "x86_64")]
+    if FMA && R <= 4 {
+        assert!(y.len() >= R * n && d.packed.len() >= n / W * k * W && d.b.len() >= n);
+        // SAFETY: AVX2 and FMA are present (above); the asserts and `x`'s slices bound every access.
+        #[allow(unsafe_code)]
+        unsafe {
+            rows_block_avx2::<R, W>(d, &x, relu, y)
+        };
+        return;
+    }
     for (cb, wblock) in d.packed.chunks_exact(k * W).enumerate() {
         let c0 = cb * W;
         let bias: &[f32; W] = d.b[c0..c0 + W].try_into().expect("bias block");
@@ -531,6 +544,58 @@ fn rows_block<const R: usize, const W: usize, const FMA: bool>(d: View, x: &[f32
             let dst = &mut y[r * n + c0..r * n + c0 + W];
             for c in 0..W {
                 dst[c] = if relu { acc[r][c].max(0.0) } else { acc[r][c] };
+            }
+        }
+    }
+}
+
+/// [`rows_block`] with explicit AVX2 + FMA registers, for `W` = 8 or 16 columns: the compiler
+/// vectorised the generic loop for AVX-512 but not for AVX2, where it spilled the accumulators to
+/// the stack and ran scalar multiply-adds (`perf annotate` on an AMD EPYC without AVX-512:
+/// 12.9 GFLOP/s for the 4096×256·256×256 product on 2 cores against burn's 52; BENCHMARKS.md,
+/// session 17). Each output is the same chain of fused multiply-adds onto its bias in the same
+/// order, so the bits do not change.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+#[allow(unsafe_code)]
+unsafe fn rows_block_avx2<const R: usize, const W: usize>(d: View, x: &[&[f32]; R], relu: bool, y: &mut [f32]) {
+    use std::arch::x86_64::*;
+    const { assert!(W == 8 || W == 16) };
+    let (k, n) = (d.k, d.n);
+    let zero = _mm256_setzero_ps();
+    let yp = y.as_mut_ptr();
+    for (cb, wblock) in d.packed.chunks_exact(k * W).enumerate() {
+        let c0 = cb * W;
+        // SAFETY (all pointer reads and writes below): `wblock` holds `k` rows of `W`, the bias
+        // `n ≥ c0 + W` values, each `x[r]` `k` values, and `y` `R` rows of `n`.
+        unsafe {
+            let bp = d.b.as_ptr().add(c0);
+            let mut acc = [[zero; 2]; R];
+            for a in acc.iter_mut() {
+                a[0] = _mm256_loadu_ps(bp);
+                if W == 16 {
+                    a[1] = _mm256_loadu_ps(bp.add(8));
+                }
+            }
+            let wp = wblock.as_ptr();
+            let xp: [*const f32; R] = std::array::from_fn(|r| x[r].as_ptr());
+            for kk in 0..k {
+                let w0 = _mm256_loadu_ps(wp.add(kk * W));
+                let w1 = if W == 16 { _mm256_loadu_ps(wp.add(kk * W + 8)) } else { zero };
+                for r in 0..R {
+                    let xv = _mm256_set1_ps(*xp[r].add(kk));
+                    acc[r][0] = _mm256_fmadd_ps(xv, w0, acc[r][0]);
+                    if W == 16 {
+                        acc[r][1] = _mm256_fmadd_ps(xv, w1, acc[r][1]);
+                    }
+                }
+            }
+            for (r, a) in acc.iter().enumerate() {
+                for (v, &av) in a.iter().enumerate().take(W / 8) {
+                    let o = if relu { _mm256_max_ps(av, zero) } else { av };
+                    _mm256_storeu_ps(yp.add(r * n + c0 + 8 * v), o);
+                }
             }
         }
     }
