@@ -1,24 +1,59 @@
-//! kiddo kNN equals brute force; grid subsampling gives exact counts.
+//! The grid kNN equals brute force; grid subsampling gives exact counts.
 
 use ppsurf_stream::model::knn::{Knn, Rng, grid_subsample, knn_brute};
 
+/// Exact equality with brute force, order and ties included (ties go to the lower index), on
+/// volume, surface (a sphere shell, a thin plate), duplicated and outlier-stretched clouds,
+/// with queries inside, near and far from the points.
 #[test]
-fn kiddo_knn_equals_brute_force() {
+fn knn_equals_brute_force() {
     let mut rng = Rng(3);
-    for (n, k) in [(1usize, 1usize), (5, 3), (100, 16), (3000, 50), (2000, 64)] {
-        let pts: Vec<[f32; 3]> = (0..n).map(|_| [rng.f64() as f32, rng.f64() as f32, rng.f64() as f32]).collect();
-        let qs: Vec<[f32; 3]> = (0..200).map(|_| [rng.f64() as f32, rng.f64() as f32, rng.f64() as f32]).collect();
-        let tree = Knn::new(&pts);
-        let mut got = Vec::new();
-        tree.knn(&qs, k, &mut got);
-        let want = knn_brute(&pts, &qs, k);
-        for (qi, w) in want.iter().enumerate() {
-            let row = &got[qi * k..(qi + 1) * k];
-            for (j, &(d, _)) in w.iter().enumerate() {
-                let p = pts[row[j] as usize];
-                let q = qs[qi];
-                let dg = (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2);
-                assert!((dg - d).abs() <= 1e-6, "n {n} k {k} query {qi} rank {j}: {dg} vs {d}");
+    let mut r = move || rng.f64() as f32;
+    let mut clouds: Vec<(&str, Vec<[f32; 3]>)> = Vec::new();
+    for n in [1usize, 5, 100, 3000] {
+        clouds.push(("cube", (0..n).map(|_| [r(), r(), r()]).collect()));
+    }
+    let sphere: Vec<[f32; 3]> = (0..4000)
+        .map(|_| {
+            let v = [r() - 0.5, r() - 0.5, r() - 0.5];
+            let l = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt().max(1e-6);
+            v.map(|c| 3.0 * c / l + 10.0)
+        })
+        .collect();
+    clouds.push(("sphere", sphere));
+    clouds.push(("plate", (0..3000).map(|_| [r() * 4.0, r() * 4.0, r() * 0.01]).collect()));
+    // Every point four times (exact distance ties) plus two far outliers.
+    let mut dup: Vec<[f32; 3]> = (0..500).map(|_| [r(), r(), r()]).flat_map(|p| [p; 4]).collect();
+    dup.push([1e4, -3e3, 7.0]);
+    dup.push([-2e4, 5e3, -1e3]);
+    clouds.push(("duplicates+outliers", dup));
+    // A lattice: many equal distances.
+    let lattice: Vec<[f32; 3]> = (0..1000).map(|i| [(i % 10) as f32, ((i / 10) % 10) as f32, (i / 100) as f32].map(|c| c * 0.25)).collect();
+    clouds.push(("lattice", lattice));
+    for (name, pts) in &clouds {
+        let (mut lo, mut hi) = ([f32::MAX; 3], [f32::MIN; 3]);
+        for p in pts {
+            for a in 0..3 {
+                lo[a] = lo[a].min(p[a]);
+                hi[a] = hi[a].max(p[a]);
+            }
+        }
+        // Queries over the box and up to its size beyond it, plus the points themselves and
+        // lattice nodes (ties).
+        let mut qs: Vec<[f32; 3]> = (0..150).map(|_| [0, 1, 2].map(|a| lo[a] + (hi[a] - lo[a] + 1.0) * (3.0 * r() - 1.0))).collect();
+        qs.extend(pts.iter().take(40));
+        qs.extend((0..20).map(|i| [0.125 * i as f32, 0.5, 0.25]));
+        let tree = Knn::new(pts);
+        for k in [1usize, 3, 16, 32, 50, 64] {
+            let mut got = Vec::new();
+            tree.knn(&qs, k, &mut got);
+            let want = knn_brute(pts, &qs, k);
+            for (qi, w) in want.iter().enumerate() {
+                let row = &got[qi * k..(qi + 1) * k];
+                let ids: Vec<u32> = w.iter().map(|e| e.1).collect();
+                assert_eq!(&row[..ids.len()], &ids[..], "{name}: n {} k {k} query {qi} {:?}", pts.len(), qs[qi]);
+                // Fewer points than k: padded with the last neighbour.
+                assert!(row[ids.len()..].iter().all(|&v| v == *ids.last().unwrap()), "{name}: padding");
             }
         }
     }

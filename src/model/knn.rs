@@ -1,46 +1,232 @@
-//! Neighbour searches (kiddo k-d tree, rayon-parallel) and grid subsampling for the encoder.
+//! Neighbour searches (an exact grid kNN, rayon-parallel) and grid subsampling for the encoder.
 
-use std::num::NonZero;
-
-use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rayon::prelude::*;
+use rustc_hash::FxHashMap;
 
-/// A k-d tree over f32 points in the model frame.
+/// Exact k-nearest-neighbour search over f32 points in the model frame: a uniform grid of
+/// cells (points sorted by cell, occupied cells in a hash map), searched ring by ring around the
+/// query's cell until no unsearched cell can hold a nearer point. Ties are broken by point index,
+/// so the result is the brute-force order ([`knn_brute`]).
+///
+/// Replaced kiddo's `ImmutableKdTree::nearest_n` (still used elsewhere for single nearest
+/// points), which cost about 14 µs a query of 32 neighbours here and was 40 % of the fused
+/// query path and most of the encoder's neighbourhood passes (BENCHMARKS.md, session 17):
+/// the clouds are dense surface samples and the queries sit near them, so a few cells around the
+/// query hold every neighbour.
 pub struct Knn {
-    tree: ImmutableKdTree<f32, 3>,
-    len: usize,
+    /// Points in cell order.
+    pts: Vec<[f32; 3]>,
+    /// Original index of each point of `pts`.
+    ids: Vec<u32>,
+    /// Occupied cell → range of `pts`.
+    cells: FxHashMap<[i32; 3], (u32, u32)>,
+    /// Cells are anchored here; cell arithmetic is in f64 so that a point's cell and the
+    /// search's reach agree to far below a cell (differences of f32 values are exact in f64).
+    origin: [f64; 3],
+    /// Cell edge and its inverse.
+    cell: f64,
+    inv: f64,
+    /// Bounds of the occupied cells.
+    lo: [i32; 3],
+    hi: [i32; 3],
 }
 
+/// Average points per occupied cell the grid aims at. On surface samples a query's 3 × 3 × 3
+/// cells then hold about 90 points, so the 32 neighbours of the query path are mostly found in
+/// the first ring; at 3.5 per cell most searches needed a second (125 cells). Measured on one
+/// 100k-point tile of the 1M block: 3.5 → 34.7 s, 10 → 30.2 s, 20 → 30.3 s (kiddo: 36.5–41.5 s).
+const POINTS_PER_CELL: f64 = 10.0;
+
 impl Knn {
-    /// Builds the tree.
+    /// Builds the grid.
     pub fn new(points: &[[f32; 3]]) -> Knn {
-        // An empty slice cannot build a tree; callers never search an empty cloud, but keep a
-        // one-point dummy so construction itself never fails.
-        let tree =
-            if points.is_empty() { ImmutableKdTree::new_from_slice(&[[0.0f32; 3]]) } else { ImmutableKdTree::new_from_slice(points) };
-        Knn { tree: tree.expect("k-d tree construction from finite points"), len: points.len() }
+        let mut lo = [f32::INFINITY; 3];
+        let mut hi = [f32::NEG_INFINITY; 3];
+        for p in points {
+            for a in 0..3 {
+                lo[a] = lo[a].min(p[a]);
+                hi[a] = hi[a].max(p[a]);
+            }
+        }
+        if points.is_empty() {
+            lo = [0.0; 3];
+            hi = [0.0; 3];
+        }
+        let ext: Vec<f64> = (0..3).map(|a| f64::from(hi[a] - lo[a])).collect();
+        let span = ext.iter().copied().fold(0.0, f64::max);
+        // A first cell from the volume, then corrected twice by the measured occupancy: a cloud
+        // of dimension d (2 for surfaces) holds ∝ cellᵈ points per occupied cell; the exponent is
+        // taken as 2 and the second pass absorbs the error.
+        let vol: f64 = ext.iter().map(|e| e.max(span * 1e-3).max(1e-12)).product();
+        let mut cell = (vol / points.len().max(1) as f64).cbrt().max(span * 1e-6).max(1e-12);
+        for _ in 0..2 {
+            if points.len() < 2 {
+                break;
+            }
+            let occupied = count_cells(points, lo, cell);
+            let per = points.len() as f64 / occupied.max(1) as f64;
+            cell *= (POINTS_PER_CELL / per).sqrt().clamp(0.125, 8.0);
+        }
+        // Cell indices stay far inside i32 (and the hash small) even for a few outliers.
+        // A single point or coincident points: any cell works.
+        let cell = if span > 0.0 { cell.max(span / 1e6) } else { 1.0 };
+        let inv = 1.0 / cell;
+        let origin = lo.map(f64::from);
+        let key = |p: &[f32; 3]| [0, 1, 2].map(|a| ((f64::from(p[a]) - origin[a]) * inv).floor() as i32);
+        let mut order: Vec<([i32; 3], u32)> = points.iter().enumerate().map(|(i, p)| (key(p), i as u32)).collect();
+        order.sort_unstable();
+        let mut cells: FxHashMap<[i32; 3], (u32, u32)> = FxHashMap::default();
+        let (mut clo, mut chi) = ([i32::MAX; 3], [i32::MIN; 3]);
+        let mut i = 0;
+        while i < order.len() {
+            let c = order[i].0;
+            let mut j = i;
+            while j < order.len() && order[j].0 == c {
+                j += 1;
+            }
+            cells.insert(c, (i as u32, j as u32));
+            for a in 0..3 {
+                clo[a] = clo[a].min(c[a]);
+                chi[a] = chi[a].max(c[a]);
+            }
+            i = j;
+        }
+        let pts = order.iter().map(|&(_, i)| points[i as usize]).collect();
+        let ids = order.iter().map(|&(_, i)| i).collect();
+        Knn { pts, ids, cells, origin, cell, inv, lo: clo, hi: chi }
     }
 
-    /// The `k` nearest points of each query (nearest first), `k` clamped to the cloud size and
-    /// padded by repeating the last neighbour when the cloud is smaller. Row-major `[q, k]`.
+    /// The `k` nearest points of each query (nearest first, ties by index), `k` clamped to the
+    /// cloud size and padded by repeating the last neighbour when the cloud is smaller.
+    /// Row-major `[q, k]`.
     pub fn knn(&self, queries: &[[f32; 3]], k: usize, out: &mut Vec<u32>) {
         out.clear();
         out.resize(queries.len() * k, 0);
-        if self.len == 0 || k == 0 {
+        if self.pts.is_empty() || k == 0 {
             return;
         }
-        let kk = k.min(self.len);
-        out.par_chunks_mut(k).zip(queries.par_iter()).for_each(|(row, q)| {
-            let res = self.tree.query(q).nearest_n::<SquaredEuclidean<f32>>(NonZero::new(kk).expect("k > 0")).execute();
-            for (j, r) in res.iter().enumerate() {
-                row[j] = r.item;
-            }
-            let last = row[kk - 1];
-            for v in row.iter_mut().skip(kk) {
-                *v = last;
-            }
-        });
+        let kk = k.min(self.pts.len());
+        out.par_chunks_mut(k).zip(queries.par_iter()).for_each_init(
+            || Vec::with_capacity(kk + 1),
+            |best, (row, q)| {
+                self.nearest(q, kk, best);
+                for (j, &(_, i)) in best.iter().enumerate() {
+                    row[j] = i;
+                }
+                let last = row[kk - 1];
+                for v in row.iter_mut().skip(kk) {
+                    *v = last;
+                }
+            },
+        );
     }
+
+    /// The `k` (≤ the cloud size) nearest points of `q` into `best`: (squared distance, index).
+    fn nearest(&self, q: &[f32; 3], k: usize, best: &mut Vec<(f32, u32)>) {
+        best.clear();
+        let u = [0, 1, 2].map(|a| (f64::from(q[a]) - self.origin[a]) * self.inv);
+        let qc = u.map(|v| v.floor().clamp(-1e9, 1e9) as i64);
+        // Distance from q to the nearest face of its own cell.
+        let face = (0..3).map(|a| (u[a] - qc[a] as f64).min(qc[a] as f64 + 1.0 - u[a])).fold(f64::INFINITY, f64::min).max(0.0) * self.cell;
+        // Rings nearer than the occupied cells' box are empty: start at the first that meets it.
+        let mut r: i64 = (0..3).map(|a| (i64::from(self.lo[a]) - qc[a]).max(qc[a] - i64::from(self.hi[a])).max(0)).max().unwrap_or(0);
+        let mut lookups = 0usize;
+        loop {
+            lookups += 1 + self.scan_ring(q, qc, r, k, best);
+            // A query far from the cloud (or a cloud stretched by outliers into a sparse grid)
+            // would search ring after ring of empty cells: past about twice the occupied cells'
+            // count, every point is compared directly (brute force bounds the cost).
+            if lookups > 2 * self.cells.len() + 64 {
+                best.clear();
+                for (p, &i) in self.pts.iter().zip(&self.ids) {
+                    push(best, k, (dist2(p, q), i));
+                }
+                return;
+            }
+            // Every point outside the searched (2r+1)³ cells is at least this far; the factor
+            // covers the f32 rounding of the distances compared with it.
+            let reach = (face + r as f64 * self.cell) * (1.0 - 1e-5);
+            if best.len() == k && f64::from(best[k - 1].0) < reach * reach {
+                return;
+            }
+            let covered = (0..3).all(|a| qc[a] - r <= i64::from(self.lo[a]) && qc[a] + r >= i64::from(self.hi[a]));
+            if covered {
+                return;
+            }
+            r += 1;
+        }
+    }
+
+    /// Adds the points of the cells at Chebyshev distance exactly `r` from `qc`; returns the
+    /// cells looked up.
+    #[inline]
+    fn scan_ring(&self, q: &[f32; 3], qc: [i64; 3], r: i64, k: usize, best: &mut Vec<(f32, u32)>) -> usize {
+        let (lo, hi) = (self.lo.map(i64::from), self.hi.map(i64::from));
+        let mut lookups = 0;
+        let range = |a: usize| (qc[a] - r).max(lo[a])..=(qc[a] + r).min(hi[a]);
+        for x in range(0) {
+            let xe = (x - qc[0]).abs() == r;
+            for y in range(1) {
+                // Counted too: a flat cloud's rings are mostly columns with no cell to look up.
+                lookups += 1;
+                let ye = xe || (y - qc[1]).abs() == r;
+                let mut visit = |z: i64| {
+                    lookups += 1;
+                    if let Some(&(s, e)) = self.cells.get(&[x as i32, y as i32, z as i32]) {
+                        for i in s as usize..e as usize {
+                            push(best, k, (dist2(&self.pts[i], q), self.ids[i]));
+                        }
+                    }
+                };
+                if ye {
+                    for z in range(2) {
+                        visit(z);
+                    }
+                } else {
+                    // Only the two faces of the ring along z.
+                    for z in [qc[2] - r, qc[2] + r] {
+                        if z >= lo[2] && z <= hi[2] {
+                            visit(z);
+                        }
+                    }
+                }
+            }
+        }
+        lookups
+    }
+}
+
+/// Squared distance, summed as [`knn_brute`] does (same bits, so the same ties).
+#[inline(always)]
+fn dist2(p: &[f32; 3], q: &[f32; 3]) -> f32 {
+    (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)
+}
+
+/// Inserts `c` into the ascending `best` (at most `k` entries), ordered by distance then index.
+#[inline(always)]
+fn push(best: &mut Vec<(f32, u32)>, k: usize, c: (f32, u32)) {
+    let less = |a: &(f32, u32), b: &(f32, u32)| a.0 < b.0 || (a.0 == b.0 && a.1 < b.1);
+    if best.len() == k {
+        if !less(&c, &best[k - 1]) {
+            return;
+        }
+        best.pop();
+    }
+    let mut i = best.len();
+    while i > 0 && less(&c, &best[i - 1]) {
+        i -= 1;
+    }
+    best.insert(i, c);
+}
+
+/// Distinct cells of edge `cell` holding `points` (cells anchored at `lo`).
+fn count_cells(points: &[[f32; 3]], lo: [f32; 3], cell: f64) -> usize {
+    let inv = 1.0 / cell;
+    let mut seen: rustc_hash::FxHashSet<[i64; 3]> = Default::default();
+    for p in points {
+        seen.insert([0, 1, 2].map(|a| ((f64::from(p[a] - lo[a])) * inv).floor() as i64));
+    }
+    seen.len()
 }
 
 /// Brute-force kNN (the test oracle).
