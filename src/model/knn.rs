@@ -1,6 +1,9 @@
 //! Neighbour searches (an exact grid kNN, rayon-parallel) and grid subsampling for the encoder.
 
 use rayon::prelude::*;
+use std::num::NonZero;
+
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rustc_hash::FxHashMap;
 
 /// Exact k-nearest-neighbour search over f32 points in the model frame: a uniform grid of
@@ -8,11 +11,11 @@ use rustc_hash::FxHashMap;
 /// query's cell until no unsearched cell can hold a nearer point. Ties are broken by point index,
 /// so the result is the brute-force order ([`knn_brute`]).
 ///
-/// Replaced kiddo's `ImmutableKdTree::nearest_n` (still used elsewhere for single nearest
-/// points), which cost about 14 µs a query of 32 neighbours here and was 40 % of the fused
-/// query path and most of the encoder's neighbourhood passes (BENCHMARKS.md, session 17):
-/// the clouds are dense surface samples and the queries sit near them, so a few cells around the
-/// query hold every neighbour.
+/// Replaced kiddo's `ImmutableKdTree::nearest_n` for the queries near the cloud (the tiles'
+/// lattice points, the encoder's own points): about 14 µs a 32-neighbour query here, 40 % of the
+/// fused query path. Queries beyond the 5 × 5 × 5 cells around them still go to kiddo, which
+/// is faster there (BENCHMARKS.md, session 17: one tile of the 1M block 36.5–41.5 → 29.0 s; the
+/// model benchmark, whose queries fill the cube around a sphere, 57k → 51k queries/s).
 pub struct Knn {
     /// Points in cell order.
     pts: Vec<[f32; 3]>,
@@ -29,7 +32,14 @@ pub struct Knn {
     /// Bounds of the occupied cells.
     lo: [i32; 3],
     hi: [i32; 3],
+    /// kiddo's tree over the points in input order, for queries far from every point.
+    tree: ImmutableKdTree<f32, 3>,
+    input: Vec<[f32; 3]>,
 }
+
+/// Cells looked up (plus ring columns) before a query goes to the k-d tree: the 5 × 5 × 5
+/// cells around the query and a little more.
+const FAR_LOOKUPS: usize = 160;
 
 /// Average points per occupied cell the grid aims at. On surface samples a query's 3 × 3 × 3
 /// cells then hold about 90 points, so the 32 neighbours of the query path are mostly found in
@@ -93,7 +103,11 @@ impl Knn {
         }
         let pts = order.iter().map(|&(_, i)| points[i as usize]).collect();
         let ids = order.iter().map(|&(_, i)| i).collect();
-        Knn { pts, ids, cells, origin, cell, inv, lo: clo, hi: chi }
+        // An empty slice cannot build a tree; callers never search an empty cloud.
+        let tree =
+            if points.is_empty() { ImmutableKdTree::new_from_slice(&[[0.0f32; 3]]) } else { ImmutableKdTree::new_from_slice(points) };
+        let tree = tree.expect("k-d tree construction from finite points");
+        Knn { pts, ids, cells, origin, cell, inv, lo: clo, hi: chi, tree, input: points.to_vec() }
     }
 
     /// The `k` nearest points of each query (nearest first, ties by index), `k` clamped to the
@@ -133,14 +147,11 @@ impl Knn {
         let mut lookups = 0usize;
         loop {
             lookups += 1 + self.scan_ring(q, qc, r, k, best);
-            // A query far from the cloud (or a cloud stretched by outliers into a sparse grid)
-            // would search ring after ring of empty cells: past about twice the occupied cells'
-            // count, every point is compared directly (brute force bounds the cost).
-            if lookups > 2 * self.cells.len() + 64 {
-                best.clear();
-                for (p, &i) in self.pts.iter().zip(&self.ids) {
-                    push(best, k, (dist2(p, q), i));
-                }
+            // A query far from the cloud (queries uniform in a training cube, a cloud stretched
+            // by outliers into a sparse grid) would search ring after ring of empty cells: past
+            // the 5 × 5 × 5 cells around it, the k-d tree answers.
+            if lookups > FAR_LOOKUPS {
+                self.nearest_far(q, k, best);
                 return;
             }
             // Every point outside the searched (2r+1)³ cells is at least this far; the factor
@@ -154,6 +165,26 @@ impl Knn {
                 return;
             }
             r += 1;
+        }
+    }
+
+    /// [`Knn::nearest`] for a far query through the k-d tree, in the same order: the tree's
+    /// `k + 16` nearest, distances recomputed as [`knn_brute`] does and sorted with ties by
+    /// index, are the answer when the last of them is farther than the k-th (every point tied
+    /// with the k-th is then among them); otherwise (many equal distances) all points are compared.
+    fn nearest_far(&self, q: &[f32; 3], k: usize, best: &mut Vec<(f32, u32)>) {
+        best.clear();
+        let extra = (k + 16).min(self.pts.len());
+        let res = self.tree.query(q).nearest_n::<SquaredEuclidean<f32>>(NonZero::new(extra).expect("k > 0")).execute();
+        let mut c: Vec<(f32, u32)> = res.iter().map(|r| (dist2(&self.input[r.item as usize], q), r.item)).collect();
+        c.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        let complete = extra == self.pts.len() || f64::from(c[extra - 1].0) > f64::from(c[k - 1].0) * (1.0 + 1e-5) + 1e-30;
+        if complete {
+            best.extend_from_slice(&c[..k]);
+            return;
+        }
+        for (p, &i) in self.pts.iter().zip(&self.ids) {
+            push(best, k, (dist2(p, q), i));
         }
     }
 
