@@ -32,9 +32,8 @@ pub struct Knn {
     /// Bounds of the occupied cells.
     lo: [i32; 3],
     hi: [i32; 3],
-    /// kiddo's tree over the points in input order, for queries far from every point.
+    /// kiddo's tree over `pts`, for queries far from every point.
     tree: ImmutableKdTree<f32, 3>,
-    input: Vec<[f32; 3]>,
 }
 
 /// Cells looked up (plus ring columns) before a query goes to the k-d tree: the 5 × 5 × 5
@@ -50,18 +49,8 @@ const POINTS_PER_CELL: f64 = 10.0;
 impl Knn {
     /// Builds the grid.
     pub fn new(points: &[[f32; 3]]) -> Knn {
-        let mut lo = [f32::INFINITY; 3];
-        let mut hi = [f32::NEG_INFINITY; 3];
-        for p in points {
-            for a in 0..3 {
-                lo[a] = lo[a].min(p[a]);
-                hi[a] = hi[a].max(p[a]);
-            }
-        }
-        if points.is_empty() {
-            lo = [0.0; 3];
-            hi = [0.0; 3];
-        }
+        let (lo, hi) = if points.is_empty() { ([0.0; 3], [0.0; 3]) } else { bounds(points) };
+        let origin = lo.map(f64::from);
         let ext: Vec<f64> = (0..3).map(|a| f64::from(hi[a] - lo[a])).collect();
         let span = ext.iter().copied().fold(0.0, f64::max);
         // A first cell from the volume, then corrected twice by the measured occupancy: a cloud
@@ -73,7 +62,7 @@ impl Knn {
             if points.len() < 2 {
                 break;
             }
-            let occupied = count_cells(points, lo, cell);
+            let occupied = count_cells(points, origin, cell);
             let per = points.len() as f64 / occupied.max(1) as f64;
             cell *= (POINTS_PER_CELL / per).sqrt().clamp(0.125, 8.0);
         }
@@ -81,9 +70,8 @@ impl Knn {
         // A single point or coincident points: any cell works.
         let cell = if span > 0.0 { cell.max(span / 1e6) } else { 1.0 };
         let inv = 1.0 / cell;
-        let origin = lo.map(f64::from);
-        let key = |p: &[f32; 3]| [0, 1, 2].map(|a| ((f64::from(p[a]) - origin[a]) * inv).floor() as i32);
-        let mut order: Vec<([i32; 3], u32)> = points.iter().enumerate().map(|(i, p)| (key(p), i as u32)).collect();
+        let mut order: Vec<([i32; 3], u32)> =
+            points.iter().enumerate().map(|(i, p)| (cell_of(p, origin, inv).map(|v| v as i32), i as u32)).collect();
         order.sort_unstable();
         let mut cells: FxHashMap<[i32; 3], (u32, u32)> = FxHashMap::default();
         let (mut clo, mut chi) = ([i32::MAX; 3], [i32::MIN; 3]);
@@ -101,13 +89,13 @@ impl Knn {
             }
             i = j;
         }
-        let pts = order.iter().map(|&(_, i)| points[i as usize]).collect();
+        let pts: Vec<[f32; 3]> = order.iter().map(|&(_, i)| points[i as usize]).collect();
         let ids = order.iter().map(|&(_, i)| i).collect();
-        // An empty slice cannot build a tree; callers never search an empty cloud.
-        let tree =
-            if points.is_empty() { ImmutableKdTree::new_from_slice(&[[0.0f32; 3]]) } else { ImmutableKdTree::new_from_slice(points) };
+        // Over the points in cell order (its items index `pts`). An empty slice cannot build a
+        // tree; callers never search an empty cloud.
+        let tree = if pts.is_empty() { ImmutableKdTree::new_from_slice(&[[0.0f32; 3]]) } else { ImmutableKdTree::new_from_slice(&pts) };
         let tree = tree.expect("k-d tree construction from finite points");
-        Knn { pts, ids, cells, origin, cell, inv, lo: clo, hi: chi, tree, input: points.to_vec() }
+        Knn { pts, ids, cells, origin, cell, inv, lo: clo, hi: chi, tree }
     }
 
     /// The `k` nearest points of each query (nearest first, ties by index), `k` clamped to the
@@ -139,7 +127,7 @@ impl Knn {
     fn nearest(&self, q: &[f32; 3], k: usize, best: &mut Vec<(f32, u32)>) {
         best.clear();
         let u = [0, 1, 2].map(|a| (f64::from(q[a]) - self.origin[a]) * self.inv);
-        let qc = u.map(|v| v.floor().clamp(-1e9, 1e9) as i64);
+        let qc = cell_of(q, self.origin, self.inv);
         // Distance from q to the nearest face of its own cell.
         let face = (0..3).map(|a| (u[a] - qc[a] as f64).min(qc[a] as f64 + 1.0 - u[a])).fold(f64::INFINITY, f64::min).max(0.0) * self.cell;
         // Rings nearer than the occupied cells' box are empty: start at the first that meets it.
@@ -176,7 +164,7 @@ impl Knn {
         best.clear();
         let extra = (k + 16).min(self.pts.len());
         let res = self.tree.query(q).nearest_n::<SquaredEuclidean<f32>>(NonZero::new(extra).expect("k > 0")).execute();
-        let mut c: Vec<(f32, u32)> = res.iter().map(|r| (dist2(&self.input[r.item as usize], q), r.item)).collect();
+        let mut c: Vec<(f32, u32)> = res.iter().map(|r| (dist2(&self.pts[r.item as usize], q), self.ids[r.item as usize])).collect();
         c.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
         let complete = extra == self.pts.len() || f64::from(c[extra - 1].0) > f64::from(c[k - 1].0) * (1.0 + 1e-5) + 1e-30;
         if complete {
@@ -250,14 +238,30 @@ fn push(best: &mut Vec<(f32, u32)>, k: usize, c: (f32, u32)) {
     best.insert(i, c);
 }
 
-/// Distinct cells of edge `cell` holding `points` (cells anchored at `lo`).
-fn count_cells(points: &[[f32; 3]], lo: [f32; 3], cell: f64) -> usize {
-    let inv = 1.0 / cell;
-    let mut seen: rustc_hash::FxHashSet<[i64; 3]> = Default::default();
-    for p in points {
-        seen.insert([0, 1, 2].map(|a| ((f64::from(p[a] - lo[a])) * inv).floor() as i64));
-    }
+/// The grid cell of `p` (cells of edge `1 / inv` anchored at `origin`), clamped far inside
+/// i64 for queries at any distance.
+#[inline]
+fn cell_of(p: &[f32; 3], origin: [f64; 3], inv: f64) -> [i64; 3] {
+    [0, 1, 2].map(|a| ((f64::from(p[a]) - origin[a]) * inv).floor().clamp(-1e9, 1e9) as i64)
+}
+
+/// Distinct cells of edge `cell` holding `points` (cells anchored at `origin`).
+fn count_cells(points: &[[f32; 3]], origin: [f64; 3], cell: f64) -> usize {
+    let seen: rustc_hash::FxHashSet<[i64; 3]> = points.iter().map(|p| cell_of(p, origin, 1.0 / cell)).collect();
     seen.len()
+}
+
+/// Lowest and highest coordinate per axis of a non-empty cloud.
+fn bounds(points: &[[f32; 3]]) -> ([f32; 3], [f32; 3]) {
+    let mut lo = [f32::INFINITY; 3];
+    let mut hi = [f32::NEG_INFINITY; 3];
+    for p in points {
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    (lo, hi)
 }
 
 /// Brute-force kNN (the test oracle).
@@ -332,14 +336,7 @@ pub fn grid_subsample(points: &[[f32; 3]], target: usize, rng: &mut Rng) -> Vec<
     if target == n {
         return (0..n as u32).collect();
     }
-    let mut lo = [f32::INFINITY; 3];
-    let mut hi = [f32::NEG_INFINITY; 3];
-    for p in points {
-        for a in 0..3 {
-            lo[a] = lo[a].min(p[a]);
-            hi[a] = hi[a].max(p[a]);
-        }
-    }
+    let (lo, hi) = bounds(points);
     let diag = ((hi[0] - lo[0]).powi(2) + (hi[1] - lo[1]).powi(2) + (hi[2] - lo[2]).powi(2)).sqrt().max(1e-12);
     let voxel = diag / (target as f32).sqrt();
     let mut order: Vec<u32> = (0..n as u32).collect();
