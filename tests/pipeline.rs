@@ -103,22 +103,26 @@ fn repair_cap_still_gives_a_closed_mesh() {
     let dir = tempfile::tempdir().unwrap();
     let input = dir.path().join("scene.xyz");
     let extent = scene(&input);
-    let mut cfg = Config::default();
-    cfg.tiling.tile_size = extent / 6.0;
-    cfg.tiling.voxel_size = 0.05;
-    cfg.tiling.margin_voxels = 0;
-    cfg.tiling.seed_dilation_cells = 0;
-    cfg.pipeline.max_repair_waves = 0;
-    cfg.pipeline.work_dir = dir.path().join("w").to_string_lossy().into_owned();
-    let out = dir.path().join("capped.ply");
-    let inputs = [input.clone()];
-    let field = Balls { radius_voxels: 1.5 };
-    let s =
-        run(&RunInputs { inputs: &inputs, output: &out, field: &field, max_neighbours: 32, progress: &Progress::quiet() }, &cfg).unwrap();
-    assert!(s.stitch.capped_after_repair > 0, "this tiling needs repairs: {:?}", s.stitch);
-    assert_eq!(s.stitch.repair_evaluations, 0);
-    let report = validate(&read_mesh(&out).unwrap());
-    assert!(report.is_valid(), "{}", report.failures());
+    // No waves at all, and a few: the owner-by-owner repair stops each path at the cap.
+    for waves in [0u64, 3] {
+        let mut cfg = Config::default();
+        cfg.tiling.tile_size = extent / 6.0;
+        cfg.tiling.voxel_size = 0.05;
+        cfg.tiling.margin_voxels = 0;
+        cfg.tiling.seed_dilation_cells = 0;
+        cfg.pipeline.max_repair_waves = waves;
+        cfg.pipeline.work_dir = dir.path().join(format!("w{waves}")).to_string_lossy().into_owned();
+        let out = dir.path().join(format!("capped{waves}.ply"));
+        let inputs = [input.clone()];
+        let field = Balls { radius_voxels: 1.5 };
+        let ri = RunInputs { inputs: &inputs, output: &out, field: &field, max_neighbours: 32, progress: &Progress::quiet() };
+        let s = run(&ri, &cfg).unwrap();
+        assert!(s.stitch.capped_after_repair > 0, "{waves} waves: this tiling needs more repairs: {:?}", s.stitch);
+        assert!(s.stitch.repair_waves <= waves, "{waves} waves: {:?}", s.stitch);
+        assert_eq!(s.stitch.repair_evaluations == 0, waves == 0, "{waves} waves: {:?}", s.stitch);
+        let report = validate(&read_mesh(&out).unwrap());
+        assert!(report.is_valid(), "{waves} waves: {}", report.failures());
+    }
 }
 
 #[test]

@@ -890,25 +890,28 @@ fn stitch_in(
     };
     // The largest tile's point count sizes the repair cache (from the manifest: no file read).
     let max_seen = m.tiles.iter().map(|t| tile_bytes(plan, t.id, t.core_points) / TILE_BYTES_PER_POINT).max().unwrap_or(1);
-    // Owner tiles reloaded for repairs stay cached within a quarter of the budget (a loaded
-    // tile costs roughly 600 bytes per point it sees: points, k-d trees, latents). A sixteenth
-    // (two tiles on the 4M block instead of four) saved 12 MB of the stitch's 300 MB and
-    // cost 82 more owner loads (BENCHMARKS.md, session 16); at 1M and 4M the tile stage sets the
-    // peak anyway.
+    // Owner tiles reloaded for repairs stay cached within an eighth of the budget (estimated at
+    // 600 bytes per point a tile sees, the tile stage's rate; a loaded owner holds about a fifth
+    // of that, heaptrack). Repairs visit one owner at a time until its frontier is empty, so two
+    // hold the owner and the neighbour a cell's corners reach into: at 10M a quarter (4 owners)
+    // took 55 loads, an eighth (2) 97 (BENCHMARKS.md, session 18).
     let per_tile = max_seen.max(1) * TILE_BYTES_PER_POINT;
-    let cached_tiles = ((cfg.pipeline.memory_budget_bytes / 4) / per_tile).clamp(2, 256) as usize;
+    let cached_tiles = ((cfg.pipeline.memory_budget_bytes / 8) / per_tile).clamp(2, 256) as usize;
     let failed_ids: BTreeSet<TileId> = failed.iter().map(|t| t.id).collect();
     // The per-tile cap is the tiles' own; repairs are bounded by their waves.
     let grow = GrowConfig { max_evaluations: u64::MAX, ..grow_config(&cfg) };
     // All-zero colour fields (LAS formats with RGB that nobody filled) are no colour.
     let colors = (spill.has_rgb && spill.rgb_max > 0 && cfg.output.vertex_colors).then_some(spill.rgb_max);
-    // The stitch's caches: decoded tile files and tile cores, a sixteenth of the budget (what
-    // the strip in hand uses, not what a large scan could fill).
+    // The stitch's caches: decoded tile shells and tile cores, a thirty-second of the budget
+    // (64 MiB of the default 2 GiB). They fill on any scan of more than a few strips of tiles,
+    // so their share is what the peak grows by from small scans to large ones: at 10M a
+    // sixteenth peaked at 390 MB, a thirty-second at 248 MB (96.6 s against 68.7 s), a
+    // sixty-fourth at 200 MB (125.3 s) (BENCHMARKS.md, session 18).
     let scfg = StitchConfig {
         grow,
         max_repair_waves: cfg.pipeline.max_repair_waves,
         cached_tiles,
-        cache_bytes: cfg.pipeline.memory_budget_bytes / 16,
+        cache_bytes: cfg.pipeline.memory_budget_bytes / 32,
         failed: failed_ids,
         colors,
     };

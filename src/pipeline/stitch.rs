@@ -54,7 +54,8 @@ pub struct StitchStats {
     pub seams_failed: u64,
     /// Lattice points evaluated by repair waves (each by its owner).
     pub repair_evaluations: u64,
-    /// Repair waves that evaluated something.
+    /// Deepest repair wave that evaluated something (a cell's wave: the repair steps along the
+    /// path that first found it).
     pub repair_waves: u64,
     /// Lattice points capped as outside after the last repair wave.
     pub capped_after_repair: u64,
@@ -450,24 +451,29 @@ struct Repairs<'a, 'b> {
     owners: &'b mut Owners<'a>,
     plan: &'a Plan,
     cfg: &'b StitchConfig,
+    /// Deepest wave evaluated.
     waves: u64,
+    /// Owner visits of the waves after the first.
+    visits: u64,
     evaluations: u64,
     capped: u64,
     failed_points: u64,
 }
 
 impl Repairs<'_, '_> {
-    fn eval(&mut self, pts: &mut Vec<[i64; 3]>, view: &mut View<'_>) -> Result<(), Error> {
+    /// Evaluates the points of wave `wave` by their owners, or caps them as outside past the
+    /// last wave.
+    fn eval(&mut self, pts: &mut Vec<[i64; 3]>, view: &mut View<'_>, wave: u64) -> Result<(), Error> {
         pts.sort_unstable();
         pts.dedup();
         if pts.is_empty() {
             return Ok(());
         }
         let mut out = vec![OUTSIDE; pts.len()];
-        if self.waves >= self.cfg.max_repair_waves {
+        if wave > self.cfg.max_repair_waves {
             self.capped += pts.len() as u64;
         } else {
-            self.waves += 1;
+            self.waves = self.waves.max(wave);
             self.evaluations += pts.len() as u64;
             let mut by_owner: BTreeMap<TileId, Vec<usize>> = BTreeMap::new();
             for (i, &p) in pts.iter().enumerate() {
@@ -478,17 +484,11 @@ impl Repairs<'_, '_> {
                     by_owner.entry(t).or_default().push(i);
                 }
             }
-            tracing::info!(
-                wave = self.waves,
-                points = pts.len(),
-                owners = by_owner.len(),
-                "stitch repair wave (owners evaluate points their growth did not reach)"
-            );
+            tracing::debug!(wave, points = pts.len(), owners = by_owner.len(), "stitch repair step");
             let lattice = self.plan.lattice;
             let mut vals = Vec::new();
-            // Owners still loaded from the last wave first: the waves of one repair visit the
-            // same owners again and again, and in a fixed order a cache smaller than the wave
-            // would reload every one of them each wave.
+            // Owners still loaded first: the first wave visits many owners, and in a fixed
+            // order a cache smaller than the wave would reload each of them.
             let mut by_owner: Vec<(TileId, Vec<usize>)> = by_owner.into_iter().collect();
             by_owner.sort_by_key(|(t, _)| !self.owners.holds(*t));
             for (t, idx) in by_owner {
@@ -656,16 +656,17 @@ pub fn stitch(
             tracing::warn!(tile = ?a, neighbour = ?b, samples = n, disagreeing = bad, "tiles disagree on inside/outside at a seam (> 1 %)");
         }
     }
-    tracing::debug!(peak_rss_mb = super::peak_rss_bytes() >> 20, "stitch: seams compared");
+    tracing::debug!(peak_rss_mb = super::peak_rss_bytes() >> 20, file_reads = view.file_reads, core_builds = view.core_builds, "stitch: seams compared");
     let mut owners = Owners { plan, spill, field, cache: Vec::new(), capacity: cfg.cached_tiles, loads: 0, state_of };
     let mut gs = GrowStats::default();
     // Repairs. The first wave is every grown cell: its missing corners are evaluated, then every
-    // sign change adds the cells around it that no tile grew; later waves are those cells.
+    // sign change adds the cells around it that no tile grew; later waves are those cells,
+    // taken owner by owner (below).
     // Edges no owner refined (their crossing appeared only at the stitch), collected as each
     // cell's corners become known: refined below by the owner of their lower end.
     let mut todo: BTreeMap<TileId, Vec<EdgeKey>> = BTreeMap::new();
     let (waves, repair, capped, failed_points) = {
-        let mut rp = Repairs { owners: &mut owners, plan, cfg, waves: 0, evaluations: 0, capped: 0, failed_points: 0 };
+        let mut rp = Repairs { owners: &mut owners, plan, cfg, waves: 0, visits: 0, evaluations: 0, capped: 0, failed_points: 0 };
         let (mut pending, mut deferred, mut next) = (Vec::new(), Vec::new(), Vec::new());
         holders.extend(sweep.iter().copied());
         for t in strip_order(plan, holders.iter().copied()) {
@@ -691,29 +692,67 @@ pub fn stitch(
                 }
             }
         }
-        rp.eval(&mut pending, &mut view)?;
+        rp.eval(&mut pending, &mut view, 1)?;
         for c in deferred {
             let v = view.corners(c)?;
             grow_edges(&mut view, c, &v, &mut next)?;
             unrefined(&mut view, c, &v, &cfg.failed, &mut todo)?;
         }
-        while !next.is_empty() {
-            let mut wave = std::mem::take(&mut next);
-            wave.sort_unstable();
-            pending.clear();
-            for &c in &wave {
-                for (k, x) in view.corners(c)?.iter().enumerate() {
-                    if x.is_none() {
-                        pending.push(add(c, corner_offset(k as u8)));
+        // Later waves owner by owner: the cells a repair adds go to the owner of their lower
+        // corner, and an owner's cells are repaired until its own frontier is empty before the
+        // next owner (in strip order) is taken, so that an owner's core and tile are built once
+        // per visit instead of once per wave (10M block: 44 waves over the same 22 owners).
+        // A cell's depth is the wave that found it along the path that found it first; without
+        // the wave cap the grown cells and their values are those of global waves (the closure
+        // of the sign-change rule, each point evaluated by its owner).
+        let mut front: BTreeMap<(i64, i64, i64, i64), (TileId, Vec<([i64; 3], u64)>)> = BTreeMap::new();
+        let route = |front: &mut BTreeMap<_, (TileId, Vec<([i64; 3], u64)>)>, next: &mut Vec<[i64; 3]>, depth: u64| {
+            for n in next.drain(..) {
+                let o = plan.owner(n);
+                front.entry(strip_key(plan, o)).or_insert_with(|| (o, Vec::new())).1.push((n, depth));
+            }
+        };
+        route(&mut front, &mut next, 1);
+        while let Some((_, (t, cells))) = front.pop_first() {
+            crate::signal::check()?;
+            rp.visits += 1;
+            let mut by_depth: BTreeMap<u64, Vec<[i64; 3]>> = BTreeMap::new();
+            for (c, d) in cells {
+                by_depth.entry(d).or_default().push(c);
+            }
+            while let Some((depth, mut batch)) = by_depth.pop_first() {
+                batch.sort_unstable();
+                pending.clear();
+                for &c in &batch {
+                    for (k, x) in view.corners(c)?.iter().enumerate() {
+                        if x.is_none() {
+                            pending.push(add(c, corner_offset(k as u8)));
+                        }
                     }
                 }
+                rp.eval(&mut pending, &mut view, depth + 1)?;
+                for &c in &batch {
+                    let v = view.corners(c)?;
+                    grow_edges(&mut view, c, &v, &mut next)?;
+                    unrefined(&mut view, c, &v, &cfg.failed, &mut todo)?;
+                }
+                // Cells of this owner stay in this visit; the others wait for their owner's.
+                let (mine, theirs): (Vec<[i64; 3]>, Vec<[i64; 3]>) = next.drain(..).partition(|n| plan.owner(*n) == t);
+                if !mine.is_empty() {
+                    by_depth.entry(depth + 1).or_default().extend(mine);
+                }
+                next = theirs;
+                route(&mut front, &mut next, depth + 1);
             }
-            rp.eval(&mut pending, &mut view)?;
-            for &c in &wave {
-                let v = view.corners(c)?;
-                grow_edges(&mut view, c, &v, &mut next)?;
-                unrefined(&mut view, c, &v, &cfg.failed, &mut todo)?;
-            }
+        }
+        if rp.evaluations > 0 {
+            tracing::info!(
+                points = rp.evaluations,
+                deepest_wave = rp.waves,
+                owner_visits = rp.visits,
+                capped = rp.capped,
+                "stitch repairs (owners evaluated points their growth did not reach)"
+            );
         }
         (rp.waves, rp.evaluations, rp.capped, rp.failed_points)
     };
@@ -723,7 +762,14 @@ pub fn stitch(
     st.failed_tile_points = failed_points;
     st.cells += view.rep_cells.len() as u64;
     sweep.extend(view.rep_cells.sorted().into_iter().map(|c| plan.owner(c)));
-    tracing::debug!(peak_rss_mb = super::peak_rss_bytes() >> 20, repaired_cells = view.rep_cells.len(), "stitch: repairs done");
+    tracing::debug!(
+        peak_rss_mb = super::peak_rss_bytes() >> 20,
+        repaired_cells = view.rep_cells.len(),
+        file_reads = view.file_reads,
+        core_builds = view.core_builds,
+        owner_loads = owners.loads,
+        "stitch: repairs done"
+    );
     // One owner load per owner.
     for (t, mut keys) in todo {
         keys.sort_unstable();
@@ -744,7 +790,7 @@ pub fn stitch(
     }
     st.tile_loads = owners.loads;
     drop(owners);
-    tracing::debug!(peak_rss_mb = super::peak_rss_bytes() >> 20, "stitch: edges refined");
+    tracing::debug!(peak_rss_mb = super::peak_rss_bytes() >> 20, file_reads = view.file_reads, core_builds = view.core_builds, "stitch: edges refined");
     // Meshing, tile by tile: windows from their cores alone, a few in parallel, then written in
     // tile order (vertices at first use, forgotten once every cell around their edge is out).
     let frozen = Frozen {
