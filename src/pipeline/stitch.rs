@@ -656,7 +656,12 @@ pub fn stitch(
             tracing::warn!(tile = ?a, neighbour = ?b, samples = n, disagreeing = bad, "tiles disagree on inside/outside at a seam (> 1 %)");
         }
     }
-    tracing::debug!(peak_rss_mb = super::peak_rss_bytes() >> 20, file_reads = view.file_reads, core_builds = view.core_builds, "stitch: seams compared");
+    tracing::debug!(
+        peak_rss_mb = super::peak_rss_bytes() >> 20,
+        file_reads = view.file_reads,
+        core_builds = view.core_builds,
+        "stitch: seams compared"
+    );
     let mut owners = Owners { plan, spill, field, cache: Vec::new(), capacity: cfg.cached_tiles, loads: 0, state_of };
     let mut gs = GrowStats::default();
     // Repairs. The first wave is every grown cell: its missing corners are evaluated, then every
@@ -790,7 +795,12 @@ pub fn stitch(
     }
     st.tile_loads = owners.loads;
     drop(owners);
-    tracing::debug!(peak_rss_mb = super::peak_rss_bytes() >> 20, file_reads = view.file_reads, core_builds = view.core_builds, "stitch: edges refined");
+    tracing::debug!(
+        peak_rss_mb = super::peak_rss_bytes() >> 20,
+        file_reads = view.file_reads,
+        core_builds = view.core_builds,
+        "stitch: edges refined"
+    );
     // Meshing, tile by tile: windows from their cores alone, a few in parallel, then written in
     // tile order (vertices at first use, forgotten once every cell around their edge is out).
     let frozen = Frozen {
