@@ -25,17 +25,23 @@ const SLAB: usize = 64 * 256;
 
 /// `eˣ` to ~2e-7 relative error without a libm call, so that loops over it vectorise:
 /// `2ⁿ·2ᶠ` with `n` rounded by the 1.5·2²³ trick and a degree-6 Taylor polynomial of `2ᶠ` on
-/// `|f| ≤ ½`.
+/// `|f| ≤ ½`. The exponent comes from the rounded sum's own bits and the clamp is a max/min:
+/// `clamp` (NaN-preserving) and the saturating `as i32` compiled to scalar compares and
+/// `cvttss2si` per element (`perf annotate`), which kept the encoder's SiLU loops scalar. For
+/// every non-NaN input the result has the same bits.
 #[inline(always)]
 fn exp_fast(x: f32) -> f32 {
     const MAGIC: f32 = 12_582_912.0;
-    let t = x.clamp(-87.0, 88.0) * std::f32::consts::LOG2_E;
-    let n = (t + MAGIC) - MAGIC;
+    let t = x.max(-87.0).min(88.0) * std::f32::consts::LOG2_E;
+    let r = t + MAGIC;
+    let n = r - MAGIC;
     let f = t - n;
     let p = 1.0
         + f * (std::f32::consts::LN_2
             + f * (0.240_226_5 + f * (0.055_504_11 + f * (0.009_618_129 + f * (0.001_333_355_8 + f * 0.000_154_035_3)))));
-    p * f32::from_bits(((n as i32 + 127) << 23) as u32)
+    // `r` = 1.5·2²³ + n exactly (|n| ≤ 127), so its low mantissa bits hold n.
+    let n_int = (r.to_bits() as i32).wrapping_sub(0x4B40_0000);
+    p * f32::from_bits(((n_int + 127) << 23) as u32)
 }
 
 #[inline(always)]
@@ -451,7 +457,29 @@ fn kernel_and_aggregate_body(isa: Isa, mix: &Mix<'_>, c: &Nbhd<'_>, b: &mut [f32
         }
         let ki = &kern[i * k * ks..(i + 1) * k * ks];
         if ks == 16 {
-            for (ch, oc) in out.chunks_exact_mut(16).enumerate() {
+            // Four channels at a time: eight independent accumulator registers per kernel row
+            // loaded once, where one channel's two were a chain of dependent adds (latency
+            // bound). Each output still adds its products in neighbour order, so the bits are
+            // the same.
+            let mut quads = out.chunks_exact_mut(4 * 16);
+            for (q, oq) in (&mut quads).enumerate() {
+                let ch = 4 * q;
+                let mut acc = [[0f32; 16]; 4];
+                for (j, kr) in ki.chunks_exact(16).enumerate() {
+                    let xr = &xs[j * cin + ch..j * cin + ch + 4];
+                    for (ac, &xv) in acc.iter_mut().zip(xr) {
+                        for (a, &kv) in ac.iter_mut().zip(kr) {
+                            *a += xv * kv;
+                        }
+                    }
+                }
+                for (oc, ac) in oq.chunks_exact_mut(16).zip(&acc) {
+                    oc.copy_from_slice(ac);
+                }
+            }
+            let done = cin / 4 * 4;
+            for (r, oc) in quads.into_remainder().chunks_exact_mut(16).enumerate() {
+                let ch = done + r;
                 let mut acc = [0f32; 16];
                 for (j, kr) in ki.chunks_exact(16).enumerate() {
                     let xv = xs[j * cin + ch];
@@ -713,6 +741,37 @@ impl FusedEncoder {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The formula before the vectorisable rewrite (clamp, saturating cast).
+    fn exp_fast_clamped(x: f32) -> f32 {
+        const MAGIC: f32 = 12_582_912.0;
+        let t = x.clamp(-87.0, 88.0) * std::f32::consts::LOG2_E;
+        let n = (t + MAGIC) - MAGIC;
+        let f = t - n;
+        let p = 1.0
+            + f * (std::f32::consts::LN_2
+                + f * (0.240_226_5 + f * (0.055_504_11 + f * (0.009_618_129 + f * (0.001_333_355_8 + f * 0.000_154_035_3)))));
+        p * f32::from_bits(((n as i32 + 127) << 23) as u32)
+    }
+
+    #[test]
+    fn exp_fast_keeps_the_clamped_formulas_bits() {
+        // Every f32 in [-100, 100] at a stride of 97 bit patterns, plus the clamp's ends and
+        // the infinities.
+        let mut checked = 0;
+        for bits in (0..=100f32.to_bits()).step_by(97) {
+            for x in [f32::from_bits(bits), -f32::from_bits(bits)] {
+                assert_eq!(exp_fast(x).to_bits(), exp_fast_clamped(x).to_bits(), "x = {x:e}");
+                checked += 1;
+            }
+        }
+        for x in [-87.0, 88.0, -87.000_01, 88.000_01, f32::INFINITY, f32::NEG_INFINITY, f32::MAX, f32::MIN] {
+            assert_eq!(exp_fast(x).to_bits(), exp_fast_clamped(x).to_bits(), "x = {x:e}");
+        }
+        assert!(checked > 20_000_000);
+        let rel = |x: f32| ((exp_fast(x) as f64 - (x as f64).exp()) / (x as f64).exp()).abs();
+        assert!([-20.0f32, -1.5, -0.3, 0.0, 0.7, 3.0, 15.0].iter().all(|&x| rel(x) < 1e-6));
+    }
 
     #[test]
     fn sixteen_channel_moments_are_the_general_loops_bits() {
