@@ -30,6 +30,7 @@ const SLAB: usize = 64 * 256;
 /// `cvttss2si` per element (`perf annotate`), which kept the encoder's SiLU loops scalar. For
 /// every non-NaN input the result has the same bits.
 #[inline(always)]
+#[allow(clippy::manual_clamp)] // `clamp` is what kept the loops scalar (see above).
 fn exp_fast(x: f32) -> f32 {
     const MAGIC: f32 = 12_582_912.0;
     let t = x.max(-87.0).min(88.0) * std::f32::consts::LOG2_E;

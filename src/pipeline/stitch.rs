@@ -446,6 +446,9 @@ fn unrefined(
     Ok(())
 }
 
+/// Cells waiting for repair, by owner in strip order: the owner and its cells with their waves.
+type Front = BTreeMap<(i64, i64, i64, i64), (TileId, Vec<([i64; 3], u64)>)>;
+
 /// Repair waves: each evaluates, by their owners, the points its cells miss.
 struct Repairs<'a, 'b> {
     owners: &'b mut Owners<'a>,
@@ -710,8 +713,8 @@ pub fn stitch(
         // A cell's depth is the wave that found it along the path that found it first; without
         // the wave cap the grown cells and their values are those of global waves (the closure
         // of the sign-change rule, each point evaluated by its owner).
-        let mut front: BTreeMap<(i64, i64, i64, i64), (TileId, Vec<([i64; 3], u64)>)> = BTreeMap::new();
-        let route = |front: &mut BTreeMap<_, (TileId, Vec<([i64; 3], u64)>)>, next: &mut Vec<[i64; 3]>, depth: u64| {
+        let mut front = Front::new();
+        let route = |front: &mut Front, next: &mut Vec<[i64; 3]>, depth: u64| {
             for n in next.drain(..) {
                 let o = plan.owner(n);
                 front.entry(strip_key(plan, o)).or_insert_with(|| (o, Vec::new())).1.push((n, depth));
