@@ -904,9 +904,10 @@ fn stitch_in(
     let colors = (spill.has_rgb && spill.rgb_max > 0 && cfg.output.vertex_colors).then_some(spill.rgb_max);
     // The stitch's caches: decoded tile shells and tile cores, a thirty-second of the budget
     // (64 MiB of the default 2 GiB). They fill on any scan of more than a few strips of tiles,
-    // so their share is what the peak grows by from small scans to large ones: at 10M a
-    // sixteenth peaked at 390 MB, a thirty-second at 248 MB (96.6 s against 68.7 s), a
-    // sixty-fourth at 200 MB (125.3 s) (BENCHMARKS.md, session 18).
+    // so their share is what the peak grows by from small scans to large ones: the 10M stitch
+    // took 390 MB / 68.7 s with a sixteenth and four owner tiles, 248 MB / 96.6 s with a
+    // thirty-second and two, 200 MB / 125.3 s with a sixty-fourth and two (BENCHMARKS.md,
+    // session 18).
     let scfg = StitchConfig {
         grow,
         max_repair_waves: cfg.pipeline.max_repair_waves,
