@@ -55,6 +55,16 @@ impl SparseField {
     pub fn is_empty(&self) -> bool {
         self.len == 0
     }
+
+    /// Every evaluated point and its value, each once, in no particular order.
+    pub fn iter(&self) -> impl Iterator<Item = ([i64; 3], f32)> + '_ {
+        self.blocks.iter().flat_map(|(b, blk)| {
+            blk.iter().enumerate().filter(|(_, v)| !v.is_nan()).map(move |(i, &v)| {
+                let l = [i as i64 % B, (i as i64 / B) % B, i as i64 / (B * B)];
+                ([b[0] * B + l[0], b[1] * B + l[1], b[2] * B + l[2]], v)
+            })
+        })
+    }
 }
 
 /// A set of lattice cells.

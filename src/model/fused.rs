@@ -357,10 +357,22 @@ struct Scratch {
     col: Vec<f32>,
 }
 
-/// `v[..n]`, grown (never shrunk) to at least `n` values (the fused encoder's workspace too).
+/// `v[..n]`, grown (never shrunk) to at least `n` values, the first ones kept.
 pub(crate) fn sized(v: &mut Vec<f32>, n: usize) -> &mut [f32] {
     if v.len() < n {
         v.resize(n, 0.0);
+    }
+    &mut v[..n]
+}
+
+/// The first `n` values of `v` for a caller that overwrites them (their contents are not
+/// kept): a buffer too small is freed before its replacement is allocated, exactly `n` long.
+/// Growing in place copied the old values into a buffer of up to twice the size, both resident
+/// for the copy (the encoder's convolution workspace is tens of MB).
+pub(crate) fn sized_fresh(v: &mut Vec<f32>, n: usize) -> &mut [f32] {
+    if v.len() < n {
+        *v = Vec::new();
+        *v = zeros(n);
     }
     &mut v[..n]
 }

@@ -13,7 +13,7 @@ use burn::module::Module;
 use rayon::prelude::*;
 
 use super::batch::EncoderPrep;
-use super::fused::{Dense, Isa, sized, vec1, zeros};
+use super::fused::{Dense, Isa, sized_fresh, vec1, zeros};
 use super::net::{Encoder, FkaConv, InstanceNorm, NetConfig, PpsurfNet, ResBlock};
 
 /// Support points per parallel chunk.
@@ -214,8 +214,8 @@ impl Conv {
         };
         let groups: Vec<(usize, usize)> = (0..m).step_by(group).map(|s| (s, (s + group).min(m))).collect();
         let Workspace { w, a, .. } = ws;
-        let w = sized(w, group * k);
-        let a = sized(a, group * k * ks);
+        let w = sized_fresh(w, group * k);
+        let a = sized_fresh(a, group * k * ks);
         // Sweep 1: moments of fc1 (the last group's output stays in the buffers).
         let mut p1 = Vec::with_capacity(m.div_ceil(CHUNK));
         for &g in &groups {

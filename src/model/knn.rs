@@ -123,7 +123,13 @@ impl Knn {
         );
     }
 
-    /// The `k` (≤ the cloud size) nearest points of `q` into `best`: (squared distance, index).
+    /// The `k` (≤ the cloud size) nearest points of `q` into `best`: (squared distance, index),
+    /// nearest first, ties by index.
+    ///
+    /// Each ring's points are appended unsorted (those farther than the k-th found so far are
+    /// dropped without a branch), then the k nearest are selected and the rest truncated; one
+    /// sort at the end. Inserting each candidate into a sorted list spent most of the search on
+    /// mispredicted compares and shifts (`perf annotate`: the search was 23 % of a tile).
     fn nearest(&self, q: &[f32; 3], k: usize, best: &mut Vec<(f32, u32)>) {
         best.clear();
         let u = [0, 1, 2].map(|a| (f64::from(q[a]) - self.origin[a]) * self.inv);
@@ -133,8 +139,11 @@ impl Knn {
         // Rings nearer than the occupied cells' box are empty: start at the first that meets it.
         let mut r: i64 = (0..3).map(|a| (i64::from(self.lo[a]) - qc[a]).max(qc[a] - i64::from(self.hi[a])).max(0)).max().unwrap_or(0);
         let mut lookups = 0usize;
+        // Squared distance of the k-th nearest so far (infinite until k are found): a point
+        // farther cannot be among the k (one as far may be, by its index).
+        let mut limit = f32::INFINITY;
         loop {
-            lookups += 1 + self.scan_ring(q, qc, r, k, best);
+            lookups += 1 + self.scan_ring(q, qc, r, limit, best);
             // A query far from the cloud (queries uniform in a training cube, a cloud stretched
             // by outliers into a sparse grid) would search ring after ring of empty cells: past
             // the 5 × 5 × 5 cells around it, the k-d tree answers.
@@ -142,14 +151,18 @@ impl Knn {
                 self.nearest_far(q, k, best);
                 return;
             }
+            if best.len() >= k {
+                best.select_nth_unstable_by(k - 1, order);
+                best.truncate(k);
+                limit = best[k - 1].0;
+            }
             // Every point outside the searched (2r+1)³ cells is at least this far; the factor
             // covers the f32 rounding of the distances compared with it.
             let reach = (face + r as f64 * self.cell) * (1.0 - 1e-5);
-            if best.len() == k && f64::from(best[k - 1].0) < reach * reach {
-                return;
-            }
+            let done = best.len() == k && f64::from(limit) < reach * reach;
             let covered = (0..3).all(|a| qc[a] - r <= i64::from(self.lo[a]) && qc[a] + r >= i64::from(self.hi[a]));
-            if covered {
+            if done || covered {
+                best.sort_unstable_by(order);
                 return;
             }
             r += 1;
@@ -165,7 +178,7 @@ impl Knn {
         let extra = (k + 16).min(self.pts.len());
         let res = self.tree.query(q).nearest_n::<SquaredEuclidean<f32>>(NonZero::new(extra).expect("k > 0")).execute();
         let mut c: Vec<(f32, u32)> = res.iter().map(|r| (dist2(&self.pts[r.item as usize], q), self.ids[r.item as usize])).collect();
-        c.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        c.sort_unstable_by(order);
         let complete = extra == self.pts.len() || f64::from(c[extra - 1].0) > f64::from(c[k - 1].0) * (1.0 + 1e-5) + 1e-30;
         if complete {
             best.extend_from_slice(&c[..k]);
@@ -176,10 +189,10 @@ impl Knn {
         }
     }
 
-    /// Adds the points of the cells at Chebyshev distance exactly `r` from `qc`; returns the
-    /// cells looked up.
+    /// Appends the points of the cells at Chebyshev distance exactly `r` from `qc` that are
+    /// no farther than `limit` (squared) to `best`, unsorted; returns the cells looked up.
     #[inline]
-    fn scan_ring(&self, q: &[f32; 3], qc: [i64; 3], r: i64, k: usize, best: &mut Vec<(f32, u32)>) -> usize {
+    fn scan_ring(&self, q: &[f32; 3], qc: [i64; 3], r: i64, limit: f32, best: &mut Vec<(f32, u32)>) -> usize {
         let (lo, hi) = (self.lo.map(i64::from), self.hi.map(i64::from));
         let mut lookups = 0;
         let range = |a: usize| (qc[a] - r).max(lo[a])..=(qc[a] + r).min(hi[a]);
@@ -192,9 +205,17 @@ impl Knn {
                 let mut visit = |z: i64| {
                     lookups += 1;
                     if let Some(&(s, e)) = self.cells.get(&[x as i32, y as i32, z as i32]) {
-                        for i in s as usize..e as usize {
-                            push(best, k, (dist2(&self.pts[i], q), self.ids[i]));
+                        let (s, e) = (s as usize, e as usize);
+                        // Every point is written, and the end moves past it only if it is near
+                        // enough: no branch on the distance.
+                        let mut w = best.len();
+                        best.resize(w + (e - s), (0.0, 0));
+                        for (p, &id) in self.pts[s..e].iter().zip(&self.ids[s..e]) {
+                            let d = dist2(p, q);
+                            best[w] = (d, id);
+                            w += usize::from(d <= limit);
                         }
+                        best.truncate(w);
                     }
                 };
                 if ye {
@@ -213,6 +234,13 @@ impl Knn {
         }
         lookups
     }
+}
+
+/// Nearest first, ties by index: the order of [`knn_brute`] (distances are finite and never
+/// -0, so `total_cmp` is the numeric order).
+#[inline(always)]
+fn order(a: &(f32, u32), b: &(f32, u32)) -> std::cmp::Ordering {
+    a.0.total_cmp(&b.0).then(a.1.cmp(&b.1))
 }
 
 /// Squared distance, summed as [`knn_brute`] does (same bits, so the same ties).

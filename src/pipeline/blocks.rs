@@ -8,12 +8,10 @@
 //!
 //! Blocks are computed on first use by whichever tile needs them and stored in the work
 //! directory (one file per block, written atomically, so concurrent array jobs at worst
-//! compute one twice). A block just computed stays in a small in-memory cache bounded in bytes
-//! (a share of `--memory`) while its neighbours ask for it; any other block is streamed from its
-//! file straight into the asking tile's rows, so a block that is read is never held whole (an
+//! compute one twice). No block is kept in memory once written: each is streamed from its file
+//! straight into the asking tile's rows, so a block is never held whole outside its encode (an
 //! interior block is ~40 MB, and a tile meets up to eight).
 
-use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex, OnceLock};
 
@@ -238,22 +236,16 @@ fn bits(p: [f64; 3]) -> [u64; 3] {
     p.map(f64::to_bits)
 }
 
-/// Where a block's rows are: in memory (just computed) or in its file (streamed on each use).
-#[derive(Clone)]
-enum Held {
-    Memory(Arc<BlockRows>),
-    File(PathBuf),
-}
+/// A block's file once it exists (or why it could not be made); threads asking for a block
+/// being computed wait on it.
+type Slot = Arc<OnceLock<Result<PathBuf, String>>>;
 
-type Slot = Arc<OnceLock<Result<Held, String>>>;
-
-/// The blocks of one work directory: the spill they gather from, their files, a cache.
+/// The blocks of one work directory: the spill they gather from, their files.
 pub struct BlockStore {
     /// The run's point spill.
     pub spill: Spill,
     dir: PathBuf,
-    slots: Mutex<Slots>,
-    capacity_bytes: u64,
+    slots: Mutex<FxHashMap<BlockId, Slot>>,
     stats: Mutex<BlockStats>,
     /// Held while a block is encoded: one encode at a time. An encode is parallel inside (its
     /// convolutions use every core), and its buffers are the largest of the tile stage
@@ -266,7 +258,7 @@ pub struct BlockStore {
 pub struct BlockStats {
     /// Blocks encoded (and written).
     pub encoded: u64,
-    /// Times a block was streamed from its file (it was not in memory).
+    /// Times a block was streamed from its file into a tile.
     pub read: u64,
     /// Thread-seconds spent streaming them.
     pub read_secs: f64,
@@ -280,25 +272,14 @@ pub struct BlockStats {
     pub context_points: u64,
 }
 
-/// The cache: slots by block, their order of last use, the bytes of those that are ready.
-#[derive(Default)]
-struct Slots {
-    map: FxHashMap<BlockId, Slot>,
-    order: VecDeque<BlockId>,
-    ready: FxHashMap<BlockId, u64>,
-    bytes: u64,
-    /// The largest block seen: room for one more is made before a block is encoded.
-    largest: u64,
-}
-
 impl BlockStore {
-    /// The store under `dir` (created on first write), keeping up to `capacity_bytes` of
-    /// just-computed blocks in memory (at least the one just used), the block being encoded
-    /// included: room for one block as large as the largest seen is made before an encode. The
-    /// least recently used blocks are dropped first and streamed from their files when asked for
-    /// again.
-    pub fn new(spill: Spill, dir: PathBuf, capacity_bytes: u64) -> BlockStore {
-        BlockStore { spill, dir, slots: Mutex::new(Slots::default()), capacity_bytes, stats: Mutex::default(), encoding: Mutex::new(()) }
+    /// The store under `dir` (created on first write). No block is kept in memory: each is
+    /// written to its file when computed and streamed from it into every tile that asks, the
+    /// tile that computed it included. A kept block (~46 MB for an interior block of the 10M
+    /// block, with its index) stayed resident while the other worker's tile encoded, and
+    /// saved only a read from the page cache (~8 ms; 672 reads took 5.2 s on the 10M block).
+    pub fn new(spill: Spill, dir: PathBuf) -> BlockStore {
+        BlockStore { spill, dir, slots: Mutex::default(), stats: Mutex::default(), encoding: Mutex::new(()) }
     }
 
     /// Counters so far.
@@ -306,19 +287,34 @@ impl BlockStore {
         *self.stats.lock().unwrap_or_else(|e| e.into_inner())
     }
 
-    /// Bytes of blocks held in memory now.
-    pub fn cached_bytes(&self) -> u64 {
-        self.slots.lock().unwrap_or_else(|e| e.into_inner()).bytes
-    }
-
     fn path(&self, b: BlockId, content: u64) -> PathBuf {
         self.dir.join(format!("block_{}_{}_{}_{content:016x}.rows", b[0], b[1], b[2]))
     }
 
-    /// Fills the rows of the points in `want` from block `b`: from memory, else streamed from
-    /// its file (named by `content`, the key of the points it reads; the block is not kept),
-    /// else `compute`d, written and kept in the cache. Threads asking for a block being
-    /// computed wait for it instead of computing it again. A file that cannot be read is
+    /// The file of block `b` (named by `content`, the key of the points it reads), `compute`d
+    /// and written first if there is none. Threads asking for a block being computed wait for
+    /// it instead of computing it again. A tile ensures all its blocks before it allocates its
+    /// own rows, so that its rows and an encode's buffers are not held at once.
+    pub fn ensure(
+        &self,
+        b: BlockId,
+        content: impl FnOnce() -> u64,
+        compute: impl FnOnce() -> Result<BlockRows, Error>,
+    ) -> Result<PathBuf, Error> {
+        let slot = self.slots.lock().unwrap_or_else(|e| e.into_inner()).entry(b).or_default().clone();
+        slot.get_or_init(|| {
+            let path = self.path(b, content());
+            if !path.is_file() {
+                self.encode(&path, compute).map_err(|e| e.to_string())?;
+            }
+            Ok(path)
+        })
+        .clone()
+        .map_err(|e| MeshError::Occupancy(format!("encoder block {b:?}: {e}")).into())
+    }
+
+    /// Fills the rows of the points in `want` from block `b`, streamed from its file
+    /// ([`BlockStore::ensure`]; the block is never held whole). A file that cannot be read is
     /// computed again and rewritten.
     pub fn fill(
         &self,
@@ -328,72 +324,30 @@ impl BlockStore {
         want: &Wanted,
         out: &mut Fill<'_>,
     ) -> Result<(), Error> {
-        let slot = {
-            let mut g = self.slots.lock().unwrap_or_else(|e| e.into_inner());
-            match g.map.get(&b).cloned() {
-                Some(s) => {
-                    // Least recently used first out: a block every tile of a neighbourhood
-                    // uses stays while they run.
-                    if let Some(i) = g.order.iter().position(|&o| o == b) {
-                        g.order.remove(i);
-                        g.order.push_back(b);
-                    }
-                    s
-                }
-                None => {
-                    let s: Slot = Arc::default();
-                    g.map.insert(b, s.clone());
-                    g.order.push_back(b);
-                    s
-                }
-            }
-        };
         let mut compute = Some(compute);
-        let r = slot
-            .get_or_init(|| {
-                let path = self.path(b, content());
-                if path.is_file() {
-                    return Ok(Held::File(path));
-                }
-                let compute = compute.take().expect("the slot is initialised once");
-                self.encode(b, &path, compute).map(Held::Memory).map_err(|e| e.to_string())
-            })
-            .clone();
-        let fail = |e: String| -> Error { MeshError::Occupancy(format!("encoder block {b:?}: {e}")).into() };
-        match r.map_err(fail)? {
-            Held::Memory(rows) => {
-                self.account(b, rows.bytes());
-                rows.copy_into(b, want, out)
+        let path = self.ensure(b, content, || compute.take().expect("computed once")())?;
+        let t = std::time::Instant::now();
+        let streamed = std::fs::File::open(&path).ok().and_then(|mut f| stream_from(&mut f, want, out));
+        match streamed {
+            Some(Ok(())) => {
+                let mut st = self.stats.lock().unwrap_or_else(|e| e.into_inner());
+                st.read += 1;
+                st.read_secs += t.elapsed().as_secs_f64();
+                Ok(())
             }
-            Held::File(path) => {
-                // Files are streamed on each use: the slot is not kept.
-                self.forget(b, &slot);
-                let t = std::time::Instant::now();
-                let streamed = std::fs::File::open(&path).ok().and_then(|mut f| stream_from(&mut f, want, out));
-                match streamed {
-                    Some(Ok(())) => {
-                        let mut st = self.stats.lock().unwrap_or_else(|e| e.into_inner());
-                        st.read += 1;
-                        st.read_secs += t.elapsed().as_secs_f64();
-                        Ok(())
-                    }
-                    Some(Err(width)) => Err(width_error(b, width, out.width)),
-                    None => {
-                        // This thread did not initialise the slot from a computation, so its
-                        // `compute` is still there.
-                        let compute = compute.take().ok_or_else(|| fail("computed twice".into()))?;
-                        let rows = self.encode(b, &path, compute).map_err(|e| fail(e.to_string()))?;
-                        rows.copy_into(b, want, out)
-                    }
-                }
+            Some(Err(width)) => Err(width_error(b, width, out.width)),
+            None => {
+                let fail = |e: String| -> Error { MeshError::Occupancy(format!("encoder block {b:?}: {e}")).into() };
+                // `ensure` found the file there, so `compute` was not used.
+                let compute = compute.take().ok_or_else(|| fail("computed twice".into()))?;
+                let rows = self.encode(&path, compute).map_err(|e| fail(e.to_string()))?;
+                rows.copy_into(b, want, out)
             }
         }
     }
 
-    /// Computes block `b` (one encode at a time) after making room for it in the cache, and
-    /// writes its file.
-    fn encode(&self, b: BlockId, path: &Path, compute: impl FnOnce() -> Result<BlockRows, Error>) -> Result<Arc<BlockRows>, Error> {
-        self.evict(b, self.capacity_bytes.saturating_sub(self.largest()));
+    /// Computes block `b` (one encode at a time) and writes its file.
+    fn encode(&self, path: &Path, compute: impl FnOnce() -> Result<BlockRows, Error>) -> Result<BlockRows, Error> {
         let (rows, secs) = {
             let _one_at_a_time = self.encoding.lock().unwrap_or_else(|e| e.into_inner());
             let t = std::time::Instant::now();
@@ -406,57 +360,7 @@ impl BlockStore {
         st.encode_secs += secs + t.elapsed().as_secs_f64();
         st.own_points += rows.len() as u64;
         st.context_points += rows.context_points;
-        Ok(Arc::new(rows))
-    }
-
-    /// Drops `b`'s slot if it is still `slot` and holds no rows in memory.
-    fn forget(&self, b: BlockId, slot: &Slot) {
-        let mut g = self.slots.lock().unwrap_or_else(|e| e.into_inner());
-        if g.ready.contains_key(&b) || !g.map.get(&b).is_some_and(|s| Arc::ptr_eq(s, slot)) {
-            return;
-        }
-        g.map.remove(&b);
-        if let Some(i) = g.order.iter().position(|&o| o == b) {
-            g.order.remove(i);
-        }
-    }
-
-    /// Counts a ready block's bytes once, then drops the oldest ready blocks other than `b`
-    /// while the cache is over its capacity. Blocks still being computed are never dropped
-    /// (a thread waiting on one would compute it again).
-    fn account(&self, b: BlockId, bytes: u64) {
-        let mut g = self.slots.lock().unwrap_or_else(|e| e.into_inner());
-        if !g.map.contains_key(&b) || g.ready.contains_key(&b) {
-            return;
-        }
-        g.ready.insert(b, bytes);
-        g.bytes += bytes;
-        g.largest = g.largest.max(bytes);
-        drop(g);
-        self.evict(b, self.capacity_bytes);
-    }
-
-    fn largest(&self) -> u64 {
-        self.slots.lock().unwrap_or_else(|e| e.into_inner()).largest
-    }
-
-    /// Drops the least recently used ready blocks other than `b` until at most `bytes` are
-    /// held.
-    fn evict(&self, b: BlockId, bytes: u64) {
-        let mut g = self.slots.lock().unwrap_or_else(|e| e.into_inner());
-        let mut i = 0;
-        while g.bytes > bytes && i < g.order.len() {
-            let old = g.order[i];
-            match g.ready.get(&old).copied() {
-                Some(n) if old != b => {
-                    g.order.remove(i);
-                    g.map.remove(&old);
-                    g.ready.remove(&old);
-                    g.bytes -= n;
-                }
-                _ => i += 1,
-            }
-        }
+        Ok(rows)
     }
 }
 
@@ -503,11 +407,10 @@ mod tests {
     }
 
     #[test]
-    fn the_cache_stays_within_its_bytes_and_streams_dropped_blocks_back() {
+    fn blocks_are_computed_once_written_and_streamed_back() {
         let dir = tempfile::tempdir().unwrap();
         let spill = one_point_spill(dir.path());
-        let one = BlockRows::new(&[[0.0; 3]], vec![0.0; 250], 250).bytes();
-        let store = BlockStore::new(spill, dir.path().join("blocks"), 3 * one);
+        let store = BlockStore::new(spill, dir.path().join("blocks"));
         let computed = std::cell::Cell::new(0);
         let block = |i: i64| {
             fill_from(&store, i, &[[i as f64; 3]], 250, || {
@@ -518,59 +421,71 @@ mod tests {
         for i in 0..10 {
             let (v, found) = block(i);
             assert_eq!((v[0], v[249], found[0]), (i as f32, i as f32, true));
-            assert!(store.cached_bytes() <= 3 * one, "cache holds {} bytes", store.cached_bytes());
         }
         assert_eq!(computed.get(), 10);
-        // Block 0 was dropped from memory; it comes back from its file, not from a new encode,
-        // and is not cached again.
-        let before = store.cached_bytes();
+        // Block 0 comes back from its file, not from a new encode.
         assert_eq!(block(0).0[0], 0.0);
         assert_eq!(computed.get(), 10);
-        assert_eq!(store.cached_bytes(), before);
         let st = store.stats();
-        assert_eq!((st.encoded, st.read), (10, 1));
-        // Only encodes count points: one own and four read per block, not the read-back.
+        // Every fill streams, the one after the encode included.
+        assert_eq!((st.encoded, st.read), (10, 11));
+        // Only encodes count points: one own and four read per block, not the read-backs.
         assert_eq!((st.own_points, st.context_points), (10, 40));
+        // A store on the same directory (another process) finds the files.
+        std::fs::create_dir(dir.path().join("x")).unwrap();
+        let again = BlockStore::new(one_point_spill(&dir.path().join("x")), dir.path().join("blocks"));
+        let (v, _) = fill_from(&again, 3, &[[3.0; 3]], 250, || panic!("the file is there"));
+        assert_eq!(v[0], 3.0);
     }
 
     #[test]
-    fn a_block_in_use_stays_while_older_ones_go() {
+    fn ensure_writes_the_file_without_reading_it_and_threads_share_one_encode() {
         let dir = tempfile::tempdir().unwrap();
         let spill = one_point_spill(dir.path());
-        let one = BlockRows::new(&[[0.0; 3]], vec![0.0; 250], 250).bytes();
-        let store = BlockStore::new(spill, dir.path().join("blocks"), 3 * one);
-        let block = |i: i64| {
-            fill_from(&store, i, &[[i as f64; 3]], 250, || Ok(BlockRows::new(&[[i as f64; 3]], vec![i as f32; 250], 250)));
+        let store = BlockStore::new(spill, dir.path().join("blocks"));
+        let computed = std::sync::atomic::AtomicU32::new(0);
+        let compute = || {
+            computed.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+            std::thread::sleep(std::time::Duration::from_millis(50));
+            Ok(BlockRows::new(&[[1.0; 3]], vec![4.0, 5.0], 2))
         };
-        // Block 0 is used between every new block (as the blocks around a strip are): least
-        // recently used goes first, so it is never dropped and never read back.
-        for i in 1..10 {
-            block(0);
-            block(i);
-        }
-        let st = store.stats();
-        assert_eq!((st.encoded, st.read), (10, 0), "{st:?}");
+        std::thread::scope(|s| {
+            for _ in 0..4 {
+                s.spawn(|| store.ensure([0, 0, 0], || 7, compute).unwrap());
+            }
+        });
+        assert_eq!(computed.load(std::sync::atomic::Ordering::SeqCst), 1);
+        assert!(store.ensure([0, 0, 0], || 7, || panic!("ensured")).unwrap().is_file());
+        assert_eq!((store.stats().encoded, store.stats().read), (1, 0));
+        let (v, found) = fill_from(&store, 0, &[[1.0; 3]], 2, || panic!("ensured"));
+        assert_eq!((v, found), (vec![4.0, 5.0], vec![true]));
+        assert_eq!((store.stats().encoded, store.stats().read), (1, 1));
     }
 
     #[test]
     fn a_streamed_block_gives_the_computed_rows_bits_and_duplicates_share_them() {
         let dir = tempfile::tempdir().unwrap();
         let spill = one_point_spill(dir.path());
-        // More points than one read buffer holds, rows of 3 values, a cache that keeps nothing.
+        // More points than one read buffer holds, rows of 3 values.
         let pts: Vec<[f64; 3]> = (0..10_000).map(|i| [i as f64 * 0.1, 0.5, -1.0]).collect();
         let vals: Vec<f32> = (0..30_000).map(|i| (i as f32).sin()).collect();
-        let make = || Ok(BlockRows::new(&pts, vals.clone(), 3));
-        let store = BlockStore::new(spill, dir.path().join("blocks"), 0);
+        let store = BlockStore::new(spill, dir.path().join("blocks"));
         // Ask for every third point, one of them twice, and a point the block does not have.
         let mut ask: Vec<[f64; 3]> = pts.iter().step_by(3).copied().collect();
         ask.push(pts[9_999]);
         ask.push(pts[9_999]);
         ask.push([0.1, 0.5, -1.0000000001]);
-        let (computed, found_c) = fill_from(&store, 0, &ask, 3, make);
-        // Another block takes the cache's place.
-        fill_from(&store, 1, &[[0.0; 3]], 3, || Ok(BlockRows::new(&[[0.0; 3]], vec![0.0; 3], 3)));
-        let (streamed, found_s) = fill_from(&store, 0, &ask, 3, || panic!("the file is there"));
+        let (streamed, found_s) = fill_from(&store, 0, &ask, 3, || Ok(BlockRows::new(&pts, vals.clone(), 3)));
         assert_eq!(store.stats().read, 1);
+        // The in-memory copy (what a tile gets when its block file turned out unreadable).
+        let mut want = Wanted::default();
+        for (k, p) in ask.iter().enumerate() {
+            want.push(*p, k as u32);
+        }
+        let (mut computed, mut found_c) = (vec![f32::NAN; ask.len() * 3], vec![false; ask.len()]);
+        BlockRows::new(&pts, vals.clone(), 3)
+            .copy_into([0, 0, 0], &want, &mut Fill { values: &mut computed, found: &mut found_c, width: 3 })
+            .unwrap();
         assert_eq!(found_c, found_s);
         assert!(found_s[..ask.len() - 1].iter().all(|&f| f) && !found_s[ask.len() - 1]);
         let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
@@ -584,7 +499,7 @@ mod tests {
     fn an_unreadable_block_file_is_computed_again() {
         let dir = tempfile::tempdir().unwrap();
         let spill = one_point_spill(dir.path());
-        let store = BlockStore::new(spill, dir.path().join("blocks"), 0);
+        let store = BlockStore::new(spill, dir.path().join("blocks"));
         fill_from(&store, 0, &[[1.0; 3]], 2, || Ok(BlockRows::new(&[[1.0; 3]], vec![4.0, 5.0], 2)));
         // Another block takes the cache's place.
         fill_from(&store, 1, &[[0.0; 3]], 2, || Ok(BlockRows::new(&[[0.0; 3]], vec![0.0; 2], 2)));

@@ -27,8 +27,7 @@ pub trait TileField: Sync {
     fn describe(&self) -> String;
     /// Binds the field to a work directory before tiles are built there (the learned model
     /// keeps its encoder blocks in it and gathers their points from its spill).
-    /// `cache_bytes` bounds what it keeps in memory between tiles.
-    fn attach(&self, _dir: &std::path::Path, _cache_bytes: u64) -> Result<(), Error> {
+    fn attach(&self, _dir: &std::path::Path) -> Result<(), Error> {
         Ok(())
     }
     /// The world box whose points a tile gathering `[lo, hi)` depends on (its key covers their
@@ -317,8 +316,10 @@ impl TileField for Learned {
             //
             // No block is held whole (blocks are tens of MB; a tile's gather box meets up to
             // eight of them, and holding them all at once set the stitch's peak): the rows are
-            // filled block by block into the points' own order, straight from the block's file
-            // unless it was just computed, then the points no block encoded are squeezed out.
+            // streamed block by block from the blocks' files into the points' own order, then
+            // the points no block encoded are squeezed out. Missing blocks are encoded first,
+            // before the tile's rows exist: an interior tile's rows (27 MB on the 10M block) were
+            // otherwise held through the encode of its last block, the tile stage's peak.
             let width = self.net.latent;
             let ids: Vec<super::blocks::BlockId> = points.iter().map(|p| self.block_of(plan, *p)).collect();
             let mut order: Vec<super::blocks::BlockId> = Vec::new();
@@ -327,6 +328,15 @@ impl TileField for Learned {
                 if seen.insert(b) {
                     order.push(b);
                 }
+            }
+            // The file name carries the content of the points the block reads, so a changed
+            // input is encoded again.
+            let content = |b| {
+                let (glo, ghi) = self.block_gather_box(plan, b);
+                store.spill.content_key(glo, ghi)
+            };
+            for &b in &order {
+                store.ensure(b, || content(b), || self.encode_block(plan, &store.spill, b))?;
             }
             let mut rows = vec![0f32; points.len() * width];
             let mut found = vec![false; points.len()];
@@ -338,11 +348,8 @@ impl TileField for Learned {
                         want.push(*p, i as u32);
                     }
                 }
-                // The file name carries the content of the points the block reads, so a changed
-                // input is encoded again.
-                let (glo, ghi) = self.block_gather_box(plan, b);
                 let mut fill = super::blocks::Fill { values: &mut rows, found: &mut found, width };
-                store.fill(b, || store.spill.content_key(glo, ghi), || self.encode_block(plan, &store.spill, b), &want, &mut fill)?;
+                store.fill(b, || content(b), || self.encode_block(plan, &store.spill, b), &want, &mut fill)?;
             }
             let mut pts = Vec::with_capacity(points.len());
             for (i, p) in points.iter().enumerate() {
@@ -394,7 +401,7 @@ impl TileField for Learned {
         (self.block_gather_box(plan, a).0, self.block_gather_box(plan, b).1)
     }
 
-    fn attach(&self, dir: &std::path::Path, cache_bytes: u64) -> Result<(), Error> {
+    fn attach(&self, dir: &std::path::Path) -> Result<(), Error> {
         if self.block_units <= 0.0 {
             return Ok(());
         }
@@ -406,7 +413,7 @@ impl TileField for Learned {
         })?;
         // One directory per field description: blocks of other weights or settings are not reused.
         let sub = format!("blocks_{:016x}", super::fnv64(self.describe().as_bytes()));
-        let store = super::blocks::BlockStore::new(spill, dir.join(sub), cache_bytes);
+        let store = super::blocks::BlockStore::new(spill, dir.join(sub));
         *self.store.lock().unwrap_or_else(|e| e.into_inner()) = Some(std::sync::Arc::new(store));
         Ok(())
     }

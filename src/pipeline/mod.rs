@@ -446,17 +446,6 @@ fn split_tiles(plan: &mut Plan, spill: &Spill, cfg: &Config, workers: usize) -> 
     Ok(plan.splits.len())
 }
 
-/// Bytes of just-computed encoder blocks kept in memory for the tiles around them: a
-/// sixty-fourth of the budget (32 MiB of the default 2 GiB: a few edge blocks, or the one
-/// interior block just computed, which is always kept until the next). Any other block is
-/// streamed from its file into the tile that asks (`BlockStore::fill`), so the cache saves
-/// only a file read (~40 MB from the page cache for an interior block of the 10M block). A
-/// larger cache fills up on larger scans only, and the peak then grows with the scan (on the
-/// 10M block, 64 blocks kept regardless of size took the tile stage to 2,597 MB, BENCHMARKS.md).
-fn block_cache_bytes(cfg: &Config) -> u64 {
-    cfg.pipeline.memory_budget_bytes / 64
-}
-
 /// Bytes of neighbour rows an encoder convolution holds at once: a thirty-second of the budget
 /// (64 MiB of the default 2 GiB). A block's keyed pass grows with the points the scan puts in
 /// the block (an interior block of the 10M block: 224 MB of rows at level 0), so without a
@@ -765,7 +754,7 @@ pub fn tile_index(dir: &Path, index: usize, field: &dyn TileField, threads: u32)
     let spill = Spill::open(&spill_path(dir), &spill_index_path(dir))
         .ok_or_else(|| ReadError::BadData { path: spill_path(dir), what: "the spill is missing or incomplete; rerun `plan`".into() })?;
     let cfg = m.config.clone();
-    field.attach(dir, block_cache_bytes(&cfg))?;
+    field.attach(dir)?;
     in_pool(&cfg, |_| {
         let (lo, hi) = m.plan.gather_box(rec.id);
         let g = spill.gather(lo, hi).map_err(|e| WriteError::Io { path: spill.path().to_path_buf(), source: e })?;
@@ -918,7 +907,7 @@ fn stitch_in(
     };
     let ts = Instant::now();
     let state_of = |t: TileId| Some(state_file(dir, t));
-    field.attach(dir, block_cache_bytes(&cfg))?;
+    field.attach(dir)?;
     // The mesh streams into temporary files next to the output; the output appears only once
     // every window validated (or `allow_open`).
     let mut writer = mesh_writer(&m.output, &cfg, plan, colors.is_some())?;
@@ -1045,7 +1034,7 @@ fn run_tiles(
     if todo.is_empty() {
         return Ok((StageMetrics { stage: "tile_load".into(), ..Default::default() }, infer_m));
     }
-    field.attach(dir, block_cache_bytes(&m.config))?;
+    field.attach(dir)?;
     let plan = &m.plan;
     let (tx, rx) = bounded::<(usize, Gathered)>(2);
     let load_m = std::thread::scope(|s| -> Result<StageMetrics, Error> {

@@ -63,8 +63,9 @@ pub struct TileResult {
 
 /// A tile's points and field, ready to evaluate.
 pub struct LoadedTile<'a> {
-    /// Points gathered (sorted, unthinned).
-    pub gathered: Gathered,
+    /// Points gathered (unthinned; they are dropped once thinned: an interior tile of the 10M
+    /// block gathers ~0.25 M, 6 MB held through its encode and queries for a count).
+    pub points_seen: u64,
     /// Thinned points the field sees.
     pub used: Vec<[f64; 3]>,
     /// The capped field.
@@ -112,9 +113,11 @@ pub fn load_from<'a>(
     cache: Option<&Path>,
 ) -> Result<LoadedTile<'a>, Error> {
     let used = thin(&gathered.positions, plan.thin_spacing);
+    let points_seen = gathered.positions.len() as u64;
+    drop(gathered);
     let inner = field.build(plan, tile, &used, cache)?;
     let occ = Capped::new(inner, &used, plan.max_distance);
-    Ok(LoadedTile { gathered, used, occ })
+    Ok(LoadedTile { points_seen, used, occ })
 }
 
 fn owned(core: &([i64; 3], [i64; 3]), p: [i64; 3]) -> bool {
@@ -136,20 +139,22 @@ pub fn run_gathered(
     cache: Option<&Path>,
 ) -> Result<TileResult, Error> {
     let t0 = Instant::now();
+    let lattice = plan.lattice;
+    // The seeds' cells, from every gathered point (before thinning drops them).
+    let mut point_cells: Vec<[i64; 3]> = gathered.positions.iter().map(|p| lattice.cell_of(*p)).collect();
+    point_cells.sort_unstable();
+    point_cells.dedup();
+    point_cells.shrink_to_fit();
     let mut lt = load_from(plan, field, tile, gathered, cache)?;
     let core = plan.core(tile);
     let m = plan.margin_cells;
     let reach = (core.0.map(|v| v - m), core.1.map(|v| v + m));
-    let lattice = plan.lattice;
     let mut g = GrownField::new(lattice, None);
     // Seeds: the cells holding points, dilated by `seed_dilation_cells` (the same rule in
     // every tile and in an untiled run). Dilation makes growth local: a surface passing near
     // points is found from this tile's own seeds instead of only by growing in from a
     // neighbour, which would take repair waves at the stitch.
     let d = plan.seed_dilation_cells;
-    let mut point_cells: Vec<[i64; 3]> = lt.gathered.positions.iter().map(|p| lattice.cell_of(*p)).collect();
-    point_cells.sort_unstable();
-    point_cells.dedup();
     let mut wave = Vec::new();
     for c in point_cells {
         for dx in -d..=d {
@@ -237,38 +242,33 @@ pub fn run_gathered(
     for (i, t) in which.into_iter().zip(ts) {
         edges[i].1 = t;
     }
-    let mut values: Vec<([i64; 3], f32)> = Vec::with_capacity(g.field.len());
-    for &c in &cells {
-        for k in 0..8u8 {
-            let p = add(c, corner_offset(k));
-            if owned(&core, p)
-                && let Some(v) = g.field.get(p)
-            {
-                values.push((p, v));
-            }
-        }
-    }
+    // The last evaluation: the field (the tile's latent rows, tens of MB) goes before the
+    // results are assembled.
+    let (points_seen, points_used) = (lt.points_seen, lt.used.len() as u64);
+    drop(lt);
+    // The stored values: each evaluated point that is a corner of a grown cell, once, split into
+    // owned points and margin, sorted. Taken from the field rather than from every grown cell's
+    // eight corners, which pushed each point up to eight times before the dedup (32 MB of
+    // values for an interior tile of the 10M block, held beside the other worker's encode).
+    // An owned point's cells all touch the core, so "a corner of a cell touching the core" is
+    // "a corner of a grown cell" for it.
+    let corner_of_grown = |p: [i64; 3]| {
+        (0..8u8).any(|k| {
+            let o = corner_offset(k);
+            g.cells.contains([p[0] - o[0], p[1] - o[1], p[2] - o[2]])
+        })
+    };
+    type Values = Vec<([i64; 3], f32)>;
+    let (mut values, mut margin_values): (Values, Values) =
+        g.field.iter().filter(|&(p, _)| corner_of_grown(p)).partition(|&(p, _)| owned(&core, p));
     values.sort_unstable_by_key(|a| a.0);
-    values.dedup_by(|a, b| a.0 == b.0);
-    let mut margin_values: Vec<([i64; 3], f32)> = Vec::new();
-    for c in g.cells.sorted() {
-        for k in 0..8u8 {
-            let p = add(c, corner_offset(k));
-            if !owned(&core, p)
-                && let Some(v) = g.field.get(p)
-            {
-                margin_values.push((p, v));
-            }
-        }
-    }
     margin_values.sort_unstable_by_key(|a| a.0);
-    margin_values.dedup_by(|a, b| a.0 == b.0);
     // Every evaluated owned point is a corner of a cell touching the core, so the rest of
     // the field is margin.
     let margin_evaluations = margin_values.len() as u64;
     let stats = TileStats {
-        points_seen: lt.gathered.positions.len() as u64,
-        points_used: lt.used.len() as u64,
+        points_seen,
+        points_used,
         lattice_evaluations: values.len() as u64,
         margin_evaluations,
         capped: capped_lattice,
