@@ -37,11 +37,6 @@ pub struct BlockRows {
 }
 
 impl BlockRows {
-    /// Bytes held in memory (rows plus the position index, ~48 bytes an entry).
-    pub fn bytes(&self) -> u64 {
-        (self.rows.len() * 4 + self.index.len() * 48) as u64
-    }
-
     /// Rows of `positions` (`[n × width]` row-major).
     pub fn new(positions: &[[f64; 3]], rows: Vec<f32>, width: usize) -> BlockRows {
         let index = positions.iter().enumerate().map(|(i, p)| (bits(*p), i as u32)).collect();
