@@ -13,6 +13,13 @@ fn split(p: [i64; 3]) -> ([i64; 3], usize) {
     (b, (l[0] + B * (l[1] + B * l[2])) as usize)
 }
 
+/// The point of block `b`'s entry `i`: the inverse of [`split`].
+#[inline]
+fn join(b: [i64; 3], i: usize) -> [i64; 3] {
+    let i = i as i64;
+    [b[0] * B + i % B, b[1] * B + (i / B) % B, b[2] * B + i / (B * B)]
+}
+
 /// Field values per lattice point.
 #[derive(Default)]
 pub struct SparseField {
@@ -58,12 +65,7 @@ impl SparseField {
 
     /// Every evaluated point and its value, each once, in no particular order.
     pub fn iter(&self) -> impl Iterator<Item = ([i64; 3], f32)> + '_ {
-        self.blocks.iter().flat_map(|(b, blk)| {
-            blk.iter().enumerate().filter(|(_, v)| !v.is_nan()).map(move |(i, &v)| {
-                let l = [i as i64 % B, (i as i64 / B) % B, i as i64 / (B * B)];
-                ([b[0] * B + l[0], b[1] * B + l[1], b[2] * B + l[2]], v)
-            })
-        })
+        self.blocks.iter().flat_map(|(b, blk)| blk.iter().enumerate().filter(|(_, v)| !v.is_nan()).map(move |(i, &v)| (join(*b, i), v)))
     }
 }
 

@@ -302,7 +302,7 @@ pub fn knn_brute(points: &[[f32; 3]], queries: &[[f32; 3]], k: usize) -> Vec<Vec
                 .enumerate()
                 .map(|(i, p)| ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2), i as u32))
                 .collect();
-            d.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            d.sort_by(order);
             d.truncate(k);
             d
         })

@@ -496,7 +496,7 @@ mod tests {
         let spill = one_point_spill(dir.path());
         let store = BlockStore::new(spill, dir.path().join("blocks"));
         fill_from(&store, 0, &[[1.0; 3]], 2, || Ok(BlockRows::new(&[[1.0; 3]], vec![4.0, 5.0], 2)));
-        // Another block takes the cache's place.
+        // Another block (counted in `encoded` below).
         fill_from(&store, 1, &[[0.0; 3]], 2, || Ok(BlockRows::new(&[[0.0; 3]], vec![0.0; 2], 2)));
         let file = std::fs::read_dir(dir.path().join("blocks"))
             .unwrap()

@@ -63,8 +63,9 @@ pub struct TileResult {
 
 /// A tile's points and field, ready to evaluate.
 pub struct LoadedTile<'a> {
-    /// Points gathered (unthinned; they are dropped once thinned: an interior tile of the 10M
-    /// block gathers ~0.25 M, 6 MB held through its encode and queries for a count).
+    /// How many points were gathered (unthinned). The points themselves are dropped once
+    /// thinned: an interior tile of the 10M block gathers ~0.25 M, 6 MB that were held through
+    /// its encode and queries for this count.
     pub points_seen: u64,
     /// Thinned points the field sees.
     pub used: Vec<[f64; 3]>,
@@ -263,8 +264,6 @@ pub fn run_gathered(
         g.field.iter().filter(|&(p, _)| corner_of_grown(p)).partition(|&(p, _)| owned(&core, p));
     values.sort_unstable_by_key(|a| a.0);
     margin_values.sort_unstable_by_key(|a| a.0);
-    // Every evaluated owned point is a corner of a cell touching the core, so the rest of
-    // the field is margin.
     let margin_evaluations = margin_values.len() as u64;
     let stats = TileStats {
         points_seen,
