@@ -118,6 +118,10 @@ pub struct PipelineConfig {
     pub max_tile_evaluations: u64,
     /// Mesh even when some tiles failed (their regions become holes); the exit code is 2.
     pub allow_partial: bool,
+    /// Memory for the stitch's own additions (repair values and cells, edges refined at the
+    /// stitch) before the least recently used tiles' go to the work directory; 0 = a 128th of
+    /// `memory_budget_bytes`.
+    pub stitch_added_bytes: u64,
 }
 
 impl Default for PipelineConfig {
@@ -132,6 +136,7 @@ impl Default for PipelineConfig {
             max_tile_points: 0,
             max_tile_evaluations: 200_000_000,
             allow_partial: false,
+            stitch_added_bytes: 0,
         }
     }
 }

@@ -99,6 +99,22 @@ fn owners_only_evaluate_each_lattice_point_exactly_once() {
 }
 
 #[test]
+fn stitch_additions_spilled_to_the_work_directory_give_the_same_mesh() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("scene.xyz");
+    let extent = scene(&input);
+    // No margin: the stitch repairs and refines, and its additions are spread over the tiles.
+    let (held, sh) = job(dir.path(), &input, "held", extent / 3.0, 2, 0);
+    let (spilled, ss) = job_with(dir.path(), &input, "spilled", extent / 3.0, 2, 0, |c| c.pipeline.stitch_added_bytes = 1);
+    assert!(sh.stitch.repair_evaluations > 0 && sh.stitch.refined_at_stitch > 0, "{:?}", sh.stitch);
+    assert_eq!((sh.stitch.added_spills, sh.stitch.added_reloads), (0, 0));
+    assert!(ss.stitch.added_spills > 0 && ss.stitch.added_reloads > 0, "{:?}", ss.stitch);
+    assert_eq!(std::fs::read(&held).unwrap(), std::fs::read(&spilled).unwrap(), "spilling changed the mesh");
+    assert_eq!(sh.stitch.lattice_points, ss.stitch.lattice_points);
+    assert!(!dir.path().join("spilled.work").join("stitch_added").exists(), "the spilled additions are removed");
+}
+
+#[test]
 fn repair_cap_still_gives_a_closed_mesh() {
     let dir = tempfile::tempdir().unwrap();
     let input = dir.path().join("scene.xyz");

@@ -13,9 +13,10 @@
 //! interior block is ~40 MB, and a tile meets up to eight).
 
 use std::path::{Path, PathBuf};
-use std::sync::{Arc, Mutex, OnceLock};
+use std::sync::{Arc, Condvar, Mutex, OnceLock};
+use std::thread::ThreadId;
 
-use rustc_hash::FxHashMap;
+use rustc_hash::{FxHashMap, FxHashSet};
 
 use super::spill::Spill;
 use crate::error::{Error, MeshError, WriteError};
@@ -242,10 +243,89 @@ pub struct BlockStore {
     dir: PathBuf,
     slots: Mutex<FxHashMap<BlockId, Slot>>,
     stats: Mutex<BlockStats>,
-    /// Held while a block is encoded: one encode at a time. An encode is parallel inside (its
-    /// convolutions use every core), and its buffers are the largest of the tile stage
-    /// (hundreds of MB for an interior block), so two at once doubled the peak for no speed.
-    encoding: Mutex<()>,
+    /// One encode at a time, and in the tile stage none while a tile queries its field.
+    phase: Phase,
+}
+
+/// Who may run: block encodes (one at a time: an encode is parallel inside, its convolutions
+/// use every core, and its buffers are the largest of the tile stage, so two at once doubled
+/// the peak for no speed) and, in the tile stage, the query phases of tiles (any number at
+/// once). An encode waits until no tile is querying, and a tile waits to start querying while
+/// an encode runs or waits: the tile stage's peak was one worker's encode beside the other's
+/// tile (its latent rows, evaluations and results; 276 MB on five interior tiles of the 10M
+/// block, 223 MB with encodes alone, in the same time).
+///
+/// A thread that queries never waits for an encode (that would be a wait on itself): it
+/// entered only after its blocks were encoded, and the one encode it may still need (a block
+/// file that cannot be read back) runs beside the other queries.
+#[derive(Default)]
+struct Phase {
+    state: Mutex<PhaseState>,
+    changed: Condvar,
+}
+
+#[derive(Default)]
+struct PhaseState {
+    /// Threads in a query phase.
+    querying: FxHashSet<ThreadId>,
+    encoding: bool,
+    encodes_waiting: usize,
+}
+
+impl Phase {
+    fn lock(&self) -> std::sync::MutexGuard<'_, PhaseState> {
+        self.state.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    fn wait<'a>(&self, g: std::sync::MutexGuard<'a, PhaseState>) -> std::sync::MutexGuard<'a, PhaseState> {
+        self.changed.wait(g).unwrap_or_else(|e| e.into_inner())
+    }
+
+    fn begin_queries(&self) {
+        let me = std::thread::current().id();
+        let mut s = self.lock();
+        if s.querying.contains(&me) {
+            return;
+        }
+        while s.encoding || s.encodes_waiting > 0 {
+            s = self.wait(s);
+        }
+        s.querying.insert(me);
+    }
+
+    fn end_queries(&self) {
+        let me = std::thread::current().id();
+        if self.lock().querying.remove(&me) {
+            self.changed.notify_all();
+        }
+    }
+
+    /// Runs `f` as the only encode, once no tile is querying (at once on a querying thread).
+    fn encode<T>(&self, f: impl FnOnce() -> T) -> T {
+        let me = std::thread::current().id();
+        let mut s = self.lock();
+        if s.querying.contains(&me) {
+            drop(s);
+            return f();
+        }
+        s.encodes_waiting += 1;
+        while s.encoding || !s.querying.is_empty() {
+            s = self.wait(s);
+        }
+        s.encodes_waiting -= 1;
+        s.encoding = true;
+        drop(s);
+        // Released on unwind too: a panicking encode must not stop every other thread.
+        struct Done<'a>(&'a Phase);
+        impl Drop for Done<'_> {
+            fn drop(&mut self) {
+                self.0.lock().encoding = false;
+                self.0.changed.notify_all();
+            }
+        }
+        let _done = Done(self);
+        f()
+    }
 }
 
 /// What the block store did (the run summary's `blocks`).
@@ -274,7 +354,21 @@ impl BlockStore {
     /// block, with its index) stayed resident while the other worker's tile encoded, and
     /// saved only a read from the page cache (~8 ms; 672 reads took 5.2 s on the 10M block).
     pub fn new(spill: Spill, dir: PathBuf) -> BlockStore {
-        BlockStore { spill, dir, slots: Mutex::default(), stats: Mutex::default(), encoding: Mutex::new(()) }
+        BlockStore { spill, dir, slots: Mutex::default(), stats: Mutex::default(), phase: Phase::default() }
+    }
+
+    /// Starts this thread's query phase (a tile of the tile stage whose blocks are all
+    /// encoded, [`BlockStore::ensure`]): from here until [`BlockStore::end_queries`] no block
+    /// is encoded on another thread. Waits while an encode runs or waits. Only the tile stage
+    /// uses it (a tile there holds one field at a time; the stitch holds several and encodes
+    /// between them).
+    pub fn begin_queries(&self) {
+        self.phase.begin_queries();
+    }
+
+    /// Ends this thread's query phase (nothing if it has none).
+    pub fn end_queries(&self) {
+        self.phase.end_queries();
     }
 
     /// Counters so far.
@@ -343,11 +437,10 @@ impl BlockStore {
 
     /// Computes block `b` (one encode at a time) and writes its file.
     fn encode(&self, path: &Path, compute: impl FnOnce() -> Result<BlockRows, Error>) -> Result<BlockRows, Error> {
-        let (rows, secs) = {
-            let _one_at_a_time = self.encoding.lock().unwrap_or_else(|e| e.into_inner());
+        let (rows, secs) = self.phase.encode(|| {
             let t = std::time::Instant::now();
-            (compute()?, t.elapsed().as_secs_f64())
-        };
+            compute().map(|r| (r, t.elapsed().as_secs_f64()))
+        })?;
         let t = std::time::Instant::now();
         write(&self.dir, path, &rows)?;
         let mut st = self.stats.lock().unwrap_or_else(|e| e.into_inner());
@@ -510,6 +603,55 @@ mod tests {
         // The rewritten file streams.
         let (v, _) = fill_from(&store, 0, &[[1.0; 3]], 2, || panic!("the file was rewritten"));
         assert_eq!(v, vec![4.0, 5.0]);
+    }
+
+    #[test]
+    fn encodes_wait_for_query_phases_and_a_querying_thread_reencodes_at_once() {
+        use std::sync::atomic::{AtomicBool, Ordering::SeqCst};
+        use std::sync::mpsc::channel;
+        use std::time::Duration;
+        let dir = tempfile::tempdir().unwrap();
+        let store = BlockStore::new(one_point_spill(dir.path()), dir.path().join("blocks"));
+        let rows = |v: f32| Ok(BlockRows::new(&[[v as f64; 3]], vec![v, v], 2));
+        // Block 0's file, then broken: a querying thread finds it unreadable.
+        fill_from(&store, 0, &[[0.0; 3]], 2, || rows(0.0));
+        let file = std::fs::read_dir(dir.path().join("blocks")).unwrap().next().unwrap().unwrap().path();
+        let encoded_1 = AtomicBool::new(false);
+        std::thread::scope(|s| {
+            let (began, began_rx) = channel();
+            let (reencoded, reencoded_rx) = channel();
+            let (end, end_rx) = channel::<()>();
+            let (store, file) = (&store, &file);
+            s.spawn(move || {
+                store.begin_queries();
+                began.send(()).unwrap();
+                std::fs::write(&file, b"not a block").unwrap();
+                let (v, _) = fill_from(&store, 0, &[[0.0; 3]], 2, || rows(0.0));
+                reencoded.send(v).unwrap();
+                end_rx.recv().unwrap();
+                store.end_queries();
+            });
+            began_rx.recv().unwrap();
+            let encoded = &encoded_1;
+            let encoder = s.spawn(move || {
+                fill_from(store, 1, &[[1.0; 3]], 2, || {
+                    encoded.store(true, SeqCst);
+                    rows(1.0)
+                })
+            });
+            // The querying thread's own re-encode does not wait (on itself or the encoder).
+            let v = reencoded_rx.recv_timeout(Duration::from_secs(20)).expect("the querying thread's re-encode waited");
+            assert_eq!(v, vec![0.0, 0.0]);
+            std::thread::sleep(Duration::from_millis(100));
+            assert!(!encoded_1.load(SeqCst), "a block was encoded during another thread's query phase");
+            end.send(()).unwrap();
+            assert_eq!(encoder.join().unwrap().0, vec![1.0, 1.0]);
+        });
+        assert!(encoded_1.load(SeqCst));
+        assert_eq!(store.stats().encoded, 3);
+        // Without query phases an encode does not wait; ending a phase never begun is nothing.
+        store.end_queries();
+        assert_eq!(fill_from(&store, 2, &[[2.0; 3]], 2, || rows(2.0)).0, vec![2.0, 2.0]);
     }
 
     #[test]

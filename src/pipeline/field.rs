@@ -35,6 +35,13 @@ pub trait TileField: Sync {
     fn context_box(&self, _plan: &Plan, lo: [f64; 3], hi: [f64; 3]) -> ([f64; 3], [f64; 3]) {
         (lo, hi)
     }
+    /// Turns the tile stage on or off. While it is on, a tile built on a thread keeps block
+    /// encodes on other threads waiting from the moment its own blocks are encoded until
+    /// [`TileField::tile_done`] on that thread (the learned field; others ignore it). Off
+    /// elsewhere: the stitch holds several fields at once and may encode between them.
+    fn tile_stage(&self, _on: bool) {}
+    /// The tile last built on this thread is finished (results assembled and written).
+    fn tile_done(&self) {}
     /// What the encoder-block store of the last [`TileField::attach`] did (fields without
     /// blocks: `None`).
     fn block_stats(&self) -> Option<super::blocks::BlockStats> {
@@ -170,6 +177,8 @@ pub struct Learned {
     /// Budget of the encoder's convolution buffers (0: unbounded).
     encoder_row_bytes: usize,
     store: std::sync::Mutex<Option<std::sync::Arc<super::blocks::BlockStore>>>,
+    /// [`TileField::tile_stage`].
+    tile_stage: std::sync::atomic::AtomicBool,
     /// Content hash of the weights file (manifest).
     pub weights_hash: String,
 }
@@ -190,6 +199,7 @@ impl Learned {
             block_halo_units: 0.0,
             encoder_row_bytes: 0,
             store: Default::default(),
+            tile_stage: Default::default(),
             weights_hash: format!("{:016x}", super::fnv64(&bytes)),
         })
     }
@@ -338,6 +348,12 @@ impl TileField for Learned {
             for &b in &order {
                 store.ensure(b, || content(b), || self.encode_block(plan, &store.spill, b))?;
             }
+            // From here to the tile's end no encode runs beside it (in the tile stage): its
+            // rows, evaluations and results and another block's encode buffers were the
+            // stage's peak together.
+            if self.tile_stage.load(std::sync::atomic::Ordering::Relaxed) {
+                store.begin_queries();
+            }
             let mut rows = vec![0f32; points.len() * width];
             let mut found = vec![false; points.len()];
             let mut want = super::blocks::Wanted::default();
@@ -420,6 +436,16 @@ impl TileField for Learned {
 
     fn block_stats(&self) -> Option<super::blocks::BlockStats> {
         self.block_store().map(|s| s.stats())
+    }
+
+    fn tile_stage(&self, on: bool) {
+        self.tile_stage.store(on, std::sync::atomic::Ordering::Relaxed);
+    }
+
+    fn tile_done(&self) {
+        if let Some(s) = self.block_store() {
+            s.end_queries();
+        }
     }
 
     fn core_secs_per_point(&self) -> f64 {

@@ -8,6 +8,7 @@
 //! the work directory; running an index twice is harmless), [`stitch_dir`] merges the tiles and
 //! writes the mesh. [`run`] does all three in one process.
 
+mod added;
 pub mod blocks;
 pub mod field;
 pub mod lock;
@@ -902,6 +903,14 @@ fn stitch_in(
         max_repair_waves: cfg.pipeline.max_repair_waves,
         cached_tiles,
         cache_bytes: cfg.pipeline.memory_budget_bytes / 32,
+        // The stitch's own additions grow with the scan (10M block: ~25 MB of them); a
+        // hundred-and-twenty-eighth of the budget (16 MiB of 2 GiB) in memory, the rest in the
+        // work directory.
+        added_bytes: match cfg.pipeline.stitch_added_bytes {
+            0 => cfg.pipeline.memory_budget_bytes / 128,
+            n => n,
+        },
+        added_dir: dir.join("stitch_added"),
         failed: failed_ids,
         colors,
     };
@@ -1035,6 +1044,15 @@ fn run_tiles(
         return Ok((StageMetrics { stage: "tile_load".into(), ..Default::default() }, infer_m));
     }
     field.attach(dir)?;
+    /// Ends the tile stage (on errors and panics too), or one tile's part in it.
+    struct Stage<'a>(&'a dyn TileField, bool);
+    impl Drop for Stage<'_> {
+        fn drop(&mut self) {
+            if self.1 { self.0.tile_stage(false) } else { self.0.tile_done() }
+        }
+    }
+    field.tile_stage(true);
+    let _stage = Stage(field, true);
     let plan = &m.plan;
     let (tx, rx) = bounded::<(usize, Gathered)>(2);
     let load_m = std::thread::scope(|s| -> Result<StageMetrics, Error> {
@@ -1069,6 +1087,9 @@ fn run_tiles(
                     wm.blocked_secs += tw.elapsed().as_secs_f64();
                     crate::signal::check()?;
                     let tb = Instant::now();
+                    // Dropped after the result: the tile holds back other workers' encodes
+                    // until then.
+                    let _tile = Stage(field, false);
                     let (_, r) = run_tile(m, &m.tiles[i], g, field, dir)?;
                     wm.busy_secs += tb.elapsed().as_secs_f64();
                     wm.items += 1;

@@ -25,6 +25,7 @@ use rayon::prelude::*;
 use rustc_hash::FxHashMap;
 use serde::Serialize;
 
+use super::added::{AddedStore, WindowAdded};
 use super::field::TileField;
 use super::plan::{Plan, TileId};
 use super::spill::Spill;
@@ -71,6 +72,11 @@ pub struct StitchStats {
     pub tile_file_reads: u64,
     /// Tile cores built from the tile files (again when the bounded cache dropped one).
     pub core_builds: u64,
+    /// Owner tiles' stitch additions (repair values, cells, refined edges) written to the work
+    /// directory when their bounded cache dropped them, and read back.
+    pub added_spills: u64,
+    /// See `added_spills`.
+    pub added_reloads: u64,
     /// Lattice points in the final field.
     pub lattice_points: u64,
     /// Complete cells.
@@ -146,6 +152,11 @@ pub struct StitchConfig {
     pub cached_tiles: usize,
     /// Bytes of decoded tile shells (three quarters) and tile cores (a quarter) kept in memory.
     pub cache_bytes: u64,
+    /// Bytes of the stitch's own additions kept in memory ([`super::added`]); the rest go to
+    /// files under `added_dir`.
+    pub added_bytes: u64,
+    /// Where additions beyond `added_bytes` are spilled (removed after the stitch).
+    pub added_dir: std::path::PathBuf,
     /// Tiles that failed (`--allow-partial`): their lattice points are outside, unevaluated.
     pub failed: BTreeSet<TileId>,
     /// Vertex colours from the nearest input point: the spill's largest colour value (8-bit
@@ -271,9 +282,8 @@ struct View<'a> {
     shells: Lru<TileResult>,
     cores: Lru<Core>,
     last: Option<(TileId, Arc<Core>)>,
-    rep_values: SparseField,
-    rep_cells: CellSet,
-    st_edges: FxHashMap<EdgeKey, f64>,
+    /// Repair values and cells, edges refined at the stitch, by owner.
+    added: AddedStore,
     file_reads: u64,
     core_builds: u64,
     nb: Vec<TileId>,
@@ -376,18 +386,24 @@ impl<'a> View<'a> {
     }
 
     fn value(&mut self, p: [i64; 3]) -> Result<Option<f32>, Error> {
-        let v = self.current(p)?.field.get(p);
-        Ok(v.or_else(|| self.rep_values.get(p)))
+        match self.current(p)?.field.get(p) {
+            Some(v) => Ok(Some(v)),
+            None => self.added.value(self.plan.owner(p), p),
+        }
     }
 
     fn is_cell(&mut self, c: [i64; 3]) -> Result<bool, Error> {
-        let grown = self.current(c)?.cells.contains(c);
-        Ok(grown || self.rep_cells.contains(c))
+        if self.current(c)?.cells.contains(c) {
+            return Ok(true);
+        }
+        self.added.has_cell(self.plan.owner(c), c)
     }
 
     fn edge(&mut self, k: &EdgeKey) -> Result<Option<f64>, Error> {
-        let e = self.current(k.0)?.edges.get(k).copied();
-        Ok(e.or_else(|| self.st_edges.get(k).copied()))
+        match self.current(k.0)?.edges.get(k) {
+            Some(&e) => Ok(Some(e)),
+            None => self.added.edge(self.plan.owner(k.0), k),
+        }
     }
 
     fn corners(&mut self, c: [i64; 3]) -> Result<[Option<f32>; 8], Error> {
@@ -413,7 +429,7 @@ fn grow_edges(view: &mut View<'_>, c: [i64; 3], v: &[Option<f32>; 8], next: &mut
             _ => continue,
         }
         for n in cells_around_edge(add(c, corner_offset(a)), edge_axis(e)) {
-            if !view.is_cell(n)? && view.rep_cells.insert(n) {
+            if !view.is_cell(n)? && view.added.insert_cell(view.plan.owner(n), n)? {
                 next.push(n);
             }
         }
@@ -423,13 +439,7 @@ fn grow_edges(view: &mut View<'_>, c: [i64; 3], v: &[Option<f32>; 8], next: &mut
 
 /// Lists the sign-changing edges of cell `c` (all corners known) that no owner refined, by the
 /// owner of their lower end (failed owners' edges stay linear).
-fn unrefined(
-    view: &mut View<'_>,
-    c: [i64; 3],
-    v: &[Option<f32>; 8],
-    failed: &BTreeSet<TileId>,
-    todo: &mut BTreeMap<TileId, Vec<EdgeKey>>,
-) -> Result<(), Error> {
+fn unrefined(view: &mut View<'_>, c: [i64; 3], v: &[Option<f32>; 8], failed: &BTreeSet<TileId>) -> Result<(), Error> {
     for (e, &(a, b)) in EDGE_CORNERS.iter().enumerate() {
         let (Some(x), Some(y)) = (v[a as usize], v[b as usize]) else {
             return Err(MeshError::Occupancy(format!("closure violated: a corner of grown cell {c:?} was never evaluated")).into());
@@ -440,7 +450,7 @@ fn unrefined(
         let key = (add(c, corner_offset(a)), edge_axis(e) as u8);
         let o = view.plan.owner(key.0);
         if view.edge(&key)?.is_none() && !failed.contains(&o) {
-            todo.entry(o).or_default().push(key);
+            view.added.push_todo(o, key)?;
         }
     }
     Ok(())
@@ -504,9 +514,9 @@ impl Repairs<'_, '_> {
             }
         }
         for (p, v) in pts.iter().zip(out) {
-            view.rep_values.set(*p, v);
+            view.added.set_value(self.plan.owner(*p), *p, v)?;
         }
-        Ok(())
+        view.added.trim()
     }
 }
 
@@ -596,9 +606,7 @@ pub fn stitch(
         shells: Lru::new(cfg.cache_bytes / 4 * 3),
         cores: Lru::new(cfg.cache_bytes / 4),
         last: None,
-        rep_values: SparseField::default(),
-        rep_cells: CellSet::default(),
-        st_edges: FxHashMap::default(),
+        added: AddedStore::new(cfg.added_dir.clone(), cfg.added_bytes),
         file_reads: 0,
         core_builds: 0,
         nb: Vec::new(),
@@ -672,7 +680,6 @@ pub fn stitch(
     // taken owner by owner (below).
     // Edges no owner refined (their crossing appeared only at the stitch), collected as each
     // cell's corners become known: refined below by the owner of their lower end.
-    let mut todo: BTreeMap<TileId, Vec<EdgeKey>> = BTreeMap::new();
     let (waves, repair, capped, failed_points) = {
         let mut rp = Repairs { owners: &mut owners, plan, cfg, waves: 0, visits: 0, evaluations: 0, capped: 0, failed_points: 0 };
         let (mut pending, mut deferred, mut next) = (Vec::new(), Vec::new(), Vec::new());
@@ -689,7 +696,7 @@ pub fn stitch(
                 let v = view.corners(c)?;
                 if v.iter().all(Option::is_some) {
                     grow_edges(&mut view, c, &v, &mut next)?;
-                    unrefined(&mut view, c, &v, &cfg.failed, &mut todo)?;
+                    unrefined(&mut view, c, &v, &cfg.failed)?;
                 } else {
                     for (k, x) in v.iter().enumerate() {
                         if x.is_none() {
@@ -704,7 +711,7 @@ pub fn stitch(
         for c in deferred {
             let v = view.corners(c)?;
             grow_edges(&mut view, c, &v, &mut next)?;
-            unrefined(&mut view, c, &v, &cfg.failed, &mut todo)?;
+            unrefined(&mut view, c, &v, &cfg.failed)?;
         }
         // Later waves owner by owner: the cells a repair adds go to the owner of their lower
         // corner, and an owner's cells are repaired until its own frontier is empty before the
@@ -742,7 +749,7 @@ pub fn stitch(
                 for &c in &batch {
                     let v = view.corners(c)?;
                     grow_edges(&mut view, c, &v, &mut next)?;
-                    unrefined(&mut view, c, &v, &cfg.failed, &mut todo)?;
+                    unrefined(&mut view, c, &v, &cfg.failed)?;
                 }
                 // Cells of this owner stay in this visit; the others wait for their owner's.
                 let (mine, theirs): (Vec<[i64; 3]>, Vec<[i64; 3]>) = next.drain(..).partition(|n| plan.owner(*n) == t);
@@ -768,20 +775,19 @@ pub fn stitch(
     st.repair_evaluations = repair;
     st.capped_after_repair = capped;
     st.failed_tile_points = failed_points;
-    st.cells += view.rep_cells.len() as u64;
-    sweep.extend(view.rep_cells.sorted().into_iter().map(|c| plan.owner(c)));
+    st.cells += view.added.counts.cells;
+    sweep.extend(view.added.cell_tiles());
     tracing::debug!(
         peak_rss_mb = super::peak_rss_bytes() >> 20,
-        repaired_cells = view.rep_cells.len(),
+        repaired_cells = view.added.counts.cells,
         file_reads = view.file_reads,
         core_builds = view.core_builds,
         owner_loads = owners.loads,
         "stitch: repairs done"
     );
     // One owner load per owner.
-    for (t, mut keys) in todo {
-        keys.sort_unstable();
-        keys.dedup();
+    for t in view.added.todo_tiles() {
+        let keys = view.added.take_todo(t)?;
         let mut verts = Vec::with_capacity(keys.len());
         for k in &keys {
             let mut hi = k.0;
@@ -792,9 +798,10 @@ pub fn stitch(
         let lt = owners.get(t)?;
         let r = refine(&verts, cfg.grow.refine_iterations, &mut lt.occ, cfg.grow.batch_queries, &mut gs)?;
         st.refined_at_stitch += keys.len() as u64;
-        for (k, t) in keys.into_iter().zip(r) {
-            view.st_edges.insert(k, t);
+        for (k, tp) in keys.into_iter().zip(r) {
+            view.added.set_edge(t, k, tp)?;
         }
+        view.added.trim()?;
     }
     st.tile_loads = owners.loads;
     drop(owners);
@@ -806,15 +813,8 @@ pub fn stitch(
     );
     // Meshing, tile by tile: windows from their cores alone, a few in parallel, then written in
     // tile order (vertices at first use, forgotten once every cell around their edge is out).
-    let frozen = Frozen {
-        plan,
-        spill,
-        cfg,
-        rim,
-        rep_values: std::mem::take(&mut view.rep_values),
-        rep_cells: std::mem::take(&mut view.rep_cells),
-        st_edges: std::mem::take(&mut view.st_edges),
-    };
+    let frozen = Frozen { plan, spill, cfg, rim };
+    let mut nb = Vec::new();
     let mut frontier: FxHashMap<EdgeKey, u32> = FxHashMap::default();
     let order = strip_order(plan, sweep.iter().copied());
     let rank: FxHashMap<TileId, usize> = order.iter().enumerate().map(|(i, &t)| (t, i)).collect();
@@ -827,7 +827,15 @@ pub fn stitch(
         // SIGTERM / Ctrl-C stop a long stitch between windows (nothing is at the output yet).
         crate::signal::check()?;
         let cores = chunk.iter().map(|&t| view.core(t)).collect::<Result<Vec<_>, _>>()?;
-        let windows: Vec<Result<Window, Error>> = chunk.par_iter().zip(&cores).map(|(&t, c)| mesh_window(&frozen, t, c)).collect();
+        let added = chunk
+            .iter()
+            .map(|&t| {
+                let (lo, hi) = plan.core(t);
+                view.added.window(plan, lo.map(|v| v - rim), hi.map(|v| v + rim), &mut nb)
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        let windows: Vec<Result<Window, Error>> =
+            chunk.par_iter().zip(&cores).zip(&added).map(|((&t, c), a)| mesh_window(&frozen, t, c, a)).collect();
         for w in windows {
             let w = w?;
             let t = w.tile;
@@ -889,8 +897,9 @@ pub fn stitch(
             }
         }
     }
-    view.rep_values = frozen.rep_values;
-    st.lattice_points += view.rep_values.len() as u64;
+    st.lattice_points += view.added.counts.values;
+    st.added_spills = view.added.counts.spilled;
+    st.added_reloads = view.added.counts.reloaded;
     st.tile_file_reads = view.file_reads;
     st.core_builds = view.core_builds;
     tracing::debug!(
@@ -922,15 +931,12 @@ pub(crate) fn strip_key(plan: &Plan, t: TileId) -> (i64, i64, i64, i64) {
     (t[0].div_euclid(2 * plan.split_scale), t[1], t[0], t[2])
 }
 
-/// What the meshing reads besides a tile's core: the stitch's own additions, frozen.
+/// What every window's meshing reads.
 struct Frozen<'a> {
     plan: &'a Plan,
     spill: &'a Spill,
     cfg: &'a StitchConfig,
     rim: i64,
-    rep_values: SparseField,
-    rep_cells: CellSet,
-    st_edges: FxHashMap<EdgeKey, f64>,
 }
 
 /// One tile's share of the mesh: the faces of the cells it owns, with window-local vertices.
@@ -952,8 +958,9 @@ struct Window {
     secs: [f64; 4],
 }
 
-/// Meshes tile `t`'s window (its core plus `rim` cells) from its core alone.
-fn mesh_window(fz: &Frozen<'_>, t: TileId, core: &Core) -> Result<Window, Error> {
+/// Meshes tile `t`'s window (its core plus `rim` cells) from its core and the stitch's additions
+/// in the window.
+fn mesh_window(fz: &Frozen<'_>, t: TileId, core: &Core, added: &WindowAdded) -> Result<Window, Error> {
     let (plan, rim, lattice) = (fz.plan, fz.rim, fz.plan.lattice);
     let mut secs = [0f64; 4];
     let mut tk = std::time::Instant::now();
@@ -967,14 +974,14 @@ fn mesh_window(fz: &Frozen<'_>, t: TileId, core: &Core) -> Result<Window, Error>
     for c in core.cells.in_box(wlo, whi) {
         w.cells.insert(c);
     }
-    for c in fz.rep_cells.in_box(wlo, whi) {
+    for &c in &added.cells {
         w.cells.insert(c);
     }
     for c in w.cells.sorted() {
         for k in 0..8u8 {
             let p = add(c, corner_offset(k));
             if w.field.get(p).is_none() {
-                let v = core.field.get(p).or_else(|| fz.rep_values.get(p)).ok_or_else(|| {
+                let v = core.field.get(p).or_else(|| added.values.get(&p).copied()).ok_or_else(|| {
                     MeshError::Occupancy(format!("closure violated: lattice point {p:?} of grown cell {c:?} was never evaluated"))
                 })?;
                 w.field.set(p, v);
@@ -988,7 +995,7 @@ fn mesh_window(fz: &Frozen<'_>, t: TileId, core: &Core) -> Result<Window, Error>
     let mut linear_of = Vec::with_capacity(polys.len());
     for (i, k) in polys.keys.iter().enumerate() {
         let v = polys.vertex(&w, i);
-        let tp = match core.edges.get(k).or_else(|| fz.st_edges.get(k)) {
+        let tp = match core.edges.get(k).or_else(|| added.edges.get(k)) {
             Some(&tp) if !tp.is_nan() => Some(tp),
             _ => None,
         };
