@@ -119,8 +119,8 @@ pub struct PipelineConfig {
     /// Mesh even when some tiles failed (their regions become holes); the exit code is 2.
     pub allow_partial: bool,
     /// Memory for the stitch's own additions (repair values and cells, edges refined at the
-    /// stitch) before the least recently used tiles' go to the work directory; 0 = a 128th of
-    /// `memory_budget_bytes`.
+    /// stitch) before the least recently used tiles' go to the work directory; 0 = a 512th of
+    /// `memory_budget_bytes`, at least 4 MiB.
     pub stitch_added_bytes: u64,
 }
 

@@ -14,13 +14,16 @@ use rustc_hash::{FxHashMap, FxHashSet};
 
 use super::plan::{Plan, TileId};
 use crate::error::{Error, ReadError, WriteError};
+use crate::mesh::grid::{CellSet, SparseField};
 use crate::mesh::grow::EdgeKey;
 
-/// One owner tile's additions: lattice points, cells and edge lower ends it owns.
+/// One owner tile's additions: lattice points, cells and edge lower ends it owns. Values and
+/// cells in the lattice's 8³ blocks (repairs fill surface-like sheets: at 10M, hash maps of them
+/// took four times the memory).
 #[derive(Default)]
 struct Added {
-    values: FxHashMap<[i64; 3], f32>,
-    cells: FxHashSet<[i64; 3]>,
+    values: SparseField,
+    cells: CellSet,
     /// Edge parameters refined at the stitch.
     edges: FxHashMap<EdgeKey, f64>,
     /// Sign-changing edges no owner refined yet (duplicates allowed).
@@ -35,8 +38,8 @@ fn table_bytes<T>(cap: usize) -> u64 {
 
 impl Added {
     fn bytes(&self) -> u64 {
-        table_bytes::<([i64; 3], f32)>(self.values.capacity())
-            + table_bytes::<[i64; 3]>(self.cells.capacity())
+        self.values.bytes()
+            + self.cells.bytes()
             + table_bytes::<(EdgeKey, f64)>(self.edges.capacity())
             + (self.todo.capacity() * std::mem::size_of::<EdgeKey>()) as u64
     }
@@ -54,15 +57,13 @@ impl Added {
         }
         let point = |b: &mut Vec<u8>, p: &[i64; 3]| p.iter().for_each(|v| b.extend_from_slice(&v.to_le_bytes()));
         let mut values: Vec<_> = self.values.iter().collect();
-        values.sort_unstable_by_key(|e| *e.0);
+        values.sort_unstable_by_key(|e| e.0);
         for (p, v) in values {
-            point(&mut b, p);
+            point(&mut b, &p);
             b.extend_from_slice(&v.to_le_bytes());
         }
-        let mut cells: Vec<_> = self.cells.iter().collect();
-        cells.sort_unstable();
-        for c in cells {
-            point(&mut b, c);
+        for c in self.cells.sorted() {
+            point(&mut b, &c);
         }
         let mut edges: Vec<_> = self.edges.iter().collect();
         edges.sort_unstable_by_key(|e| *e.0);
@@ -95,12 +96,10 @@ impl Added {
         let point = |o: usize| [i64_at(o), i64_at(o + 8), i64_at(o + 16)];
         let mut o = 16;
         let mut a = Added::default();
-        a.values.reserve(n[0]);
         for _ in 0..n[0] {
-            a.values.insert(point(o), f32::from_le_bytes(b[o + 24..o + 28].try_into().expect("4 bytes")));
+            a.values.set(point(o), f32::from_le_bytes(b[o + 24..o + 28].try_into().expect("4 bytes")));
             o += 28;
         }
-        a.cells.reserve(n[1]);
         for _ in 0..n[1] {
             a.cells.insert(point(o));
             o += 24;
@@ -233,22 +232,21 @@ impl AddedStore {
 
     /// The repair value of `p` (owned by `t`).
     pub fn value(&mut self, t: TileId, p: [i64; 3]) -> Result<Option<f32>, Error> {
-        Ok(self.entry(t)?.values.get(&p).copied())
+        Ok(self.entry(t)?.values.get(p))
     }
 
-    /// Stores a repair value. NaN is stored as +1 (outside), as the lattice field does: a model
-    /// that returns NaN must not leave a point looking unevaluated.
+    /// Stores a repair value (NaN as +1, outside: [`SparseField::set`]).
     pub fn set_value(&mut self, t: TileId, p: [i64; 3], v: f32) -> Result<(), Error> {
-        let v = if v.is_nan() { 1.0 } else { v };
-        if self.entry(t)?.values.insert(p, v).is_none() {
-            self.counts.values += 1;
-        }
+        let values = &mut self.entry(t)?.values;
+        let new = values.get(p).is_none();
+        values.set(p, v);
+        self.counts.values += u64::from(new);
         Ok(())
     }
 
     /// Whether the stitch added cell `c` (owned by `t`).
     pub fn has_cell(&mut self, t: TileId, c: [i64; 3]) -> Result<bool, Error> {
-        Ok(self.entry(t)?.cells.contains(&c))
+        Ok(self.entry(t)?.cells.contains(c))
     }
 
     /// Adds cell `c`; true if it was not there.
@@ -310,8 +308,8 @@ impl AddedStore {
                 continue;
             }
             let a = self.entry(t)?;
-            w.values.extend(a.values.iter().filter(|e| inside(e.0, top)).map(|(p, v)| (*p, *v)));
-            w.cells.extend(a.cells.iter().filter(|c| inside(c, hi)).copied());
+            w.values.extend(a.values.iter().filter(|e| inside(&e.0, top)));
+            w.cells.extend(a.cells.in_box(lo, hi));
             w.edges.extend(a.edges.iter().filter(|e| inside(&e.0.0, top)).map(|(k, v)| (*k, *v)));
         }
         w.cells.sort_unstable();
@@ -338,15 +336,21 @@ mod tests {
     fn additions_spill_beyond_the_capacity_and_read_back_the_same() {
         let dir = tempfile::tempdir().unwrap();
         let spill_dir = dir.path().join("stitch");
-        // Room for about one tile's additions.
-        let mut a = AddedStore::new(spill_dir.clone(), 50_000);
+        // Room for one tile's additions and a half.
+        let one: u64 = {
+            let mut a = AddedStore::new(spill_dir.clone(), u64::MAX);
+            filled(&mut a, [0, 0, 0], 200);
+            a.mem.values().map(|e| e.0.bytes()).sum()
+        };
+        let cap = one * 3 / 2;
+        let mut a = AddedStore::new(spill_dir.clone(), cap);
         for x in 0..6 {
             filled(&mut a, [x, 0, 0], 200);
         }
         a.trim().unwrap();
         assert!(a.counts.spilled >= 4, "spilled {}", a.counts.spilled);
         let held: u64 = a.mem.values().map(|e| e.0.bytes()).sum();
-        assert!(held <= 50_000, "held {held}");
+        assert!(held <= cap, "held {held} of {cap}");
         assert!(a.dir.is_dir());
         // Every tile answers as if nothing had been spilled.
         for x in 0..6 {
@@ -375,13 +379,15 @@ mod tests {
     #[test]
     fn the_file_format_round_trips_and_rejects_short_or_long_files() {
         let mut a = Added::default();
-        a.values.insert([1, -2, 3], f32::MIN_POSITIVE);
+        a.values.set([1, -2, 3], f32::MIN_POSITIVE);
         a.cells.insert([-5, 6, 7]);
         a.edges.insert(([8, 9, -10], 1), 0.125);
         a.todo.extend([([1, 1, 1], 0), ([1, 1, 1], 0)]);
         let b = a.to_bytes();
         let r = Added::from_bytes(&b).unwrap();
-        assert_eq!((r.values, r.cells, r.edges, r.todo), (a.values.clone(), a.cells.clone(), a.edges.clone(), a.todo.clone()));
+        assert_eq!(r.values.iter().collect::<Vec<_>>(), vec![([1, -2, 3], f32::MIN_POSITIVE)]);
+        assert_eq!(r.cells.sorted(), vec![[-5, 6, 7]]);
+        assert_eq!((r.edges, r.todo), (a.edges.clone(), a.todo.clone()));
         assert!(Added::from_bytes(&b[..b.len() - 1]).is_none());
         let mut long = b.clone();
         long.push(0);

@@ -625,8 +625,8 @@ mod tests {
             s.spawn(move || {
                 store.begin_queries();
                 began.send(()).unwrap();
-                std::fs::write(&file, b"not a block").unwrap();
-                let (v, _) = fill_from(&store, 0, &[[0.0; 3]], 2, || rows(0.0));
+                std::fs::write(file, b"not a block").unwrap();
+                let (v, _) = fill_from(store, 0, &[[0.0; 3]], 2, || rows(0.0));
                 reencoded.send(v).unwrap();
                 end_rx.recv().unwrap();
                 store.end_queries();

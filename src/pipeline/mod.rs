@@ -903,11 +903,12 @@ fn stitch_in(
         max_repair_waves: cfg.pipeline.max_repair_waves,
         cached_tiles,
         cache_bytes: cfg.pipeline.memory_budget_bytes / 32,
-        // The stitch's own additions grow with the scan (10M block: ~25 MB of them); a
-        // hundred-and-twenty-eighth of the budget (16 MiB of 2 GiB) in memory, the rest in the
-        // work directory.
+        // The stitch's own additions grow with the scan (10M block: ~25 MB of them); 4 MiB (a
+        // 512th of the default budget) in memory, the rest in the work directory. The 10M stitch
+        // alone: 236 MB all in memory, 221 / 215 / 209 / 207 MB with 16 / 8 / 4 / 1 MiB, the same
+        // time down to 4 MiB (~200 files written) and +35 % at 1 MiB (14,768), BENCHMARKS.md.
         added_bytes: match cfg.pipeline.stitch_added_bytes {
-            0 => cfg.pipeline.memory_budget_bytes / 128,
+            0 => (cfg.pipeline.memory_budget_bytes / 512).max(4 << 20),
             n => n,
         },
         added_dir: dir.join("stitch_added"),

@@ -10,8 +10,9 @@
 //! edge k" from a tile's *core* (the values, cells and refined edges of its own lattice points
 //! and of a rim around them, the neighbours' margin values where no owner evaluated), built on
 //! demand from the tile files (the neighbours' through their cached *shells*) and kept in caches
-//! bounded in bytes. Only what the stitch itself adds lives in memory for the whole run: repair
-//! values and cells and the edges refined at the stitch (a few percent of the lattice). The mesh
+//! bounded in bytes. What the stitch itself adds (repair values and cells, the edges refined at
+//! the stitch: a few percent of the lattice, but growing with the scan) is kept per owner tile in
+//! a bounded cache that spills to the work directory (`super::added`). The mesh
 //! is written tile by tile (cells in sorted order within each tile, tiles in strips, see
 //! `strip_order`): each tile meshes a window of its core plus a rim of `min_component_faces` cells,
 //! so that small components are recognised exactly (one that reaches the rim has more faces than
@@ -124,11 +125,19 @@ impl<'a> Owners<'a> {
         self.cache.iter().any(|(id, _)| *id == t)
     }
 
+    /// From now on keeps at most `n` tiles loaded.
+    fn keep_at_most(&mut self, n: usize) {
+        self.capacity = n;
+        let extra = self.cache.len().saturating_sub(n.max(1));
+        self.cache.drain(..extra);
+    }
+
     fn get(&mut self, t: TileId) -> Result<&mut LoadedTile<'a>, Error> {
         if let Some(i) = self.cache.iter().position(|(id, _)| *id == t) {
             let e = self.cache.remove(i);
             self.cache.push(e);
         } else {
+            // The oldest goes before the new one is loaded.
             if self.cache.len() >= self.capacity.max(1) {
                 self.cache.remove(0);
             }
@@ -785,7 +794,9 @@ pub fn stitch(
         owner_loads = owners.loads,
         "stitch: repairs done"
     );
-    // One owner load per owner.
+    // One owner load per owner: the previous one need not stay loaded (at 10M the peak of the
+    // stitch was here, with two owner tiles held).
+    owners.keep_at_most(1);
     for t in view.added.todo_tiles() {
         let keys = view.added.take_todo(t)?;
         let mut verts = Vec::with_capacity(keys.len());
