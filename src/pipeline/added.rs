@@ -208,10 +208,16 @@ impl AddedStore {
     /// Spills the least recently used tiles (never `keep`) until the rest fit the capacity.
     fn trim_except(&mut self, keep: Option<TileId>) -> Result<(), Error> {
         let mut total: u64 = self.mem.values().map(|e| e.0.bytes()).sum();
-        while total > self.capacity && self.mem.len() > 1 {
-            let Some(&oldest) = self.mem.iter().filter(|e| Some(*e.0) != keep).min_by_key(|e| (e.1.1, *e.0)).map(|e| e.0) else {
+        if total <= self.capacity {
+            return Ok(());
+        }
+        // Oldest first (ties by id: the same files whatever the hash order).
+        let mut by_age: Vec<(u64, TileId)> = self.mem.iter().filter(|e| Some(*e.0) != keep).map(|(t, e)| (e.1, *t)).collect();
+        by_age.sort_unstable();
+        for (_, oldest) in by_age {
+            if total <= self.capacity {
                 break;
-            };
+            }
             let (a, _) = self.mem.remove(&oldest).expect("present");
             total -= a.bytes();
             if !a.is_empty() {
