@@ -18,8 +18,8 @@ use crate::mesh::grid::{CellSet, SparseField};
 use crate::mesh::grow::EdgeKey;
 
 /// One owner tile's additions: lattice points, cells and edge lower ends it owns. Values and
-/// cells in the lattice's 8³ blocks (repairs fill surface-like sheets: at 10M, hash maps of them
-/// took four times the memory).
+/// cells in the lattice's 8³ blocks (repairs fill surface-like sheets: at 10M, with every tile's
+/// additions in memory, hash maps of them peaked 28 MB higher, 264.5 vs 236.4 MB).
 #[derive(Default)]
 struct Added {
     values: SparseField,
