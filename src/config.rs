@@ -103,7 +103,10 @@ pub struct PipelineConfig {
     pub memory_budget_bytes: u64,
     /// Work directory (spill, tile files, manifest, summary); empty = `OUTPUT.work`.
     pub work_dir: String,
-    /// Repair waves at the stitch before missing lattice points are capped as outside.
+    /// Repair waves at the stitch before missing lattice points are capped as outside. The
+    /// repairs are bounded anyway by the distance cap (they evaluate only near the points), and
+    /// a cap hollows the solid behind the surface it stops (the capped points are inside), so
+    /// the default lets them finish: a filled shadow crossing a few tiles needs over 100.
     pub max_repair_waves: u64,
     /// Delete the work directory after a successful run.
     pub remove_work_dir: bool,
@@ -130,7 +133,7 @@ impl Default for PipelineConfig {
             threads: 0,
             memory_budget_bytes: 2 << 30,
             work_dir: String::new(),
-            max_repair_waves: 64,
+            max_repair_waves: 4096,
             remove_work_dir: false,
             keep_spill: false,
             max_tile_points: 0,

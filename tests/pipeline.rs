@@ -6,13 +6,16 @@
 use std::path::{Path, PathBuf};
 
 use ppsurf_stream::config::Config;
+use ppsurf_stream::error::{Error, MeshError};
+use ppsurf_stream::mesh::Occupancy;
 use ppsurf_stream::mesh::meshio::read_mesh;
 use ppsurf_stream::mesh::validate::validate;
 use ppsurf_stream::model::knn::Rng;
 
 mod common;
 use common::{canonical_mesh, scene};
-use ppsurf_stream::pipeline::field::Balls;
+use ppsurf_stream::pipeline::field::{Balls, TileField};
+use ppsurf_stream::pipeline::plan::{Plan, TileId};
 use ppsurf_stream::pipeline::progress::Progress;
 use ppsurf_stream::pipeline::{RunInputs, RunSummary, run};
 
@@ -139,6 +142,99 @@ fn repair_cap_still_gives_a_closed_mesh() {
         let report = validate(&read_mesh(&out).unwrap());
         assert!(report.is_valid(), "{waves} waves: {}", report.failures());
     }
+}
+
+/// An exact solid sphere (`|x − c| − r`, the same whatever the tile's points), so that the
+/// inside is a solid, not the thin shell of [`Balls`].
+struct SolidSphere {
+    centre: [f64; 3],
+    radius: f64,
+}
+
+impl Occupancy for &SolidSphere {
+    fn eval_batch(&mut self, points: &[[f64; 3]], out: &mut Vec<f32>) -> Result<(), MeshError> {
+        out.clear();
+        out.extend(points.iter().map(|p| {
+            let d: f64 = (0..3).map(|k| (p[k] - self.centre[k]).powi(2)).sum();
+            (d.sqrt() - self.radius) as f32
+        }));
+        Ok(())
+    }
+}
+
+impl TileField for SolidSphere {
+    fn build<'a>(&'a self, _: &Plan, _: TileId, _: &[[f64; 3]], _: Option<&Path>) -> Result<Box<dyn Occupancy + 'a>, Error> {
+        Ok(Box::new(self))
+    }
+
+    fn describe(&self) -> String {
+        "solid sphere".into()
+    }
+
+    fn core_secs_per_point(&self) -> f64 {
+        3e-5
+    }
+}
+
+#[test]
+fn a_surface_no_tile_grew_is_followed_across_the_tiles_to_the_untiled_mesh() {
+    // A sphere of radius 40 h whose points lie on it only in a patch at the top and three
+    // voxels inside it elsewhere (a filled scan shadow): only the patch's tile finds the surface
+    // (no sign change in the other tiles' point cells), the repairs follow it around the sphere
+    // through the other owners (about π r / h = 126 waves).
+    let sphere = SolidSphere { centre: [431_000.0, 5_400_000.0, 121.0], radius: 2.0 };
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("shadow.xyz");
+    let mut rng = Rng(3);
+    let mut s = String::new();
+    for k in 0..60_000 {
+        let v = [rng.normal(), rng.normal(), rng.normal()];
+        let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+        let r = if v[2] / n > 0.95 {
+            sphere.radius
+        } else if k % 2 == 0 {
+            sphere.radius - 0.15
+        } else {
+            continue;
+        };
+        let p: Vec<f64> = (0..3).map(|i| sphere.centre[i] + r * v[i] / n).collect();
+        s.push_str(&format!("{:.6} {:.6} {:.6}\n", p[0], p[1], p[2]));
+    }
+    std::fs::write(&input, s).unwrap();
+    let job = |name: &str, tile: f64, waves: Option<u64>| {
+        let mut cfg = Config::default();
+        cfg.tiling.tile_size = tile;
+        cfg.tiling.voxel_size = 0.05;
+        cfg.tiling.margin_voxels = 0;
+        cfg.tiling.seed_dilation_cells = 0;
+        if let Some(w) = waves {
+            cfg.pipeline.max_repair_waves = w;
+        }
+        cfg.pipeline.work_dir = dir.path().join(format!("{name}.work")).to_string_lossy().into_owned();
+        let out = dir.path().join(format!("{name}.ply"));
+        let inputs = [input.clone()];
+        let ri = RunInputs { inputs: &inputs, output: &out, field: &sphere, max_neighbours: 32, progress: &Progress::quiet() };
+        let s = run(&ri, &cfg).unwrap_or_else(|e| panic!("{name}: {e}"));
+        let mesh = read_mesh(&out).unwrap();
+        let report = validate(&mesh);
+        assert!(report.is_valid(), "{name}: {}", report.failures());
+        (out, s, mesh.triangles.len(), report)
+    };
+    let (untiled, s0, faces0, r0) = job("untiled", 40.0, None);
+    assert_eq!((s0.tiles, s0.stitch.repair_evaluations), (1, 0));
+    assert_eq!((r0.components, r0.genus), (1, Some(0)));
+    // The default lets the repairs finish: the untiled mesh.
+    let (tiled, s, _, _) = job("tiled", 1.0, None);
+    assert!(s.tiles > 27, "{}", s.tiles);
+    assert!(s.stitch.repair_waves > 64, "the repairs need many waves here: {:?}", s.stitch);
+    assert_eq!(s.stitch.capped_after_repair, 0);
+    assert_eq!(s.stitch.lattice_points, s0.stitch.lattice_points);
+    assert!(canonical_mesh(&tiled) == canonical_mesh(&untiled), "the tiled mesh differs from the untiled one");
+    // A cap short of that closes the mesh, but hollow: the capped points behind the surface
+    // are inside, and their outside values open an inner surface along the whole solid.
+    let (_, sc, faces, rc) = job("capped", 1.0, Some(64));
+    assert!(sc.stitch.capped_after_repair > 0, "{:?}", sc.stitch);
+    assert!(faces as f64 > 1.5 * faces0 as f64 && rc.components > 1, "{faces} faces (untiled {faces0}), {} components", rc.components);
 }
 
 #[test]

@@ -1,7 +1,7 @@
 //! Stitch: merge the tiles' owned values, grown cells and refined edges on the global lattice,
 //! restore the closure invariant where a surface left a tile's reach (repair waves: the missing
 //! lattice points are evaluated by their owners, at most `max_repair_waves` waves, the rest
-//! capped as outside and counted), refine the edges no owner refined yet (again by the owner of
+//! capped as outside, counted and warned about), refine the edges no owner refined yet (again by the owner of
 //! the edge's lower end), then marching cubes with vertices keyed by global lattice edge — a
 //! seam is an exact key match, never a geometric weld.
 //!
@@ -776,6 +776,17 @@ pub fn stitch(
                 owner_visits = rp.visits,
                 capped = rp.capped,
                 "stitch repairs (owners evaluated points their growth did not reach)"
+            );
+        }
+        if rp.capped > 0 {
+            // The capped points are mostly inside: outside values next to the inside points
+            // behind the surface open a second, inner surface that the closure rule then
+            // follows along the whole solid (a sphere of radius 40 h capped at 64 waves: twice
+            // the faces, 96 components; tests/pipeline.rs).
+            tracing::warn!(
+                capped = rp.capped,
+                max_repair_waves = cfg.max_repair_waves,
+                "stitch repairs stopped at the wave cap: lattice points capped as outside; the mesh is closed but hollow behind the surfaces they stopped (raise pipeline.max_repair_waves)"
             );
         }
         (rp.waves, rp.evaluations, rp.capped, rp.failed_points)
