@@ -198,6 +198,15 @@ impl AddedStore {
         Ok(&mut e.0)
     }
 
+    /// Tile `t`'s additions for a lookup: none (and no entry made, nothing evicted) when it has
+    /// none, in memory or spilled. Most lookups ask about tiles without additions.
+    fn lookup(&mut self, t: TileId) -> Result<Option<&Added>, Error> {
+        if !self.mem.contains_key(&t) && !self.on_disk.contains(&t) {
+            return Ok(None);
+        }
+        self.entry(t).map(|a| Some(&*a))
+    }
+
     fn read(&mut self, t: TileId) -> Result<Added, Error> {
         let path = self.path(t);
         let b = std::fs::read(&path).map_err(|e| ReadError::Io { path: path.clone(), source: e })?;
@@ -238,7 +247,7 @@ impl AddedStore {
 
     /// The repair value of `p` (owned by `t`).
     pub fn value(&mut self, t: TileId, p: [i64; 3]) -> Result<Option<f32>, Error> {
-        Ok(self.entry(t)?.values.get(p))
+        Ok(self.lookup(t)?.and_then(|a| a.values.get(p)))
     }
 
     /// Stores a repair value (NaN as +1, outside: [`SparseField::set`]).
@@ -252,7 +261,7 @@ impl AddedStore {
 
     /// Whether the stitch added cell `c` (owned by `t`).
     pub fn has_cell(&mut self, t: TileId, c: [i64; 3]) -> Result<bool, Error> {
-        Ok(self.entry(t)?.cells.contains(c))
+        Ok(self.lookup(t)?.is_some_and(|a| a.cells.contains(c)))
     }
 
     /// Adds cell `c`; true if it was not there.
@@ -267,7 +276,7 @@ impl AddedStore {
 
     /// The parameter of edge `k` refined at the stitch (lower end owned by `t`).
     pub fn edge(&mut self, t: TileId, k: &EdgeKey) -> Result<Option<f64>, Error> {
-        Ok(self.entry(t)?.edges.get(k).copied())
+        Ok(self.lookup(t)?.and_then(|a| a.edges.get(k).copied()))
     }
 
     /// Stores a refined edge.
