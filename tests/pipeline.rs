@@ -233,6 +233,19 @@ fn a_surface_no_tile_grew_is_followed_across_the_tiles_to_the_untiled_mesh() {
     // A cap short of that closes the mesh, but hollow: the capped points behind the surface
     // are inside, and their outside values open an inner surface along the whole solid.
     let (_, sc, faces, rc) = job("capped", 1.0, Some(64));
+    // The figures of BENCHMARKS.md (`cargo test --test pipeline a_surface_no_tile -- --nocapture`).
+    eprintln!(
+        "untiled: {faces0} faces, {} components, genus {:?}; tiled: {} tiles, {} repair evaluations, deepest wave {}; capped at 64: {} capped, {} repair evaluations, {faces} faces, {} components, genus {:?}",
+        r0.components,
+        r0.genus,
+        s.tiles,
+        s.stitch.repair_evaluations,
+        s.stitch.repair_waves,
+        sc.stitch.capped_after_repair,
+        sc.stitch.repair_evaluations,
+        rc.components,
+        rc.genus
+    );
     assert!(sc.stitch.capped_after_repair > 0, "{:?}", sc.stitch);
     assert!(faces as f64 > 1.5 * faces0 as f64 && rc.components > 1, "{faces} faces (untiled {faces0}), {} components", rc.components);
 }

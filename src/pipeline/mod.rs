@@ -453,7 +453,10 @@ fn split_tiles(plan: &mut Plan, spill: &Spill, cfg: &Config, workers: usize) -> 
 /// bound the encoder, not `--memory`, set the tile stage's peak; past the bound a conv
 /// recomputes its earlier passes group by group (same rows, more encoder time).
 pub fn encoder_row_bytes(cfg: &Config) -> usize {
-    (cfg.pipeline.memory_budget_bytes / 32) as usize
+    match cfg.pipeline.encoder_bytes {
+        0 => (cfg.pipeline.memory_budget_bytes / 32) as usize,
+        b => b as usize,
+    }
 }
 
 /// Estimated peak bytes of the tile stage: `workers` tiles running, two queued, the spill
