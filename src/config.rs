@@ -127,7 +127,7 @@ pub struct PipelineConfig {
     pub stitch_added_bytes: u64,
     /// Bytes of neighbour rows one encoder convolution holds at once; past it the conv runs
     /// in groups and recomputes its cheap passes (the same rows, more encoder time); 0 = a
-    /// thirty-second of `memory_budget_bytes`.
+    /// sixty-fourth of `memory_budget_bytes`.
     pub encoder_bytes: u64,
 }
 

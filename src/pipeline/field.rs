@@ -267,8 +267,19 @@ impl Learned {
         let context = used.len() as u64;
         drop(used);
         let seed = crate::model::knn::mix_seed(self.seed, tile_hash(b));
+        let t = std::time::Instant::now();
         let rows =
             Engine::keyed_rows(&self.model, &self.net, &pts, &own, &keys, self.classes(), self.tta_rounds, seed, self.encoder_row_bytes);
+        // The encode is the tile stage's largest allocation and grows with the block's points:
+        // its size and the high-water mark after it locate the stage's peak in a `-v` log.
+        tracing::debug!(
+            block = ?b,
+            own = own.len(),
+            context,
+            secs = t.elapsed().as_secs_f64(),
+            peak_rss_mb = super::peak_rss_bytes() >> 20,
+            "block encoded"
+        );
         Ok(super::blocks::BlockRows::new(&positions, rows, self.net.latent).with_context_points(context))
     }
 

@@ -447,14 +447,16 @@ fn split_tiles(plan: &mut Plan, spill: &Spill, cfg: &Config, workers: usize) -> 
     Ok(plan.splits.len())
 }
 
-/// Bytes of neighbour rows an encoder convolution holds at once: a thirty-second of the budget
-/// (64 MiB of the default 2 GiB). A block's keyed pass grows with the points the scan puts in
+/// Bytes of neighbour rows an encoder convolution holds at once: a sixty-fourth of the budget
+/// (32 MiB of the default 2 GiB). A block's keyed pass grows with the points the scan puts in
 /// the block (an interior block of the 10M block: 224 MB of rows at level 0), so without a
 /// bound the encoder, not `--memory`, set the tile stage's peak; past the bound a conv
-/// recomputes its earlier passes group by group (same rows, more encoder time).
+/// recomputes its earlier passes group by group (same rows, more encoder time). A thirty-second
+/// (session 21): five interior 10M tiles with their blocks encoded peaked at 226.3 MB against
+/// 190.7 MB at a sixty-fourth, for ~5 % more time (BENCHMARKS.md).
 pub fn encoder_row_bytes(cfg: &Config) -> usize {
     match cfg.pipeline.encoder_bytes {
-        0 => (cfg.pipeline.memory_budget_bytes / 32) as usize,
+        0 => (cfg.pipeline.memory_budget_bytes / 64) as usize,
         b => b as usize,
     }
 }
@@ -1095,6 +1097,14 @@ fn run_tiles(
                     // until then.
                     let _tile = Stage(field, false);
                     let (_, r) = run_tile(m, &m.tiles[i], g, field, dir)?;
+                    tracing::debug!(
+                        index = i,
+                        tile = ?m.tiles[i].id,
+                        points = r.stats.points_seen,
+                        secs = r.stats.secs,
+                        peak_rss_mb = peak_rss_bytes() >> 20,
+                        "tile done"
+                    );
                     wm.busy_secs += tb.elapsed().as_secs_f64();
                     wm.items += 1;
                     wm.bytes += (r.values.len() * 28) as u64;
