@@ -33,18 +33,25 @@ fn job_with(
     margin: u32,
     tweak: impl FnOnce(&mut Config),
 ) -> (PathBuf, RunSummary) {
+    job_in(dir, input, name, &Balls { radius_voxels: 1.5 }, |cfg| {
+        cfg.tiling.tile_size = tile;
+        cfg.tiling.margin_voxels = margin;
+        cfg.pipeline.threads = threads;
+        cfg.pipeline.max_repair_waves = 1000;
+        tweak(cfg);
+    })
+}
+
+/// The main job on `input` with `field`, h = 0.05 and the work directory in `dir`; `tweak`
+/// sets the rest.
+fn job_in(dir: &Path, input: &Path, name: &str, field: &dyn TileField, tweak: impl FnOnce(&mut Config)) -> (PathBuf, RunSummary) {
     let mut cfg = Config::default();
-    cfg.tiling.tile_size = tile;
     cfg.tiling.voxel_size = 0.05;
-    cfg.tiling.margin_voxels = margin;
-    cfg.pipeline.threads = threads;
-    cfg.pipeline.max_repair_waves = 1000;
     cfg.pipeline.work_dir = dir.join(format!("{name}.work")).to_string_lossy().into_owned();
     tweak(&mut cfg);
     let out = dir.join(format!("{name}.ply"));
     let inputs = [input.to_path_buf()];
-    let field = Balls { radius_voxels: 1.5 };
-    let ri = RunInputs { inputs: &inputs, output: &out, field: &field, max_neighbours: 32, progress: &Progress::quiet() };
+    let ri = RunInputs { inputs: &inputs, output: &out, field, max_neighbours: 32, progress: &Progress::quiet() };
     let s = run(&ri, &cfg).unwrap_or_else(|e| panic!("{name}: {e}"));
     (out, s)
 }
@@ -202,19 +209,14 @@ fn a_surface_no_tile_grew_is_followed_across_the_tiles_to_the_untiled_mesh() {
     }
     std::fs::write(&input, s).unwrap();
     let job = |name: &str, tile: f64, waves: Option<u64>| {
-        let mut cfg = Config::default();
-        cfg.tiling.tile_size = tile;
-        cfg.tiling.voxel_size = 0.05;
-        cfg.tiling.margin_voxels = 0;
-        cfg.tiling.seed_dilation_cells = 0;
-        if let Some(w) = waves {
-            cfg.pipeline.max_repair_waves = w;
-        }
-        cfg.pipeline.work_dir = dir.path().join(format!("{name}.work")).to_string_lossy().into_owned();
-        let out = dir.path().join(format!("{name}.ply"));
-        let inputs = [input.clone()];
-        let ri = RunInputs { inputs: &inputs, output: &out, field: &sphere, max_neighbours: 32, progress: &Progress::quiet() };
-        let s = run(&ri, &cfg).unwrap_or_else(|e| panic!("{name}: {e}"));
+        let (out, s) = job_in(dir.path(), &input, name, &sphere, |cfg| {
+            cfg.tiling.tile_size = tile;
+            cfg.tiling.margin_voxels = 0;
+            cfg.tiling.seed_dilation_cells = 0;
+            if let Some(w) = waves {
+                cfg.pipeline.max_repair_waves = w;
+            }
+        });
         let mesh = read_mesh(&out).unwrap();
         let report = validate(&mesh);
         assert!(report.is_valid(), "{name}: {}", report.failures());
