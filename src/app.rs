@@ -241,6 +241,7 @@ fn learned_field(cfg: &Config) -> Result<(Box<dyn crate::pipeline::field::TileFi
     let w = crate::recon::weights_path(cfg)?;
     let f = crate::pipeline::field::Learned::load(&w, cfg.model.tta_rounds as usize, cfg.model.seed, cfg.mesh.batch_queries as usize)?
         .with_blocks(cfg.model.block_units, cfg.model.block_halo_units)
+        .with_block_cap(cfg.model.block_max_points as usize)
         .with_encoder_budget(crate::pipeline::encoder_row_bytes(cfg));
     let k = f.max_neighbours();
     Ok((Box::new(f), k))

@@ -181,6 +181,11 @@ pub struct ModelConfig {
     pub block_units: f64,
     /// Context around each encoder block, in model units.
     pub block_halo_units: f64,
+    /// A block whose context (core plus halo, after thinning) holds more points than this is
+    /// encoded in parts (octree cells of its core, each with the same halo); 0 = never. An
+    /// encode's memory grows with its context (~0.3 kB per own point plus ~0.14 kB per context
+    /// point, measured), so this bounds it; the field changes only in blocks over it.
+    pub block_max_points: u64,
     /// Replace the network by an analytic stand-in (testing): "" = the network, "balls" = the
     /// distance to the union of balls of radius 1.5 h around each tile's points.
     pub stand_in: String,
@@ -188,7 +193,15 @@ pub struct ModelConfig {
 
 impl Default for ModelConfig {
     fn default() -> Self {
-        ModelConfig { weights: String::new(), tta_rounds: 10, seed: 42, block_units: 4.0, block_halo_units: 1.0, stand_in: String::new() }
+        ModelConfig {
+            weights: String::new(),
+            tta_rounds: 10,
+            seed: 42,
+            block_units: 4.0,
+            block_halo_units: 1.0,
+            block_max_points: 1_000_000,
+            stand_in: String::new(),
+        }
     }
 }
 

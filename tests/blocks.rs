@@ -18,6 +18,11 @@ use common::scene;
 const H: f64 = 0.05;
 
 fn job(dir: &Path, input: &Path, name: &str, tile: f64, threads: u32, blocks: f64) -> (PathBuf, RunSummary) {
+    job_capped(dir, input, name, tile, threads, blocks, 0)
+}
+
+/// [`job`] with blocks over `cap` context points encoded in parts (0: never).
+fn job_capped(dir: &Path, input: &Path, name: &str, tile: f64, threads: u32, blocks: f64, cap: usize) -> (PathBuf, RunSummary) {
     let mut cfg = Config::default();
     cfg.tiling.tile_size = tile;
     cfg.tiling.voxel_size = H;
@@ -28,7 +33,8 @@ fn job(dir: &Path, input: &Path, name: &str, tile: f64, threads: u32, blocks: f6
     let out = dir.join(format!("{name}.ply"));
     let inputs = [input.to_path_buf()];
     let weights = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/default.ppsw");
-    let field = Learned::load(&weights, 2, cfg.model.seed, cfg.mesh.batch_queries as usize).unwrap().with_blocks(blocks, 1.0);
+    let field =
+        Learned::load(&weights, 2, cfg.model.seed, cfg.mesh.batch_queries as usize).unwrap().with_blocks(blocks, 1.0).with_block_cap(cap);
     let ri =
         RunInputs { inputs: &inputs, output: &out, field: &field, max_neighbours: field.max_neighbours(), progress: &Progress::quiet() };
     let s = run(&ri, &cfg).unwrap_or_else(|e| panic!("{name}: {e}"));
@@ -94,4 +100,29 @@ fn encoder_blocks_make_the_learned_mesh_independent_of_the_tiling() {
     let rerun = std::fs::read(rerun).unwrap();
     assert_ne!(rerun, before, "the moved point changes the mesh");
     assert_eq!(rerun, std::fs::read(fresh).unwrap(), "a rerun equals a fresh run");
+}
+
+#[test]
+fn blocks_over_the_cap_are_encoded_in_parts_and_the_mesh_still_ignores_the_tiling() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("scene.xyz");
+    let extent = scene(&input);
+    // A cap far below the blocks' context: every block with points is divided.
+    let cap = 1500;
+    let (untiled, s0) = job_capped(dir.path(), &input, "untiled", 10.0 * extent, 2, 3.0, cap);
+    let b0 = s0.blocks_tiles.expect("blocks");
+    assert!(b0.divided > 0 && b0.parts > 2 * b0.divided, "{b0:?}");
+    let report = validate(&read_mesh(&untiled).unwrap());
+    assert!(report.is_valid(), "untiled: {}", report.failures());
+    let (out, s) = job_capped(dir.path(), &input, "thirds", extent / 3.0, 2, 3.0, cap);
+    assert!(s.tiles > 4);
+    assert_eq!(s.stitch.seam_disagreements, 0, "neighbouring tiles evaluate one field");
+    assert_eq!(s.stitch.lattice_points, s0.stitch.lattice_points, "the untiled run's lattice points");
+    let report = validate(&read_mesh(&out).unwrap());
+    assert!(report.is_valid(), "thirds: {}", report.failures());
+    let d = vertex_distances(&out, &untiled);
+    assert!(d[d.len() * 99 / 100] < 0.01 * H, "p99 vertex distance to the untiled mesh {}", d[d.len() * 99 / 100]);
+    // The parts' rows are not the undivided blocks' (their context is smaller).
+    let (whole, _) = job(dir.path(), &input, "whole", 10.0 * extent, 2, 3.0);
+    assert_ne!(std::fs::read(whole).unwrap(), std::fs::read(untiled).unwrap());
 }

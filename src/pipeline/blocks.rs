@@ -24,24 +24,22 @@ use crate::error::{Error, MeshError, WriteError};
 /// A block of the encoder grid.
 pub type BlockId = [i64; 3];
 
-/// The encoded points of one block's core: position bits → row.
+/// The encoded points of one block's core, in memory (small blocks and tests; the encoder
+/// streams a block's rows into a [`BlockSink`] instead).
 #[derive(Debug, Default)]
 pub struct BlockRows {
-    /// Row index of each point, by the bits of its world position.
-    index: FxHashMap<[u64; 3], u32>,
+    positions: Vec<[f64; 3]>,
     /// `[n × width]` rows (the decoder's `W_z·z + b`).
     rows: Vec<f32>,
     width: usize,
-    /// Points the encoder read to compute these rows (core plus halo, after thinning; 0 when
-    /// not computed here). Counted in [`BlockStats`], not stored in the file.
+    /// Points the encoder read to compute these rows (core plus halo, after thinning).
     context_points: u64,
 }
 
 impl BlockRows {
     /// Rows of `positions` (`[n × width]` row-major).
     pub fn new(positions: &[[f64; 3]], rows: Vec<f32>, width: usize) -> BlockRows {
-        let index = positions.iter().enumerate().map(|(i, p)| (bits(*p), i as u32)).collect();
-        BlockRows { index, rows, width, context_points: 0 }
+        BlockRows { positions: positions.to_vec(), rows, width, context_points: 0 }
     }
 
     /// The same rows, noting that the encoder read `n` points (core plus halo) for them.
@@ -52,62 +50,131 @@ impl BlockRows {
 
     /// Points with a row.
     pub fn len(&self) -> usize {
-        self.index.len()
+        self.positions.len()
     }
 
     /// Whether no point has a row.
     pub fn is_empty(&self) -> bool {
-        self.index.is_empty()
+        self.positions.is_empty()
     }
 
-    /// The row of the point at exactly `p`, if the block encoded it.
-    pub fn row(&self, p: [f64; 3]) -> Option<&[f32]> {
-        let i = *self.index.get(&bits(p))? as usize;
-        Some(&self.rows[i * self.width..(i + 1) * self.width])
-    }
-
-    /// Writes the rows: `n`, `width` (u64), `n` position-bit triples, `n × width` f32, all
-    /// little-endian, streamed (no copy of the block in memory).
-    fn write_to(&self, w: &mut impl std::io::Write) -> std::io::Result<()> {
-        let mut pts: Vec<(&[u64; 3], &u32)> = self.index.iter().collect();
-        pts.sort_unstable_by_key(|e| *e.1);
-        w.write_all(&(pts.len() as u64).to_le_bytes())?;
-        w.write_all(&(self.width as u64).to_le_bytes())?;
-        let mut buf = Vec::with_capacity(1 << 16);
-        for (b, _) in &pts {
-            for v in b.iter() {
-                buf.extend_from_slice(&v.to_le_bytes());
-            }
-            if buf.len() >= 1 << 16 {
-                w.write_all(&buf)?;
-                buf.clear();
-            }
-        }
-        for v in &self.rows {
-            buf.extend_from_slice(&v.to_le_bytes());
-            if buf.len() >= 1 << 16 {
-                w.write_all(&buf)?;
-                buf.clear();
-            }
-        }
-        w.write_all(&buf)
-    }
-
-    /// Copies the rows of the points in `want` into `out`.
-    fn copy_into(&self, b: BlockId, want: &Wanted, out: &mut Fill<'_>) -> Result<(), Error> {
-        if self.width != out.width && !self.rows.is_empty() {
-            return Err(width_error(b, self.width, out.width));
-        }
+    /// Copies the rows of the points in `want` into `out` (what streaming a block's file
+    /// gives, for the tests).
+    #[cfg(test)]
+    fn copy_into(&self, want: &Wanted, out: &mut Fill<'_>) {
         let w = out.width;
-        for (k, &slot) in &want.slots {
-            if let Some(&i) = self.index.get(k) {
-                let (i, slot) = (i as usize, slot as usize);
+        for (i, p) in self.positions.iter().enumerate() {
+            if let Some(&slot) = want.slots.get(&bits(*p)) {
+                let slot = slot as usize;
                 out.values[slot * w..(slot + 1) * w].copy_from_slice(&self.rows[i * w..(i + 1) * w]);
                 out.found[slot] = true;
             }
         }
         out.copy_duplicates(want);
+    }
+}
+
+/// Where an encode writes its block, as it goes: `n`, `width` (u64), `n` position-bit triples,
+/// then `n × width` f32 rows, all little-endian. The positions come first and the rows may
+/// follow in pieces, so a block encoded in parts ([`super::field`]) never holds all its rows:
+/// they were the largest buffer left that grew with the block's points.
+pub struct BlockSink<'a> {
+    w: &'a mut dyn std::io::Write,
+    path: &'a Path,
+    /// Points and values per row, once begun.
+    n: u64,
+    width: u64,
+    begun: bool,
+    rows_written: u64,
+    context_points: u64,
+    parts: u64,
+    buf: Vec<u8>,
+}
+
+impl<'a> BlockSink<'a> {
+    /// A sink writing to `w` (the file at `path`, named in errors).
+    pub fn new(w: &'a mut dyn std::io::Write, path: &'a Path) -> BlockSink<'a> {
+        BlockSink { w, path, n: 0, width: 0, begun: false, rows_written: 0, context_points: 0, parts: 1, buf: Vec::with_capacity(1 << 16) }
+    }
+
+    fn io(&self, source: std::io::Error) -> Error {
+        WriteError::Io { path: self.path.to_path_buf(), source }.into()
+    }
+
+    fn flush_over(&mut self, bytes: usize) -> Result<(), Error> {
+        if self.buf.len() >= bytes {
+            let r = self.w.write_all(&self.buf);
+            self.buf.clear();
+            r.map_err(|e| self.io(e))?;
+        }
         Ok(())
+    }
+
+    /// Starts the block: its points (rows follow in this order) and values per row.
+    pub fn begin(&mut self, positions: &[[f64; 3]], width: usize) -> Result<(), Error> {
+        if self.begun {
+            return Err(MeshError::Occupancy("encoder block begun twice".into()).into());
+        }
+        self.begun = true;
+        self.n = positions.len() as u64;
+        self.width = width as u64;
+        self.buf.extend_from_slice(&self.n.to_le_bytes());
+        self.buf.extend_from_slice(&self.width.to_le_bytes());
+        for p in positions {
+            for v in bits(*p) {
+                self.buf.extend_from_slice(&v.to_le_bytes());
+            }
+            self.flush_over(1 << 16)?;
+        }
+        Ok(())
+    }
+
+    /// The next rows (whole rows, in the order of the positions).
+    pub fn rows(&mut self, rows: &[f32]) -> Result<(), Error> {
+        let w = self.width.max(1) as usize;
+        if !self.begun || rows.len() % w != 0 || self.rows_written + (rows.len() / w) as u64 > self.n {
+            return Err(MeshError::Occupancy(format!(
+                "encoder block rows out of order: {} values after {} of {} rows of {}",
+                rows.len(),
+                self.rows_written,
+                self.n,
+                self.width
+            ))
+            .into());
+        }
+        for v in rows {
+            self.buf.extend_from_slice(&v.to_le_bytes());
+            self.flush_over(1 << 16)?;
+        }
+        self.rows_written += (rows.len() / w) as u64;
+        Ok(())
+    }
+
+    /// Notes that the encoder read `n` more points (core plus halo) for this block.
+    pub fn context_points(&mut self, n: u64) {
+        self.context_points += n;
+    }
+
+    /// Notes that the block was encoded in `n` parts (1 unless said).
+    pub fn parts(&mut self, n: u64) {
+        self.parts = n;
+    }
+
+    /// Writes a block held in memory.
+    pub fn put(&mut self, r: BlockRows) -> Result<(), Error> {
+        self.begin(&r.positions, r.width)?;
+        self.rows(&r.rows)?;
+        self.context_points(r.context_points);
+        Ok(())
+    }
+
+    /// Flushes; `(own points, context points, parts)` once every row is written.
+    pub fn finish(mut self) -> Result<(u64, u64, u64), Error> {
+        if !self.begun || self.rows_written != self.n {
+            return Err(MeshError::Occupancy(format!("encoder block incomplete: {} of {} rows", self.rows_written, self.n)).into());
+        }
+        self.flush_over(0)?;
+        Ok((self.n, self.context_points, self.parts))
     }
 }
 
@@ -345,6 +412,10 @@ pub struct BlockStats {
     /// Points the encoder read for them (own plus halo, after thinning): each is in every TTA
     /// round, so a row costs `rounds × context_points / own_points` point-passes.
     pub context_points: u64,
+    /// Blocks over `model.block_max_points`, encoded in parts.
+    pub divided: u64,
+    /// The parts of those blocks.
+    pub parts: u64,
 }
 
 impl BlockStore {
@@ -388,7 +459,7 @@ impl BlockStore {
         &self,
         b: BlockId,
         content: impl FnOnce() -> u64,
-        compute: impl FnOnce() -> Result<BlockRows, Error>,
+        compute: impl FnOnce(&mut BlockSink<'_>) -> Result<(), Error>,
     ) -> Result<PathBuf, Error> {
         let slot = self.slots.lock().unwrap_or_else(|e| e.into_inner()).entry(b).or_default().clone();
         slot.get_or_init(|| {
@@ -409,14 +480,23 @@ impl BlockStore {
         &self,
         b: BlockId,
         content: impl FnOnce() -> u64,
-        compute: impl FnOnce() -> Result<BlockRows, Error>,
+        compute: impl FnOnce(&mut BlockSink<'_>) -> Result<(), Error>,
         want: &Wanted,
         out: &mut Fill<'_>,
     ) -> Result<(), Error> {
         let mut compute = Some(compute);
-        let path = self.ensure(b, content, || compute.take().expect("computed once")())?;
+        let path = self.ensure(b, content, |sink| compute.take().expect("computed once")(sink))?;
         let t = std::time::Instant::now();
-        let streamed = std::fs::File::open(&path).ok().and_then(|mut f| stream_from(&mut f, want, out));
+        let stream = |out: &mut Fill<'_>| std::fs::File::open(&path).ok().and_then(|mut f| stream_from(&mut f, want, out));
+        let mut streamed = stream(out);
+        if streamed.is_none() {
+            // `ensure` found the file there, so `compute` was not used: the file is unreadable,
+            // computed again and streamed from its new copy.
+            let fail = |e: String| -> Error { MeshError::Occupancy(format!("encoder block {b:?}: {e}")).into() };
+            let compute = compute.take().ok_or_else(|| fail("computed twice".into()))?;
+            self.encode(&path, compute).map_err(|e| fail(e.to_string()))?;
+            streamed = stream(out);
+        }
         match streamed {
             Some(Ok(())) => {
                 let mut st = self.stats.lock().unwrap_or_else(|e| e.into_inner());
@@ -425,44 +505,49 @@ impl BlockStore {
                 Ok(())
             }
             Some(Err(width)) => Err(width_error(b, width, out.width)),
-            None => {
-                let fail = |e: String| -> Error { MeshError::Occupancy(format!("encoder block {b:?}: {e}")).into() };
-                // `ensure` found the file there, so `compute` was not used.
-                let compute = compute.take().ok_or_else(|| fail("computed twice".into()))?;
-                let rows = self.encode(&path, compute).map_err(|e| fail(e.to_string()))?;
-                rows.copy_into(b, want, out)
-            }
+            None => Err(MeshError::Occupancy(format!("encoder block {b:?}: its file {} cannot be read back", path.display())).into()),
         }
     }
 
-    /// Computes block `b` (one encode at a time) and writes its file.
-    fn encode(&self, path: &Path, compute: impl FnOnce() -> Result<BlockRows, Error>) -> Result<BlockRows, Error> {
-        let (rows, secs) = self.phase.encode(|| {
+    /// Computes block `b` (one encode at a time) into its file, written atomically (a
+    /// temporary name, then renamed) as the encode streams its rows. Not compressed: zstd took
+    /// 9 % off an interior block of the 10M block (its rows are f32 latents, 42.5 → 38.6 MB)
+    /// and its decoding was most of a block read, which every tile does (blocks are streamed).
+    fn encode(&self, path: &Path, compute: impl FnOnce(&mut BlockSink<'_>) -> Result<(), Error>) -> Result<(), Error> {
+        std::fs::create_dir_all(&self.dir).map_err(|e| WriteError::Create { path: self.dir.clone(), source: e })?;
+        let ((own, context, parts), secs) = self.phase.encode(|| -> Result<((u64, u64, u64), f64), Error> {
             let t = std::time::Instant::now();
-            compute().map(|r| (r, t.elapsed().as_secs_f64()))
+            let mut failed = None;
+            let mut counts = (0, 0, 0);
+            let written = crate::io::atomic_write_with(path, |f| {
+                let mut w = std::io::BufWriter::with_capacity(1 << 20, f);
+                let mut sink = BlockSink::new(&mut w, path);
+                match compute(&mut sink).and_then(|()| sink.finish()) {
+                    Ok(c) => counts = c,
+                    Err(e) => {
+                        failed = Some(e);
+                        return Err(std::io::Error::other("the block's encode failed"));
+                    }
+                }
+                w.into_inner().map_err(|e| e.into_error())
+            });
+            if let Some(e) = failed {
+                return Err(e);
+            }
+            written?;
+            Ok((counts, t.elapsed().as_secs_f64()))
         })?;
-        let t = std::time::Instant::now();
-        write(&self.dir, path, &rows)?;
         let mut st = self.stats.lock().unwrap_or_else(|e| e.into_inner());
         st.encoded += 1;
-        st.encode_secs += secs + t.elapsed().as_secs_f64();
-        st.own_points += rows.len() as u64;
-        st.context_points += rows.context_points;
-        Ok(rows)
+        st.encode_secs += secs;
+        st.own_points += own;
+        st.context_points += context;
+        if parts > 1 {
+            st.divided += 1;
+            st.parts += parts;
+        }
+        Ok(())
     }
-}
-
-/// Writes a block file atomically (a temporary name, then renamed). Not compressed: zstd took
-/// 9 % off an interior block of the 10M block (its rows are f32 latents, 42.5 → 38.6 MB) and
-/// its decoding was most of a block read, which every tile now does (blocks are streamed).
-fn write(dir: &Path, path: &Path, rows: &BlockRows) -> Result<(), Error> {
-    std::fs::create_dir_all(dir).map_err(|e| WriteError::Create { path: dir.to_path_buf(), source: e })?;
-    crate::io::atomic_write_with(path, |f| {
-        let mut w = std::io::BufWriter::with_capacity(1 << 20, f);
-        rows.write_to(&mut w)?;
-        w.into_inner().map_err(|e| e.into_error())
-    })?;
-    Ok(())
 }
 
 #[cfg(test)]
@@ -483,7 +568,7 @@ mod tests {
         i: i64,
         points: &[[f64; 3]],
         w: usize,
-        compute: impl FnOnce() -> Result<BlockRows, Error>,
+        compute: impl FnOnce(&mut BlockSink<'_>) -> Result<(), Error>,
     ) -> (Vec<f32>, Vec<bool>) {
         let mut want = Wanted::default();
         for (k, p) in points.iter().enumerate() {
@@ -501,9 +586,9 @@ mod tests {
         let store = BlockStore::new(spill, dir.path().join("blocks"));
         let computed = std::cell::Cell::new(0);
         let block = |i: i64| {
-            fill_from(&store, i, &[[i as f64; 3]], 250, || {
+            fill_from(&store, i, &[[i as f64; 3]], 250, |s| {
                 computed.set(computed.get() + 1);
-                Ok(BlockRows::new(&[[i as f64; 3]], vec![i as f32; 250], 250).with_context_points(4))
+                s.put(BlockRows::new(&[[i as f64; 3]], vec![i as f32; 250], 250).with_context_points(4))
             })
         };
         for i in 0..10 {
@@ -522,7 +607,7 @@ mod tests {
         // A store on the same directory (another process) finds the files.
         std::fs::create_dir(dir.path().join("x")).unwrap();
         let again = BlockStore::new(one_point_spill(&dir.path().join("x")), dir.path().join("blocks"));
-        let (v, _) = fill_from(&again, 3, &[[3.0; 3]], 250, || panic!("the file is there"));
+        let (v, _) = fill_from(&again, 3, &[[3.0; 3]], 250, |_| panic!("the file is there"));
         assert_eq!(v[0], 3.0);
     }
 
@@ -532,10 +617,10 @@ mod tests {
         let spill = one_point_spill(dir.path());
         let store = BlockStore::new(spill, dir.path().join("blocks"));
         let computed = std::sync::atomic::AtomicU32::new(0);
-        let compute = || {
+        let compute = |s: &mut BlockSink<'_>| {
             computed.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
             std::thread::sleep(std::time::Duration::from_millis(50));
-            Ok(BlockRows::new(&[[1.0; 3]], vec![4.0, 5.0], 2))
+            s.put(BlockRows::new(&[[1.0; 3]], vec![4.0, 5.0], 2))
         };
         std::thread::scope(|s| {
             for _ in 0..4 {
@@ -543,9 +628,9 @@ mod tests {
             }
         });
         assert_eq!(computed.load(std::sync::atomic::Ordering::SeqCst), 1);
-        assert!(store.ensure([0, 0, 0], || 7, || panic!("ensured")).unwrap().is_file());
+        assert!(store.ensure([0, 0, 0], || 7, |_| panic!("ensured")).unwrap().is_file());
         assert_eq!((store.stats().encoded, store.stats().read), (1, 0));
-        let (v, found) = fill_from(&store, 0, &[[1.0; 3]], 2, || panic!("ensured"));
+        let (v, found) = fill_from(&store, 0, &[[1.0; 3]], 2, |_| panic!("ensured"));
         assert_eq!((v, found), (vec![4.0, 5.0], vec![true]));
         assert_eq!((store.stats().encoded, store.stats().read), (1, 1));
     }
@@ -563,7 +648,7 @@ mod tests {
         ask.push(pts[9_999]);
         ask.push(pts[9_999]);
         ask.push([0.1, 0.5, -1.0000000001]);
-        let (streamed, found_s) = fill_from(&store, 0, &ask, 3, || Ok(BlockRows::new(&pts, vals.clone(), 3)));
+        let (streamed, found_s) = fill_from(&store, 0, &ask, 3, |s| s.put(BlockRows::new(&pts, vals.clone(), 3)));
         assert_eq!(store.stats().read, 1);
         // The in-memory copy (what a tile gets when its block file turned out unreadable).
         let mut want = Wanted::default();
@@ -571,9 +656,7 @@ mod tests {
             want.push(*p, k as u32);
         }
         let (mut computed, mut found_c) = (vec![f32::NAN; ask.len() * 3], vec![false; ask.len()]);
-        BlockRows::new(&pts, vals.clone(), 3)
-            .copy_into([0, 0, 0], &want, &mut Fill { values: &mut computed, found: &mut found_c, width: 3 })
-            .unwrap();
+        BlockRows::new(&pts, vals.clone(), 3).copy_into(&want, &mut Fill { values: &mut computed, found: &mut found_c, width: 3 });
         assert_eq!(found_c, found_s);
         assert!(found_s[..ask.len() - 1].iter().all(|&f| f) && !found_s[ask.len() - 1]);
         let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
@@ -588,20 +671,20 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let spill = one_point_spill(dir.path());
         let store = BlockStore::new(spill, dir.path().join("blocks"));
-        fill_from(&store, 0, &[[1.0; 3]], 2, || Ok(BlockRows::new(&[[1.0; 3]], vec![4.0, 5.0], 2)));
+        fill_from(&store, 0, &[[1.0; 3]], 2, |s| s.put(BlockRows::new(&[[1.0; 3]], vec![4.0, 5.0], 2)));
         // Another block (counted in `encoded` below).
-        fill_from(&store, 1, &[[0.0; 3]], 2, || Ok(BlockRows::new(&[[0.0; 3]], vec![0.0; 2], 2)));
+        fill_from(&store, 1, &[[0.0; 3]], 2, |s| s.put(BlockRows::new(&[[0.0; 3]], vec![0.0; 2], 2)));
         let file = std::fs::read_dir(dir.path().join("blocks"))
             .unwrap()
             .map(|e| e.unwrap().path())
             .find(|p| p.file_name().unwrap().to_string_lossy().starts_with("block_0_0_0_"))
             .unwrap();
         std::fs::write(&file, b"not a block").unwrap();
-        let (v, found) = fill_from(&store, 0, &[[1.0; 3]], 2, || Ok(BlockRows::new(&[[1.0; 3]], vec![4.0, 5.0], 2)));
+        let (v, found) = fill_from(&store, 0, &[[1.0; 3]], 2, |s| s.put(BlockRows::new(&[[1.0; 3]], vec![4.0, 5.0], 2)));
         assert_eq!((v, found), (vec![4.0, 5.0], vec![true]));
         assert_eq!(store.stats().encoded, 3);
         // The rewritten file streams.
-        let (v, _) = fill_from(&store, 0, &[[1.0; 3]], 2, || panic!("the file was rewritten"));
+        let (v, _) = fill_from(&store, 0, &[[1.0; 3]], 2, |_| panic!("the file was rewritten"));
         assert_eq!(v, vec![4.0, 5.0]);
     }
 
@@ -612,9 +695,9 @@ mod tests {
         use std::time::Duration;
         let dir = tempfile::tempdir().unwrap();
         let store = BlockStore::new(one_point_spill(dir.path()), dir.path().join("blocks"));
-        let rows = |v: f32| Ok(BlockRows::new(&[[v as f64; 3]], vec![v, v], 2));
+        let rows = |v: f32| BlockRows::new(&[[v as f64; 3]], vec![v, v], 2);
         // Block 0's file, then broken: a querying thread finds it unreadable.
-        fill_from(&store, 0, &[[0.0; 3]], 2, || rows(0.0));
+        fill_from(&store, 0, &[[0.0; 3]], 2, |s| s.put(rows(0.0)));
         let file = std::fs::read_dir(dir.path().join("blocks")).unwrap().next().unwrap().unwrap().path();
         let encoded_1 = AtomicBool::new(false);
         std::thread::scope(|s| {
@@ -626,7 +709,7 @@ mod tests {
                 store.begin_queries();
                 began.send(()).unwrap();
                 std::fs::write(file, b"not a block").unwrap();
-                let (v, _) = fill_from(store, 0, &[[0.0; 3]], 2, || rows(0.0));
+                let (v, _) = fill_from(store, 0, &[[0.0; 3]], 2, |s| s.put(rows(0.0)));
                 reencoded.send(v).unwrap();
                 end_rx.recv().unwrap();
                 store.end_queries();
@@ -634,9 +717,9 @@ mod tests {
             began_rx.recv().unwrap();
             let encoded = &encoded_1;
             let encoder = s.spawn(move || {
-                fill_from(store, 1, &[[1.0; 3]], 2, || {
+                fill_from(store, 1, &[[1.0; 3]], 2, |s| {
                     encoded.store(true, SeqCst);
-                    rows(1.0)
+                    s.put(rows(1.0))
                 })
             });
             // The querying thread's own re-encode does not wait (on itself or the encoder).
@@ -651,7 +734,65 @@ mod tests {
         assert_eq!(store.stats().encoded, 3);
         // Without query phases an encode does not wait; ending a phase never begun is nothing.
         store.end_queries();
-        assert_eq!(fill_from(&store, 2, &[[2.0; 3]], 2, || rows(2.0)).0, vec![2.0, 2.0]);
+        assert_eq!(fill_from(&store, 2, &[[2.0; 3]], 2, |s| s.put(rows(2.0))).0, vec![2.0, 2.0]);
+    }
+
+    #[test]
+    fn rows_in_pieces_are_the_same_file_and_a_failed_encode_leaves_none() {
+        let pts = [[1.0, 2.0, 3.0], [4.0, 5.0, 6.0], [7.0, 8.0, 9.0]];
+        let vals = vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0];
+        let bytes_of = |f: &dyn Fn(&mut BlockSink<'_>) -> Result<(), Error>| {
+            let mut bytes = Vec::new();
+            let mut sink = BlockSink::new(&mut bytes, Path::new("rows"));
+            f(&mut sink).and_then(|()| sink.finish().map(|_| ())).map(|()| bytes)
+        };
+        let whole = bytes_of(&|s| s.put(BlockRows::new(&pts, vals.clone(), 2))).unwrap();
+        let pieces = bytes_of(&|s| {
+            s.begin(&pts, 2)?;
+            s.rows(&vals[..2])?;
+            s.rows(&vals[2..])
+        })
+        .unwrap();
+        assert_eq!(whole, pieces);
+        // Missing, extra and partial rows are errors, not files that read back wrong.
+        assert!(
+            bytes_of(&|s| {
+                s.begin(&pts, 2)?;
+                s.rows(&vals[..4])
+            })
+            .is_err()
+        );
+        assert!(
+            bytes_of(&|s| {
+                s.begin(&pts, 2)?;
+                s.rows(&vals)?;
+                s.rows(&vals[..2])
+            })
+            .is_err()
+        );
+        assert!(
+            bytes_of(&|s| {
+                s.begin(&pts, 2)?;
+                s.rows(&vals[..3])
+            })
+            .is_err()
+        );
+        // An encode that fails writes nothing at the block's path, and the next one does.
+        let dir = tempfile::tempdir().unwrap();
+        let store = BlockStore::new(one_point_spill(dir.path()), dir.path().join("blocks"));
+        let err = store.ensure(
+            [0, 0, 0],
+            || 7,
+            |s| {
+                s.begin(&pts, 2)?;
+                Err(MeshError::Occupancy("no encoder".into()).into())
+            },
+        );
+        assert!(err.unwrap_err().to_string().contains("no encoder"));
+        assert_eq!(std::fs::read_dir(dir.path().join("blocks")).unwrap().count(), 0);
+        let store = BlockStore::new(one_point_spill(dir.path()), dir.path().join("blocks"));
+        let (v, found) = fill_from(&store, 0, &pts[1..2], 2, |s| s.put(BlockRows::new(&pts, vals.clone(), 2)));
+        assert_eq!((v, found), (vec![3.0, 4.0], vec![true]));
     }
 
     #[test]
@@ -659,7 +800,9 @@ mod tests {
         let pts = [[1.5, -2.0, 3.25], [1e6 + 0.1, 5e6, -7.0]];
         let r = BlockRows::new(&pts, vec![1.0, 2.0, 3.0, 4.0], 2);
         let mut bytes = Vec::new();
-        r.write_to(&mut bytes).unwrap();
+        let mut sink = BlockSink::new(&mut bytes, Path::new("rows"));
+        sink.put(r).unwrap();
+        assert_eq!(sink.finish().unwrap(), (2, 0, 1));
         // Bit-exact keys: a nearby position is a different point.
         let mut want = Wanted::default();
         for (k, p) in [pts[1], pts[0], [1.5, -2.0, 3.2500000001]].iter().enumerate() {

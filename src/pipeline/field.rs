@@ -174,6 +174,8 @@ pub struct Learned {
     /// the tile's own points as context).
     block_units: f64,
     block_halo_units: f64,
+    /// Context points over which a block is encoded in parts (0: never).
+    block_max_points: usize,
     /// Budget of the encoder's convolution buffers (0: unbounded).
     encoder_row_bytes: usize,
     store: std::sync::Mutex<Option<std::sync::Arc<super::blocks::BlockStore>>>,
@@ -197,6 +199,7 @@ impl Learned {
             batch,
             block_units: 0.0,
             block_halo_units: 0.0,
+            block_max_points: 0,
             encoder_row_bytes: 0,
             store: Default::default(),
             tile_stage: Default::default(),
@@ -209,6 +212,14 @@ impl Learned {
     pub fn with_blocks(mut self, edge: f64, halo: f64) -> Learned {
         self.block_units = edge.max(0.0);
         self.block_halo_units = halo.max(0.0);
+        self
+    }
+
+    /// Encodes a block whose context (core plus halo, thinned) holds more than `points` points
+    /// in parts ([`Learned::block_parts`]; 0: never). This bounds an encode's memory by the
+    /// setting rather than by the densest block of the scan; the field changes in those blocks.
+    pub fn with_block_cap(mut self, points: usize) -> Learned {
+        self.block_max_points = points;
         self
     }
 
@@ -246,10 +257,17 @@ impl Learned {
         (lo.map(|v| v - halo), lo.map(|v| v + edge + halo))
     }
 
-    /// Encodes block `b`: its core plus halo from the spill, thinned as tiles are, in keyed
-    /// passes; keeps the rows of the core's points.
-    fn encode_block(&self, plan: &Plan, spill: &super::spill::Spill, b: super::blocks::BlockId) -> Result<super::blocks::BlockRows, Error> {
-        use crate::model::engine::Engine;
+    /// Encodes block `b` into `sink`: its core plus halo from the spill, thinned as tiles are,
+    /// in keyed passes; writes the rows of the core's points. A block whose context holds
+    /// more than `block_max_points` points is encoded in parts ([`Learned::block_parts`]), so
+    /// that no encode grows with the densest block a scan happens to have.
+    fn encode_block(
+        &self,
+        plan: &Plan,
+        spill: &super::spill::Spill,
+        b: super::blocks::BlockId,
+        sink: &mut super::blocks::BlockSink<'_>,
+    ) -> Result<(), Error> {
         let (glo, ghi) = self.block_gather_box(plan, b);
         let g = spill.gather(glo, ghi).map_err(|e| crate::error::WriteError::Io { path: spill.path().to_path_buf(), source: e })?;
         let used = super::tile::thin(&g.positions, plan.thin_spacing);
@@ -258,35 +276,165 @@ impl Learned {
         drop(g);
         let own: Vec<usize> = (0..used.len()).filter(|&i| self.block_of(plan, used[i]) == b).collect();
         if own.is_empty() {
-            return Ok(super::blocks::BlockRows::new(&[], Vec::new(), self.net.latent));
+            return sink.begin(&[], self.net.latent);
         }
-        let centre = [0, 1, 2].map(|a| 0.5 * (glo[a] + ghi[a]));
-        let pts: Vec<[f32; 3]> = used.iter().map(|p| to_model(*p, centre, plan.model_unit)).collect();
-        let keys: Vec<u64> = used.iter().map(|p| point_key(*p)).collect();
-        let positions: Vec<[f64; 3]> = own.iter().map(|&i| used[i]).collect();
-        let context = used.len() as u64;
-        drop(used);
-        let seed = crate::model::knn::mix_seed(self.seed, tile_hash(b));
+        if self.block_max_points == 0 || used.len() <= self.block_max_points {
+            let positions: Vec<[f64; 3]> = own.iter().map(|&i| used[i]).collect();
+            sink.begin(&positions, self.net.latent)?;
+            drop(positions);
+            let centre = [0, 1, 2].map(|a| 0.5 * (glo[a] + ghi[a]));
+            let (pts, keys) = self.model_points(plan, &used, centre);
+            sink.context_points(used.len() as u64);
+            drop(used);
+            let rows = self.encode_points(pts, keys, &own, tile_hash(b), b, None);
+            return sink.rows(&rows);
+        }
+        let parts = self.block_parts(plan, b, &used);
+        sink.parts(parts.len() as u64);
+        // The positions first, part by part, then each part's rows as it is encoded.
+        let mut positions = Vec::with_capacity(own.len());
+        for part in &parts {
+            positions.extend(part.own.iter().map(|&i| used[i as usize]));
+        }
+        debug_assert_eq!(positions.len(), own.len());
+        sink.begin(&positions, self.net.latent)?;
+        drop((positions, own));
+        for part in &parts {
+            if part.own.is_empty() {
+                continue;
+            }
+            // The part's own points first (rows in that order), then the rest of its context.
+            let mine: rustc_hash::FxHashSet<u32> = part.own.iter().copied().collect();
+            let mut world: Vec<[f64; 3]> = part.own.iter().map(|&i| used[i as usize]).collect();
+            world.extend(part.context.iter().filter(|i| !mine.contains(i)).map(|&i| used[i as usize]));
+            drop(mine);
+            let own_idx: Vec<usize> = (0..part.own.len()).collect();
+            let (lo, hi) = part.gather_box;
+            let centre = [0, 1, 2].map(|a| 0.5 * (lo[a] + hi[a]));
+            let (pts, keys) = self.model_points(plan, &world, centre);
+            sink.context_points(world.len() as u64);
+            drop(world);
+            let salt = super::fnv64(format!("{b:?}/{}/{:?}", part.depth, part.cell).as_bytes());
+            let rows = self.encode_points(pts, keys, &own_idx, salt, b, Some((part.depth, part.cell)));
+            sink.rows(&rows)?;
+        }
+        Ok(())
+    }
+
+    /// Points in the model frame around `centre`, and their keys (which pass a point is in).
+    fn model_points(&self, plan: &Plan, points: &[[f64; 3]], centre: [f64; 3]) -> (Vec<[f32; 3]>, Vec<u64>) {
+        (points.iter().map(|p| to_model(*p, centre, plan.model_unit)).collect(), points.iter().map(|p| point_key(*p)).collect())
+    }
+
+    /// The rows of the points `own` of `pts` (model frame, `keys` from [`Learned::model_points`]),
+    /// encoded with all of `pts` as context, the passes seeded by `salt`.
+    fn encode_points(
+        &self,
+        pts: Vec<[f32; 3]>,
+        keys: Vec<u64>,
+        own: &[usize],
+        salt: u64,
+        b: super::blocks::BlockId,
+        part: Option<(u32, [i64; 3])>,
+    ) -> Vec<f32> {
+        use crate::model::engine::Engine;
+        let seed = crate::model::knn::mix_seed(self.seed, salt);
         let t = std::time::Instant::now();
         let rows =
-            Engine::keyed_rows(&self.model, &self.net, &pts, &own, &keys, self.classes(), self.tta_rounds, seed, self.encoder_row_bytes);
+            Engine::keyed_rows(&self.model, &self.net, &pts, own, &keys, self.classes(), self.tta_rounds, seed, self.encoder_row_bytes);
         // The encode is the tile stage's largest allocation and grows with the block's points:
         // its size and the high-water mark after it locate the stage's peak in a `-v` log.
         tracing::debug!(
             block = ?b,
+            part = ?part,
             own = own.len(),
-            context,
+            context = pts.len(),
             secs = t.elapsed().as_secs_f64(),
             peak_rss_mb = super::peak_rss_bytes() >> 20,
             "block encoded"
         );
-        Ok(super::blocks::BlockRows::new(&positions, rows, self.net.latent).with_context_points(context))
+        rows
+    }
+
+    /// The parts a block over `block_max_points` is encoded in: the cells of an octree over
+    /// its core (a cell over the cap is halved along each axis again, at most
+    /// [`MAX_BLOCK_DEPTH`] times), each with its own points and, as context, the points within
+    /// the block's halo width around it. The parts depend only on the block's points, so every
+    /// tile still gets the same rows for a point; they differ from the undivided block's rows
+    /// (smaller context) only in blocks over the cap.
+    fn block_parts(&self, plan: &Plan, b: super::blocks::BlockId, used: &[[f64; 3]]) -> Vec<BlockPart> {
+        let edge = self.block_units * plan.model_unit;
+        let halo = self.block_halo_units * plan.model_unit;
+        let o = plan.lattice.origin;
+        // The cell of `p` at `depth` (clamped into the block, so that every point of the block
+        // has exactly one cell at every depth whatever the rounding).
+        let cell_of = |p: [f64; 3], depth: u32| -> [i64; 3] {
+            let n = 1i64 << depth;
+            let e = edge / n as f64;
+            [0, 1, 2].map(|a| (((p[a] - o[a]) / e).floor() as i64).clamp(b[a] * n, b[a] * n + n - 1))
+        };
+        let owned: Vec<u32> = (0..used.len() as u32).filter(|&i| self.block_of(plan, used[i as usize]) == b).collect();
+        let mut parts = Vec::new();
+        // (depth, cell, own points, context points): depth-first in child order.
+        let mut stack: Vec<(u32, [i64; 3], Vec<u32>)> = vec![(0, b, owned)];
+        while let Some((depth, cell, own)) = stack.pop() {
+            let e = edge / (1i64 << depth) as f64;
+            let lo = [0, 1, 2].map(|a| o[a] + cell[a] as f64 * e - halo);
+            let hi = [0, 1, 2].map(|a| o[a] + (cell[a] + 1) as f64 * e + halo);
+            let context: Vec<u32> = (0..used.len() as u32)
+                .filter(|&i| {
+                    let p = used[i as usize];
+                    (0..3).all(|a| p[a] >= lo[a] && p[a] < hi[a])
+                })
+                .collect();
+            if context.len() > self.block_max_points && depth < MAX_BLOCK_DEPTH {
+                drop(context);
+                let mut children: Vec<([i64; 3], Vec<u32>)> =
+                    (0..8).map(|k: i64| ([0, 1, 2].map(|a| 2 * cell[a] + ((k >> a) & 1)), Vec::new())).collect();
+                for &i in &own {
+                    let c = cell_of(used[i as usize], depth + 1);
+                    let k = (0..3).map(|a| ((c[a] - 2 * cell[a]) as usize) << a).sum::<usize>();
+                    children[k].1.push(i);
+                }
+                // Popped in child order.
+                for (c, own) in children.into_iter().rev() {
+                    stack.push((depth + 1, c, own));
+                }
+                continue;
+            }
+            if context.len() > self.block_max_points {
+                tracing::warn!(
+                    block = ?b,
+                    cell = ?cell,
+                    context = context.len(),
+                    cap = self.block_max_points,
+                    "an encoder block part is over model.block_max_points at the finest division; encoded as it is"
+                );
+            }
+            parts.push(BlockPart { depth, cell, own, context, gather_box: (lo, hi) });
+        }
+        parts
     }
 
     /// The network's largest neighbourhood (points).
     pub fn max_neighbours(&self) -> usize {
         self.net.k_decoder.max(self.net.k_patch)
     }
+}
+
+/// Times a block over `model.block_max_points` may be halved along each axis (cells of an
+/// eighth of its edge): past that the halo is most of a part's context.
+pub const MAX_BLOCK_DEPTH: u32 = 3;
+
+/// One part of a divided encoder block ([`Learned::block_parts`]).
+#[cfg(feature = "model")]
+struct BlockPart {
+    depth: u32,
+    cell: [i64; 3],
+    /// Indices of the part's own points and of its context (own included).
+    own: Vec<u32>,
+    context: Vec<u32>,
+    gather_box: ([f64; 3], [f64; 3]),
 }
 
 #[cfg(feature = "model")]
@@ -357,7 +505,7 @@ impl TileField for Learned {
                 store.spill.content_key(glo, ghi)
             };
             for &b in &order {
-                store.ensure(b, || content(b), || self.encode_block(plan, &store.spill, b))?;
+                store.ensure(b, || content(b), |sink| self.encode_block(plan, &store.spill, b, sink))?;
             }
             // From here to the tile's end no encode runs beside it (in the tile stage): its
             // rows, evaluations and results and another block's encode buffers were the
@@ -376,7 +524,7 @@ impl TileField for Learned {
                     }
                 }
                 let mut fill = super::blocks::Fill { values: &mut rows, found: &mut found, width };
-                store.fill(b, || content(b), || self.encode_block(plan, &store.spill, b), &want, &mut fill)?;
+                store.fill(b, || content(b), |sink| self.encode_block(plan, &store.spill, b, sink), &want, &mut fill)?;
             }
             let mut pts = Vec::with_capacity(points.len());
             for (i, p) in points.iter().enumerate() {
@@ -413,8 +561,11 @@ impl TileField for Learned {
     }
 
     fn describe(&self) -> String {
-        let blocks =
-            if self.block_units > 0.0 { format!(", blocks={}+{}", self.block_units, self.block_halo_units) } else { String::new() };
+        let blocks = match (self.block_units > 0.0, self.block_max_points) {
+            (false, _) => String::new(),
+            (true, 0) => format!(", blocks={}+{}", self.block_units, self.block_halo_units),
+            (true, cap) => format!(", blocks={}+{} (parts over {cap})", self.block_units, self.block_halo_units),
+        };
         format!("ppsurf(weights={}, tta={}, seed={}{blocks})", self.weights_hash, self.tta_rounds, self.seed)
     }
 
