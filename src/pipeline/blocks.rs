@@ -132,7 +132,7 @@ impl<'a> BlockSink<'a> {
     /// The next rows (whole rows, in the order of the positions).
     pub fn rows(&mut self, rows: &[f32]) -> Result<(), Error> {
         let w = self.width.max(1) as usize;
-        if !self.begun || rows.len() % w != 0 || self.rows_written + (rows.len() / w) as u64 > self.n {
+        if !self.begun || !rows.len().is_multiple_of(w) || self.rows_written + (rows.len() / w) as u64 > self.n {
             return Err(MeshError::Occupancy(format!(
                 "encoder block rows out of order: {} values after {} of {} rows of {}",
                 rows.len(),
