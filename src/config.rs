@@ -183,7 +183,7 @@ pub struct ModelConfig {
     pub block_halo_units: f64,
     /// A block whose context (core plus halo, after thinning) holds more points than this is
     /// encoded in parts (octree cells of its core, each with the same halo); 0 = never. An
-    /// encode's memory grows with its context (~0.3 kB per own point plus ~0.14 kB per context
+    /// encode's memory grows with its context (~0.27 kB per own point plus ~0.16 kB per context
     /// point, measured), so this bounds it; the field changes only in blocks over it.
     pub block_max_points: u64,
     /// Replace the network by an analytic stand-in (testing): "" = the network, "balls" = the
