@@ -24,8 +24,9 @@ use crate::error::{Error, MeshError, WriteError};
 /// A block of the encoder grid.
 pub type BlockId = [i64; 3];
 
-/// The encoded points of one block's core, in memory (small blocks and tests; the encoder
-/// streams a block's rows into a [`BlockSink`] instead).
+/// The encoded points of one block's core, in memory (the tests' blocks; the encoder streams a
+/// block's rows into a [`BlockSink`] instead).
+#[cfg(test)]
 #[derive(Debug, Default)]
 pub struct BlockRows {
     positions: Vec<[f64; 3]>,
@@ -36,6 +37,7 @@ pub struct BlockRows {
     context_points: u64,
 }
 
+#[cfg(test)]
 impl BlockRows {
     /// Rows of `positions` (`[n × width]` row-major).
     pub fn new(positions: &[[f64; 3]], rows: Vec<f32>, width: usize) -> BlockRows {
@@ -161,6 +163,7 @@ impl<'a> BlockSink<'a> {
     }
 
     /// Writes a block held in memory.
+    #[cfg(test)]
     pub fn put(&mut self, r: BlockRows) -> Result<(), Error> {
         self.begin(&r.positions, r.width)?;
         self.rows(&r.rows)?;

@@ -289,16 +289,17 @@ impl Learned {
             let rows = self.encode_points(pts, keys, &own, tile_hash(b), b, None);
             return sink.rows(&rows);
         }
-        let parts = self.block_parts(plan, b, &used);
+        let n_own = own.len();
+        let parts = self.block_parts(plan, b, &used, own.into_iter().map(|i| i as u32).collect());
         sink.parts(parts.len() as u64);
         // The positions first, part by part, then each part's rows as it is encoded.
-        let mut positions = Vec::with_capacity(own.len());
+        let mut positions = Vec::with_capacity(n_own);
         for part in &parts {
             positions.extend(part.own.iter().map(|&i| used[i as usize]));
         }
-        debug_assert_eq!(positions.len(), own.len());
+        debug_assert_eq!(positions.len(), n_own);
         sink.begin(&positions, self.net.latent)?;
-        drop((positions, own));
+        drop(positions);
         for part in &parts {
             if part.own.is_empty() {
                 continue;
@@ -362,7 +363,8 @@ impl Learned {
     /// the block's halo width around it. The parts depend only on the block's points, so every
     /// tile still gets the same rows for a point; they differ from the undivided block's rows
     /// (smaller context) only in blocks over the cap.
-    fn block_parts(&self, plan: &Plan, b: super::blocks::BlockId, used: &[[f64; 3]]) -> Vec<BlockPart> {
+    /// `owned`: the indices in `used` of the block's own points.
+    fn block_parts(&self, plan: &Plan, b: super::blocks::BlockId, used: &[[f64; 3]], owned: Vec<u32>) -> Vec<BlockPart> {
         let edge = self.block_units * plan.model_unit;
         let halo = self.block_halo_units * plan.model_unit;
         let o = plan.lattice.origin;
@@ -373,7 +375,6 @@ impl Learned {
             let e = edge / n as f64;
             [0, 1, 2].map(|a| (((p[a] - o[a]) / e).floor() as i64).clamp(b[a] * n, b[a] * n + n - 1))
         };
-        let owned: Vec<u32> = (0..used.len() as u32).filter(|&i| self.block_of(plan, used[i as usize]) == b).collect();
         let mut parts = Vec::new();
         // (depth, cell, own points, context points): depth-first in child order.
         let mut stack: Vec<(u32, [i64; 3], Vec<u32>)> = vec![(0, b, owned)];
