@@ -239,10 +239,11 @@ fn stitch_cmd(cli: &Cli, args: &crate::cli::StitchArgs) -> Result<ExitCode> {
 #[cfg(feature = "model")]
 fn learned_field(cfg: &Config) -> Result<(Box<dyn crate::pipeline::field::TileField>, usize)> {
     let w = crate::recon::weights_path(cfg)?;
-    let f = crate::pipeline::field::Learned::load(&w, cfg.model.tta_rounds as usize, cfg.model.seed, cfg.mesh.batch_queries as usize)?
-        .with_blocks(cfg.model.block_units, cfg.model.block_halo_units)
-        .with_block_cap(cfg.model.block_max_points as usize)
-        .with_encoder_budget(crate::pipeline::encoder_row_bytes(cfg));
+    let f =
+        crate::pipeline::field::Learned::load(&w, cfg.model.tta_rounds_tiled() as usize, cfg.model.seed, cfg.mesh.batch_queries as usize)?
+            .with_blocks(cfg.model.block_units, cfg.model.block_halo_units)
+            .with_block_cap(cfg.model.block_max_points as usize)
+            .with_encoder_budget(crate::pipeline::encoder_row_bytes(cfg));
     let k = f.max_neighbours();
     Ok((Box::new(f), k))
 }

@@ -51,8 +51,11 @@ pub struct TilingConfig {
     /// (the stored value of every lattice point is its owner's; 0 = owners only, the stitch
     /// repairs what growth could not reach).
     pub margin_voxels: u32,
-    /// Growth starts from the cells holding points dilated by this many cells (makes growth
-    /// local to each tile; 0 = the cells holding points only).
+    /// Growth starts from the cells holding points dilated by this many cells (0 = the cells
+    /// holding points only, as `recon` does). Growth follows the surface from any seed cell it
+    /// crosses, so dilation only adds seeds, most of them cells the surface does not cross:
+    /// on the 1M block 1 cell cost a third more lattice evaluations for the same mesh less a
+    /// few small floaters, and no fewer stitch repairs (BENCHMARKS.md, session 23).
     pub seed_dilation_cells: u32,
 }
 
@@ -66,7 +69,7 @@ impl Default for TilingConfig {
             max_distance_voxels: 6.0,
             halo_fraction: 0.1,
             margin_voxels: 2,
-            seed_dilation_cells: 1,
+            seed_dilation_cells: 0,
         }
     }
 }
@@ -77,7 +80,10 @@ impl Default for TilingConfig {
 pub struct MeshConfig {
     /// Lattice cells along the largest side of an object (`recon`).
     pub resolution: u32,
-    /// Regula-falsi refinement evaluations per vertex (0 = linear interpolation only).
+    /// Regula-falsi refinement evaluations per vertex (0 = linear interpolation only). The
+    /// default is 0: on the learned field, refinement left Chamfer distance unchanged and made
+    /// the normal error worse (the vertices follow the field's noise) on every test set, at
+    /// about a third of all evaluations (BENCHMARKS.md, session 23).
     pub refine_iterations: u32,
     /// Connected components with fewer faces than this are removed.
     pub min_component_faces: u32,
@@ -89,7 +95,7 @@ pub struct MeshConfig {
 
 impl Default for MeshConfig {
     fn default() -> Self {
-        MeshConfig { resolution: 256, refine_iterations: 2, min_component_faces: 7, allow_open: false, batch_queries: 16384 }
+        MeshConfig { resolution: 256, refine_iterations: 0, min_component_faces: 7, allow_open: false, batch_queries: 16384 }
     }
 }
 
@@ -171,7 +177,8 @@ impl Default for OutputConfig {
 pub struct ModelConfig {
     /// Weights file; empty = the shipped `models/default.ppsw`.
     pub weights: String,
-    /// Test-time augmentation: every point is encoded in at least this many random subsamples.
+    /// Test-time augmentation: every point is encoded in at least this many random subsamples;
+    /// 0 (the default) = [`TTA_ROUNDS_RECON`] for `recon`, [`TTA_ROUNDS_TILED`] for tiled runs.
     pub tta_rounds: u32,
     /// Seed of the subsampling.
     pub seed: u64,
@@ -195,13 +202,37 @@ impl Default for ModelConfig {
     fn default() -> Self {
         ModelConfig {
             weights: String::new(),
-            tta_rounds: 10,
+            tta_rounds: 0,
             seed: 42,
             block_units: 4.0,
             block_halo_units: 1.0,
             block_max_points: 1_000_000,
             stand_in: String::new(),
         }
+    }
+}
+
+/// TTA rounds of `recon` when `model.tta_rounds` is 0: the reference's 10. On one object the
+/// encoder is a small part of the time (4 rounds saved 13 %), so the reference setting stays.
+pub const TTA_ROUNDS_RECON: u32 = 10;
+
+/// TTA rounds of tiled runs when `model.tta_rounds` is 0. A tile's encoder sees every point of
+/// its blocks and their halo at the operating density, and at 10 rounds the encodes took two
+/// thirds of the 1M block's wall time. With 4, Chamfer distance, IoU, F1 and normal error of
+/// `recon` on 20 test scans moved by at most 2 % and the input-to-mesh distance of the 1M block
+/// by 1 %; the meshes carry more small handles (1M block: genus 499 and 525 with two seeds at 10
+/// rounds, 626 and 637 at 4). BENCHMARKS.md, session 23.
+pub const TTA_ROUNDS_TILED: u32 = 4;
+
+impl ModelConfig {
+    /// TTA rounds of `recon`.
+    pub fn tta_rounds_recon(&self) -> u32 {
+        if self.tta_rounds == 0 { TTA_ROUNDS_RECON } else { self.tta_rounds }
+    }
+
+    /// TTA rounds of tiled runs (`run`, `tile`, `stitch`).
+    pub fn tta_rounds_tiled(&self) -> u32 {
+        if self.tta_rounds == 0 { TTA_ROUNDS_TILED } else { self.tta_rounds }
     }
 }
 

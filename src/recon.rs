@@ -79,7 +79,7 @@ pub fn run(input: &Path, output: &Path, cfg: &Config) -> Result<ExitCode> {
     let wpath = weights_path(cfg)?;
     let (model, header) = weights::load(&wpath, None, &burn::tensor::Device::flex())?;
     tracing::info!(points = model_pts.len(), dropped = stats.dropped_class + stats.dropped_withheld + stats.dropped_nonfinite, weights = %wpath.display(), profile = %header.profile, "encoding");
-    let mut engine = Engine::new(&model, &header.net, model_pts.clone(), cfg.model.tta_rounds as usize, cfg.model.seed);
+    let mut engine = Engine::new(&model, &header.net, model_pts.clone(), cfg.model.tta_rounds_recon() as usize, cfg.model.seed);
     let t_enc = t0.elapsed().as_secs_f64();
     let res = cfg.mesh.resolution as i64;
     let h = 1.0 / res as f64;

@@ -485,21 +485,44 @@ fn dense_view<const R: usize, const FMA: bool>(d: View, x: &[f32], rows: usize, 
     }
 }
 
-/// Narrow outputs (attention scores, logits): dot products.
+/// Narrow outputs (attention scores, logits): dot products, [`NARROW_ROWS`] rows at a time so
+/// that their chains of multiply-adds overlap (one chain at a time waited on each add's
+/// latency: 6 % of the query kernel, `perf annotate`, session 23). Each output still adds its
+/// `k` products in order onto its bias: the same bits.
 #[inline(always)]
 fn dense_narrow<const FMA: bool>(d: View, x: &[f32], rows: usize, relu: bool, y: &mut [f32]) {
     let (k, n) = (d.k, d.n);
-    for r in 0..rows {
+    let act = |v: f32| if relu { v.max(0.0) } else { v };
+    let full = rows / NARROW_ROWS * NARROW_ROWS;
+    for r0 in (0..full).step_by(NARROW_ROWS) {
+        let xs: [&[f32]; NARROW_ROWS] = std::array::from_fn(|i| &x[(r0 + i) * k..(r0 + i + 1) * k]);
+        for c in 0..n {
+            let mut acc = [d.b[c]; NARROW_ROWS];
+            for kk in 0..k {
+                let wv = d.w[kk * n + c];
+                for i in 0..NARROW_ROWS {
+                    acc[i] = madd::<FMA>(xs[i][kk], wv, acc[i]);
+                }
+            }
+            for i in 0..NARROW_ROWS {
+                y[(r0 + i) * n + c] = act(acc[i]);
+            }
+        }
+    }
+    for r in full..rows {
         let xr = &x[r * k..(r + 1) * k];
         for c in 0..n {
             let mut acc = d.b[c];
             for (kk, &xv) in xr.iter().enumerate() {
                 acc = madd::<FMA>(xv, d.w[kk * n + c], acc);
             }
-            y[r * n + c] = if relu { acc.max(0.0) } else { acc };
+            y[r * n + c] = act(acc);
         }
     }
 }
+
+/// Rows per block of [`dense_narrow`].
+const NARROW_ROWS: usize = 8;
 
 /// Column blocks of `W` outputs, `R` rows sharing each loaded weight row. Each output adds its
 /// `k` products in order onto the bias, as [`dense_narrow`] does, so both give the same bits.
@@ -715,11 +738,15 @@ fn block<const R: usize, const FMA: bool>(job: &Job, s: &mut Scratch, out: &mut 
         let t = &s.pq2[q * w * w..(q + 1) * w * w];
         let m = sized(&mut s.m, w * w);
         m.fill(0.0);
-        for r in 0..w {
-            for j in 0..w {
-                let a = t[r * w + j];
-                for c in 0..w {
-                    m[r * w + c] = madd::<FMA>(a, net.conv1.w[j * w + c], m[r * w + c]);
+        // Rows of `m` against rows of `W₁` as slices of one length, so that the inner loop has
+        // no bounds checks and runs as one vector multiply-add per row (it was a scalar loop
+        // reloading `W₁`: 12 % of the query kernel, `perf annotate`, session 23). Each entry
+        // still adds its `w` products in `j` order from zero: the same bits.
+        let w1 = &net.conv1.w[..w * w];
+        for (mrow, trow) in m.chunks_exact_mut(w).zip(t.chunks_exact(w)) {
+            for (&a, wrow) in trow.iter().zip(w1.chunks_exact(w)) {
+                for (mv, &wv) in mrow.iter_mut().zip(wrow) {
+                    *mv = madd::<FMA>(a, wv, *mv);
                 }
             }
         }
@@ -771,6 +798,48 @@ mod tests {
     fn values(n: usize, seed: u64) -> Vec<f32> {
         let mut r = super::super::knn::Rng(seed);
         (0..n).map(|_| (r.f64() * 2.0 - 1.0) as f32 * 1.37).collect()
+    }
+
+    /// `y = act(x·W + b)` one output at a time, each adding its products in order.
+    fn dots<const FMA: bool>(d: &Dense, x: &[f32], rows: usize, relu: bool) -> Vec<f32> {
+        let (k, n) = (d.k, d.n);
+        let mut y = vec![0f32; rows * n];
+        for r in 0..rows {
+            for c in 0..n {
+                let mut acc = d.b[c];
+                for kk in 0..k {
+                    acc = madd::<FMA>(x[r * k + kk], d.w[kk * n + c], acc);
+                }
+                y[r * n + c] = if relu { acc.max(0.0) } else { acc };
+            }
+        }
+        y
+    }
+
+    #[test]
+    fn narrow_rows_in_blocks_give_the_dot_products_bits() {
+        // Rows below, at and past a multiple of NARROW_ROWS (the tail runs one row at a time).
+        for n in [1usize, 2, 3, 12] {
+            for k in [1usize, 17, 64] {
+                let d = Dense::new(k, n, values(k * n, 5 + n as u64), values(n, 6 + k as u64));
+                for rows in [1usize, 7, 8, 9, 17, 64] {
+                    let x = values(rows * k, 7 + rows as u64);
+                    for relu in [false, true] {
+                        for fma in [false, true] {
+                            let want = if fma { dots::<true>(&d, &x, rows, relu) } else { dots::<false>(&d, &x, rows, relu) };
+                            let mut got = vec![0f32; rows * n];
+                            if fma {
+                                dense_narrow::<true>(d.view(), &x, rows, relu, &mut got);
+                            } else {
+                                dense_narrow::<false>(d.view(), &x, rows, relu, &mut got);
+                            }
+                            let same = want.iter().zip(&got).all(|(a, b)| a.to_bits() == b.to_bits());
+                            assert!(same, "n {n}, k {k}, rows {rows}, relu {relu}, fma {fma}: narrow blocks differ");
+                        }
+                    }
+                }
+            }
+        }
     }
 
     #[test]

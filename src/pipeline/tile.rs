@@ -152,9 +152,9 @@ pub fn run_gathered(
     let reach = (core.0.map(|v| v - m), core.1.map(|v| v + m));
     let mut g = GrownField::new(lattice, None);
     // Seeds: the cells holding points, dilated by `seed_dilation_cells` (the same rule in
-    // every tile and in an untiled run). Dilation makes growth local: a surface passing near
-    // points is found from this tile's own seeds instead of only by growing in from a
-    // neighbour, which would take repair waves at the stitch.
+    // every tile and in an untiled run). Dilation finds a surface that passes near points but
+    // through none of their cells from this tile's own seeds; by default (0) growth reaches it
+    // from a crossed cell, or from a neighbour through a repair wave at the stitch.
     let d = plan.seed_dilation_cells;
     let mut wave = Vec::new();
     for c in point_cells {
