@@ -323,7 +323,9 @@ fn a_changed_input_or_config_invalidates_exactly_the_tiles_it_affects() {
     let s = summary(&work);
     let rerun = tiles - s["tiles_reused"].as_u64().unwrap();
     assert_eq!(s["tiles"].as_u64().unwrap(), tiles);
-    assert!(expect >= 1 && expect < tiles / 2, "{expect} of {tiles}");
+    // Some tiles read the cell and some do not (on this small scene about half do: a tile's
+    // gather box is its edge plus a halo on each side).
+    assert!(expect >= 1 && expect < tiles, "{expect} of {tiles}");
     assert_eq!(rerun, expect, "exactly the tiles that read the changed cell rerun");
     // The result equals a fresh run on the changed input.
     let fresh = dir.path().join("fresh.ply");
