@@ -220,7 +220,7 @@ pub const TTA_ROUNDS_RECON: u32 = 10;
 /// its blocks and their halo at the operating density, and at 10 rounds the encodes took two
 /// thirds of the 1M block's wall time. With 4, Chamfer distance, IoU, F1 and normal error of
 /// `recon` on 20 test scans moved by at most 2 % and the input-to-mesh distance of the 1M block
-/// by 1 %; the meshes carry more small handles (1M block: genus 499 and 525 with two seeds at 10
+/// by under 2 %; the meshes carry more small handles (1M block: genus 499 and 525 with two seeds at 10
 /// rounds, 626 and 637 at 4). BENCHMARKS.md, session 23.
 pub const TTA_ROUNDS_TILED: u32 = 4;
 
