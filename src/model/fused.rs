@@ -491,32 +491,30 @@ fn dense_view<const R: usize, const FMA: bool>(d: View, x: &[f32], rows: usize, 
 /// `k` products in order onto its bias: the same bits.
 #[inline(always)]
 fn dense_narrow<const FMA: bool>(d: View, x: &[f32], rows: usize, relu: bool, y: &mut [f32]) {
-    let (k, n) = (d.k, d.n);
-    let act = |v: f32| if relu { v.max(0.0) } else { v };
     let full = rows / NARROW_ROWS * NARROW_ROWS;
     for r0 in (0..full).step_by(NARROW_ROWS) {
-        let xs: [&[f32]; NARROW_ROWS] = std::array::from_fn(|i| &x[(r0 + i) * k..(r0 + i + 1) * k]);
-        for c in 0..n {
-            let mut acc = [d.b[c]; NARROW_ROWS];
-            for kk in 0..k {
-                let wv = d.w[kk * n + c];
-                for i in 0..NARROW_ROWS {
-                    acc[i] = madd::<FMA>(xs[i][kk], wv, acc[i]);
-                }
-            }
-            for i in 0..NARROW_ROWS {
-                y[(r0 + i) * n + c] = act(acc[i]);
+        narrow_rows::<NARROW_ROWS, FMA>(d, x, r0, relu, y);
+    }
+    for r0 in full..rows {
+        narrow_rows::<1, FMA>(d, x, r0, relu, y);
+    }
+}
+
+/// Rows `r0..r0 + R` of [`dense_narrow`].
+#[inline(always)]
+fn narrow_rows<const R: usize, const FMA: bool>(d: View, x: &[f32], r0: usize, relu: bool, y: &mut [f32]) {
+    let (k, n) = (d.k, d.n);
+    let xs: [&[f32]; R] = std::array::from_fn(|i| &x[(r0 + i) * k..(r0 + i + 1) * k]);
+    for c in 0..n {
+        let mut acc = [d.b[c]; R];
+        for kk in 0..k {
+            let wv = d.w[kk * n + c];
+            for i in 0..R {
+                acc[i] = madd::<FMA>(xs[i][kk], wv, acc[i]);
             }
         }
-    }
-    for r in full..rows {
-        let xr = &x[r * k..(r + 1) * k];
-        for c in 0..n {
-            let mut acc = d.b[c];
-            for (kk, &xv) in xr.iter().enumerate() {
-                acc = madd::<FMA>(xv, d.w[kk * n + c], acc);
-            }
-            y[r * n + c] = act(acc);
+        for i in 0..R {
+            y[(r0 + i) * n + c] = if relu { acc[i].max(0.0) } else { acc[i] };
         }
     }
 }
