@@ -221,6 +221,45 @@ fn a_bounded_encoder_budget_gives_the_same_rows() {
 }
 
 #[test]
+fn spilled_round_sums_give_the_in_memory_rows() {
+    // A budget far under `keep × L × 4` bytes sends each round's latents to a file of the
+    // spill folder (one per round while the rows are handed out, none after); the rows must be
+    // the in-memory sums' bits, with one pass a round and with several.
+    let (cfg, net, pts, keys) = keyed_setup(1500, 33);
+    let keep: Vec<usize> = (0..pts.len()).filter(|i| i % 5 != 2).collect();
+    let dir = tempfile::tempdir().unwrap();
+    let files = || std::fs::read_dir(dir.path()).unwrap().count();
+    for (classes, rounds) in [(1, 3), (3, 2)] {
+        let budget = 4096;
+        let want = Engine::keyed_rows(&net, &cfg, &pts, &keep, &keys, classes, rounds, 7, budget);
+        let (mut got, mut seen) = (Vec::new(), Vec::new());
+        Engine::keyed_rows_each(&net, &cfg, &pts, &keep, &keys, classes, rounds, 7, budget, Some(dir.path()), &mut |v| {
+            got.extend_from_slice(v);
+            seen.push(files());
+            Ok(())
+        })
+        .unwrap();
+        assert_eq!(seen, vec![rounds], "one slab, read from one file per round");
+        assert_eq!(files(), 0, "the round files are removed");
+        assert!(got == want, "{classes} classes, {rounds} rounds: spilled sums changed the rows");
+    }
+    // An unbounded budget, or a `keep` out of order, sums in memory: no file.
+    let mut shuffled = keep.clone();
+    shuffled.swap(3, 40);
+    for (k, budget) in [(&keep, 0), (&shuffled, 4096)] {
+        let want = Engine::keyed_rows(&net, &cfg, &pts, k, &keys, 2, 2, 8, budget);
+        let mut got = Vec::new();
+        Engine::keyed_rows_each(&net, &cfg, &pts, k, &keys, 2, 2, 8, budget, Some(dir.path()), &mut |v| {
+            assert_eq!(files(), 0, "summed in memory");
+            got.extend_from_slice(v);
+            Ok(())
+        })
+        .unwrap();
+        assert!(got == want);
+    }
+}
+
+#[test]
 fn stored_rows_are_the_latents_projected_by_the_decoders_first_layer() {
     use ppsurf_stream::model::batch::prepare_encoder;
     use ppsurf_stream::model::fused_encoder::FusedEncoder;

@@ -5,6 +5,8 @@
 //! `W_z·z_j + b` is stored per point once; the averaged attention weights sum to one, so
 //! `fc_value` is applied once per query to the weighted sum (inside `Decoder::forward_from_first`).
 
+use std::path::{Path, PathBuf};
+
 use burn::module::Module;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
@@ -80,6 +82,30 @@ impl Engine {
         row_bytes: usize,
     ) -> Vec<f32> {
         encode_rows(&model.valid(), cfg, points, Some(keep), Passes::Keyed { keys, classes: classes.max(1) }, rounds, seed, row_bytes)
+    }
+
+    /// [`Engine::keyed_rows`] handed to `out` in order, a slab of whole rows at a time. When
+    /// the kept rows' sums would exceed `row_bytes` (and `spill_dir` is given, `keep` is
+    /// ascending and `row_bytes` > 0), each round's latents go to a file in `spill_dir`
+    /// instead of one `keep × L` sum in memory, and the rounds are summed slab by slab at the
+    /// end; the rows are the same bits either way. An error of `out` stops the encode and is
+    /// returned.
+    #[allow(clippy::too_many_arguments)]
+    pub fn keyed_rows_each(
+        model: &PpsurfNet,
+        cfg: &NetConfig,
+        points: &[[f32; 3]],
+        keep: &[usize],
+        keys: &[u64],
+        classes: usize,
+        rounds: usize,
+        seed: u64,
+        row_bytes: usize,
+        spill_dir: Option<&Path>,
+        out: &mut dyn FnMut(&[f32]) -> std::io::Result<()>,
+    ) -> std::io::Result<()> {
+        let passes = Passes::Keyed { keys, classes: classes.max(1) };
+        encode_rows_into(&model.valid(), cfg, points, Some(keep), passes, rounds, seed, row_bytes, spill_dir, out)
     }
 
     fn encode(model: &PpsurfNet, cfg: &NetConfig, points: Vec<[f32; 3]>, passes: Passes<'_>, rounds: usize, seed: u64) -> Engine {
@@ -192,6 +218,35 @@ fn encode_rows(
     seed: u64,
     row_bytes: usize,
 ) -> Vec<f32> {
+    let mut rows = Vec::new();
+    let mut out = |v: &[f32]| {
+        rows.extend_from_slice(v);
+        Ok(())
+    };
+    // Without a spill directory nothing touches a file and `out` cannot fail.
+    encode_rows_into(model, cfg, points, keep, passes, rounds, seed, row_bytes, None, &mut out).expect("in-memory encode");
+    rows
+}
+
+/// Rows of kept points per slab of the spilled sums: whole 64-row chunks (the projection's
+/// chunks, so the rows are the same bits as in memory), 4 MiB at 64 latents.
+const SUM_SLAB: usize = 64 * 256;
+
+/// [`encode_rows`] handed to `out` in order; spills the kept rows' per-round latents to
+/// `spill_dir` when their sums would exceed `row_bytes` (see [`Engine::keyed_rows_each`]).
+#[allow(clippy::too_many_arguments)]
+fn encode_rows_into(
+    model: &PpsurfNet,
+    cfg: &NetConfig,
+    points: &[[f32; 3]],
+    keep: Option<&[usize]>,
+    passes: Passes<'_>,
+    rounds: usize,
+    seed: u64,
+    row_bytes: usize,
+    spill_dir: Option<&Path>,
+    out: &mut dyn FnMut(&[f32]) -> std::io::Result<()>,
+) -> std::io::Result<()> {
     use rayon::prelude::*;
     let n = points.len();
     let l = cfg.latent;
@@ -207,14 +262,29 @@ fn encode_rows(
         }
     };
     let rows_out = keep.map_or(n, <[usize]>::len);
-    let mut sum = super::fused::zeros(rows_out * l);
+    // The sums of a block's core (288k points: 74 MB at 64 latents, heaptrack) were the tile
+    // stage's largest buffer on the 50M block; keyed passes deliver each round's rows in
+    // ascending point order per class, so a round's rows can go to a file and be read back
+    // in `keep`'s order with one sequential reader per class.
+    let spill = match (spill_dir, keep, passes) {
+        (Some(dir), Some(k), Passes::Keyed { classes, .. })
+            if row_bytes > 0 && rows_out * l * 4 > row_bytes && k.windows(2).all(|w| w[0] < w[1]) =>
+        {
+            Some(RoundFiles::new(dir, classes))
+        }
+        _ => None,
+    };
+    let mut sums = match spill {
+        Some(files) => Sums::Spill(files),
+        None => Sums::Memory(super::fused::zeros(rows_out * l)),
+    };
     // Passes per point (every point: the random passes draw from the least-encoded ones).
     let mut count = vec![0u32; n];
     let mut rng = Rng(seed);
     // The fused CPU encoder (tests/fused.rs compares it with burn's).
     let encoder = FusedEncoder::new(model, cfg);
     let mut ws = super::fused_encoder::Workspace::with_budget(row_bytes);
-    let mut run = |pool: &[u32], rng: &mut Rng, count: &mut [u32]| {
+    let mut run = |pool: &[u32], rng: &mut Rng, count: &mut [u32], sums: &mut Sums| {
         // Encoder levels keep the subsample's order at level 0, so row k is pool[k].
         let sub: Vec<[f32; 3]> = pool.iter().map(|&i| points[i as usize]).collect();
         let prep = prepare_encoder(sub, cfg, rng);
@@ -235,10 +305,7 @@ fn encode_rows(
                 if !first[k] || r == u32::MAX {
                     continue;
                 }
-                let r = r as usize;
-                for c in 0..l {
-                    sum[r * l + c] += vk[c];
-                }
+                sums.add(r as usize, vk);
             }
         });
     };
@@ -254,15 +321,17 @@ fn encode_rows(
                 while pool.len() < cfg.subsample {
                     pool.push(rng.below(n) as u32);
                 }
-                run(&pool, &mut rng, &mut count);
+                run(&pool, &mut rng, &mut count, &mut sums);
             },
             Passes::Keyed { keys, classes } => {
                 let salt = super::knn::mix_seed(seed, u64::from(r));
                 let mut by_class: Vec<Vec<u32>> = vec![Vec::new(); classes];
                 for (i, &k) in keys.iter().enumerate().take(n) {
-                    by_class[(super::knn::mix_seed(salt, k) % classes as u64) as usize].push(i as u32);
+                    by_class[key_class(salt, k, classes)].push(i as u32);
                 }
-                for mut pool in by_class {
+                sums.begin_round()?;
+                for (c, mut pool) in by_class.into_iter().enumerate() {
+                    sums.begin_pass(c);
                     if pool.is_empty() {
                         continue;
                     }
@@ -272,11 +341,13 @@ fn encode_rows(
                     while pool.len() < min {
                         pool.push(pool[pad.below(m)]);
                     }
-                    run(&pool, &mut rng, &mut count);
+                    run(&pool, &mut rng, &mut count, &mut sums);
                 }
+                sums.end_round()?;
             }
         }
     }
+    drop(ws);
     let fc1 = &model.decoder.fc1;
     let w: Vec<f32> = fc1.weight.val().slice([0..l, 0..l]).into_data().convert::<f32>().try_to_vec::<f32>().unwrap_or_default(); // [L, L] of [L + 3, L]
     let b =
@@ -286,16 +357,192 @@ fn encode_rows(
         None => count,
         Some(k) => k.iter().map(|&i| count[i]).collect(),
     };
-    sum.par_chunks_mut(64 * l).zip(kept_count.par_chunks(64)).for_each_init(Vec::new, |z, (rows, counts)| {
-        z.clear();
-        z.extend_from_slice(rows);
-        for (zi, &c) in z.chunks_exact_mut(l).zip(counts) {
-            let c = c.max(1) as f32;
-            for v in zi {
-                *v /= c;
+    // Mean over the passes, then `W_z·z + b`, 64 rows at a time.
+    let project = |sum: &mut [f32], counts: &[u32]| {
+        sum.par_chunks_mut(64 * l).zip(counts.par_chunks(64)).for_each_init(Vec::new, |z, (rows, counts)| {
+            z.clear();
+            z.extend_from_slice(rows);
+            for (zi, &c) in z.chunks_exact_mut(l).zip(counts) {
+                let c = c.max(1) as f32;
+                for v in zi {
+                    *v /= c;
+                }
             }
+            wz.forward_rows(z, counts.len(), rows);
+        });
+    };
+    match sums {
+        Sums::Memory(mut sum) => {
+            project(&mut sum, &kept_count);
+            out(&sum)
         }
-        wz.forward_rows(z, counts.len(), rows);
-    });
-    sum
+        Sums::Spill(files) => {
+            let (Some(keep), Passes::Keyed { keys, classes }) = (keep, passes) else { unreachable!("spilled sums are keyed") };
+            let mut readers = files.readers(l)?;
+            // `files` (the temporary files) lives until the last slab is out.
+            let mut slab = Vec::with_capacity(SUM_SLAB.min(rows_out) * l);
+            for s0 in (0..rows_out).step_by(SUM_SLAB) {
+                let s1 = (s0 + SUM_SLAB).min(rows_out);
+                slab.clear();
+                slab.resize((s1 - s0) * l, 0.0);
+                // Round by round, as the in-memory sums add them.
+                for (r, round) in readers.iter_mut().enumerate() {
+                    let salt = super::knn::mix_seed(seed, r as u64);
+                    for (row, &i) in slab.chunks_exact_mut(l).zip(&keep[s0..s1]) {
+                        round[key_class(salt, keys[i], classes)].add_next(row)?;
+                    }
+                }
+                project(&mut slab, &kept_count[s0..s1]);
+                out(&slab)?;
+            }
+            Ok(())
+        }
+    }
+}
+
+/// The keyed pass of a point in a round (`salt` of the round).
+fn key_class(salt: u64, key: u64, classes: usize) -> usize {
+    (super::knn::mix_seed(salt, key) % classes as u64) as usize
+}
+
+/// Where the kept rows' latents are summed over an encode's passes.
+enum Sums {
+    /// `[kept × L]` sums.
+    Memory(Vec<f32>),
+    /// One file of rows per round ([`RoundFiles`]).
+    Spill(RoundFiles),
+}
+
+impl Sums {
+    fn add(&mut self, row: usize, v: &[f32]) {
+        match self {
+            Sums::Memory(sum) => {
+                let l = v.len();
+                for (s, x) in sum[row * l..(row + 1) * l].iter_mut().zip(v) {
+                    *s += x;
+                }
+            }
+            Sums::Spill(f) => f.write(v),
+        }
+    }
+
+    fn begin_round(&mut self) -> std::io::Result<()> {
+        match self {
+            Sums::Memory(_) => Ok(()),
+            Sums::Spill(f) => f.begin_round(),
+        }
+    }
+
+    fn begin_pass(&mut self, class: usize) {
+        if let Sums::Spill(f) = self {
+            f.begin_pass(class);
+        }
+    }
+
+    fn end_round(&mut self) -> std::io::Result<()> {
+        match self {
+            Sums::Memory(_) => Ok(()),
+            Sums::Spill(f) => f.end_round(),
+        }
+    }
+}
+
+/// Each round's kept latents in a file of its own, in the order the passes deliver them:
+/// class by class, ascending point index within a class (so ascending `keep` slot when `keep`
+/// is ascending). The files are temporary (removed when dropped).
+struct RoundFiles {
+    dir: PathBuf,
+    classes: usize,
+    done: Vec<(tempfile::NamedTempFile, Vec<u64>)>,
+    /// The round being written: its file and the first row of each class.
+    current: Option<(std::io::BufWriter<tempfile::NamedTempFile>, Vec<u64>)>,
+    rows: u64,
+    /// The first write error (the encoder's sink cannot return one).
+    error: Option<std::io::Error>,
+}
+
+impl RoundFiles {
+    fn new(dir: &Path, classes: usize) -> RoundFiles {
+        RoundFiles { dir: dir.to_path_buf(), classes, done: Vec::new(), current: None, rows: 0, error: None }
+    }
+
+    fn begin_round(&mut self) -> std::io::Result<()> {
+        std::fs::create_dir_all(&self.dir)?;
+        let f = tempfile::Builder::new().prefix("encode-round-").tempfile_in(&self.dir)?;
+        self.current = Some((std::io::BufWriter::with_capacity(1 << 20, f), vec![0; self.classes]));
+        self.rows = 0;
+        Ok(())
+    }
+
+    fn begin_pass(&mut self, class: usize) {
+        if let Some((_, starts)) = &mut self.current {
+            starts[class] = self.rows;
+        }
+    }
+
+    fn write(&mut self, v: &[f32]) {
+        use std::io::Write;
+        if self.error.is_some() {
+            return;
+        }
+        let Some((w, _)) = &mut self.current else { return };
+        let mut bytes = [0u8; 4 * 64];
+        let r = if v.len() <= 64 {
+            for (b, x) in bytes.chunks_exact_mut(4).zip(v) {
+                b.copy_from_slice(&x.to_le_bytes());
+            }
+            w.write_all(&bytes[..4 * v.len()])
+        } else {
+            v.iter().try_for_each(|x| w.write_all(&x.to_le_bytes()))
+        };
+        match r {
+            Ok(()) => self.rows += 1,
+            Err(e) => self.error = Some(e),
+        }
+    }
+
+    fn end_round(&mut self) -> std::io::Result<()> {
+        if let Some(e) = self.error.take() {
+            return Err(e);
+        }
+        if let Some((w, starts)) = self.current.take() {
+            let f = w.into_inner().map_err(std::io::IntoInnerError::into_error)?;
+            self.done.push((f, starts));
+        }
+        Ok(())
+    }
+
+    /// Per round, one sequential reader per class, at that class's first row.
+    fn readers(&self, l: usize) -> std::io::Result<Vec<Vec<RowReader>>> {
+        use std::io::{Seek, SeekFrom};
+        let mut all = Vec::with_capacity(self.done.len());
+        for (f, starts) in &self.done {
+            let mut round = Vec::with_capacity(starts.len());
+            for &s in starts {
+                let mut h = f.reopen()?;
+                h.seek(SeekFrom::Start(s * (4 * l) as u64))?;
+                round.push(RowReader { r: std::io::BufReader::with_capacity(64 << 10, h), buf: vec![0; 4 * l] });
+            }
+            all.push(round);
+        }
+        Ok(all)
+    }
+}
+
+/// A class's rows of one round's file, in order.
+struct RowReader {
+    r: std::io::BufReader<std::fs::File>,
+    buf: Vec<u8>,
+}
+
+impl RowReader {
+    /// Adds the next row into `row`.
+    fn add_next(&mut self, row: &mut [f32]) -> std::io::Result<()> {
+        use std::io::Read;
+        self.r.read_exact(&mut self.buf)?;
+        for (s, b) in row.iter_mut().zip(self.buf.chunks_exact(4)) {
+            *s += f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+        }
+        Ok(())
+    }
 }

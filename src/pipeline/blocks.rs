@@ -103,6 +103,12 @@ impl<'a> BlockSink<'a> {
         WriteError::Io { path: self.path.to_path_buf(), source }.into()
     }
 
+    /// The folder of the block's file: where its encode may spill (see
+    /// [`crate::model::engine::Engine::keyed_rows_each`]).
+    pub fn dir(&self) -> Option<&Path> {
+        self.path.parent()
+    }
+
     fn flush_over(&mut self, bytes: usize) -> Result<(), Error> {
         if self.buf.len() >= bytes {
             let r = self.w.write_all(&self.buf);

@@ -286,8 +286,7 @@ impl Learned {
             let (pts, keys) = self.model_points(plan, &used, centre);
             sink.context_points(used.len() as u64);
             drop(used);
-            let rows = self.encode_points(pts, keys, &own, tile_hash(b), b, None);
-            return sink.rows(&rows);
+            return self.encode_points(pts, keys, &own, tile_hash(b), b, None, sink);
         }
         let n_own = own.len();
         let parts = self.block_parts(plan, b, &used, own.into_iter().map(|i| i as u32).collect());
@@ -316,8 +315,7 @@ impl Learned {
             sink.context_points(world.len() as u64);
             drop(world);
             let salt = super::fnv64(format!("{b:?}/{}/{:?}", part.depth, part.cell).as_bytes());
-            let rows = self.encode_points(pts, keys, &own_idx, salt, b, Some((part.depth, part.cell)));
-            sink.rows(&rows)?;
+            self.encode_points(pts, keys, &own_idx, salt, b, Some((part.depth, part.cell)), sink)?;
         }
         Ok(())
     }
@@ -328,7 +326,9 @@ impl Learned {
     }
 
     /// The rows of the points `own` of `pts` (model frame, `keys` from [`Learned::model_points`]),
-    /// encoded with all of `pts` as context, the passes seeded by `salt`.
+    /// encoded with all of `pts` as context, the passes seeded by `salt`, written to `sink` in
+    /// `own`'s order (a large core's per-round sums spill beside the block's file).
+    #[allow(clippy::too_many_arguments)]
     fn encode_points(
         &self,
         pts: Vec<[f32; 3]>,
@@ -337,12 +337,36 @@ impl Learned {
         salt: u64,
         b: super::blocks::BlockId,
         part: Option<(u32, [i64; 3])>,
-    ) -> Vec<f32> {
+        sink: &mut super::blocks::BlockSink<'_>,
+    ) -> Result<(), Error> {
         use crate::model::engine::Engine;
         let seed = crate::model::knn::mix_seed(self.seed, salt);
         let t = std::time::Instant::now();
-        let rows =
-            Engine::keyed_rows(&self.model, &self.net, &pts, own, &keys, self.classes(), self.tta_rounds, seed, self.encoder_row_bytes);
+        let dir = sink.dir().map(std::path::Path::to_path_buf);
+        // The sink's error, kept whole (the encoder's callback returns an `io::Error`).
+        let mut failed: Option<Error> = None;
+        let r = Engine::keyed_rows_each(
+            &self.model,
+            &self.net,
+            &pts,
+            own,
+            &keys,
+            self.classes(),
+            self.tta_rounds,
+            seed,
+            self.encoder_row_bytes,
+            dir.as_deref(),
+            &mut |rows| {
+                sink.rows(rows).map_err(|e| {
+                    failed = Some(e);
+                    std::io::Error::other("block sink failed")
+                })
+            },
+        );
+        if let Some(e) = failed {
+            return Err(e);
+        }
+        r.map_err(|source| crate::error::WriteError::Io { path: dir.unwrap_or_default(), source })?;
         // The encode is the tile stage's largest allocation and grows with the block's points:
         // its size and the high-water mark after it locate the stage's peak in a `-v` log.
         tracing::debug!(
@@ -354,7 +378,7 @@ impl Learned {
             peak_rss_mb = super::peak_rss_bytes() >> 20,
             "block encoded"
         );
-        rows
+        Ok(())
     }
 
     /// The parts a block over `block_max_points` is encoded in: the cells of an octree over

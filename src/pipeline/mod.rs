@@ -759,6 +759,10 @@ pub fn tile_index(dir: &Path, index: usize, field: &dyn TileField, threads: u32)
     }
     let spill = Spill::open(&spill_path(dir), &spill_index_path(dir))
         .ok_or_else(|| ReadError::BadData { path: spill_path(dir), what: "the spill is missing or incomplete; rerun `plan`".into() })?;
+    // Before the tile's work, not after it: a `tiles/` folder removed since the plan (a
+    // cleaned work directory) failed the write at the end of a long tile.
+    let tiles = dir.join("tiles");
+    std::fs::create_dir_all(&tiles).map_err(|e| WriteError::Create { path: tiles, source: e })?;
     let cfg = m.config.clone();
     field.attach(dir)?;
     in_pool(&cfg, |_| {
