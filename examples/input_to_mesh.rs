@@ -1,34 +1,34 @@
-//! Distance from every input point to a reconstructed mesh (approximated by its nearest
-//! sample among 2 million uniform surface samples): the real-data check of the pipeline issue
-//! ("90th percentile of input-point-to-mesh distance ≤ 2 h").
+//! Distance from every input point to a reconstructed mesh, exact (closest point on the
+//! nearest triangle, found through a uniform grid of the triangles): the real-data check of the
+//! pipeline issue ("90th percentile of input-point-to-mesh distance ≤ 2 h").
 //!
-//! `cargo run --release --example input_to_mesh -- INPUT MESH [H]`
+//! `cargo run --release --example input_to_mesh -- INPUT MESH [H] [EVERY]` (`EVERY`: measure
+//! every n-th input point only, for a quick figure on a 50M scan).
+//!
+//! It measured to the nearest of 2 million surface samples before: at 10M input points the
+//! samples were ~2 cm apart, as far as the distances it reported (p90 1.39 h there against
+//! 0.50 h on the 1M scan of the same block).
 
-use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use rayon::prelude::*;
+
 use ppsurf_stream::io::{ReadOptions, read_all};
+use ppsurf_stream::mesh::distance::MeshDistance;
 
 fn main() {
     let a: Vec<String> = std::env::args().collect();
     if a.len() < 3 {
-        eprintln!("usage: input_to_mesh INPUT MESH [H]");
+        eprintln!("usage: input_to_mesh INPUT MESH [H] [EVERY]");
         std::process::exit(64);
     }
     let (_, pts, _) = read_all(std::path::Path::new(&a[1]), &ReadOptions::default()).expect("input");
     let mesh = ppsurf_stream::mesh::meshio::read_mesh(std::path::Path::new(&a[2])).expect("mesh");
-    // Samples relative to the first vertex, so f64 world coordinates keep their precision.
-    let o = mesh.positions[0];
-    let local = ppsurf_stream::mesh::TriMesh {
-        positions: mesh.positions.iter().map(|p| [p[0] - o[0], p[1] - o[1], p[2] - o[2]]).collect(),
-        triangles: mesh.triangles.clone(),
-    };
-    let (samples, _) = ppsurf_stream::eval::sample_surface(&local, 2_000_000, 42);
-    let samples: Vec<[f64; 3]> = samples.iter().map(|p| p.map(f64::from)).collect();
-    let tree = ImmutableKdTree::<f64, 3>::new_from_slice(&samples).expect("tree");
-    let mut d: Vec<f64> = pts
-        .positions
-        .iter()
-        .map(|p| tree.query(&[p[0] - o[0], p[1] - o[1], p[2] - o[2]]).nearest_one::<SquaredEuclidean<f64>>().execute().distance.sqrt())
-        .collect();
+    let grid = MeshDistance::new(&mesh);
+    // Points farther than 64 cells (~128 edges) count as that far: outliers, not the mesh.
+    let max_shell = 64;
+    let far = max_shell as f64 * grid.cell();
+    let every: usize = a.get(4).and_then(|s| s.parse().ok()).unwrap_or(1).max(1);
+    let mut d: Vec<f64> =
+        pts.positions.par_iter().step_by(every).map(|p| grid.distance(*p, max_shell).map_or(far, |d| d.min(far))).collect();
     d.sort_by(f64::total_cmp);
     let q = |f: f64| d[((d.len() - 1) as f64 * f) as usize];
     let h: Option<f64> = a.get(3).and_then(|s| s.parse().ok());

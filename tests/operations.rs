@@ -117,6 +117,8 @@ fn array_tasks_run_concurrently_then_stitch_equals_run() {
     let n: usize = String::from_utf8_lossy(&o.stdout).trim().parse().expect("plan prints the tile count");
     assert!(n > 8, "{n} tiles");
     eprintln!("plan: {n} tiles");
+    // A work directory cleaned of its tile results since the plan: the tasks make the folder.
+    std::fs::remove_dir_all(work.join("tiles")).unwrap();
     // Index 0 twice at once (a retried task), then every index, at most 4 processes at a time;
     // half the tasks get their index from the scheduler's environment variable.
     let mut queue: Vec<usize> = vec![0, 0];

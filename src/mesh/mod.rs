@@ -1,10 +1,12 @@
 //! Meshing: the global lattice, region growing over an occupancy field, marching cubes with
-//! edge-keyed vertices, edge refinement, component cleanup, validation, mesh files.
+//! edge-keyed vertices, edge refinement, component cleanup, validation, mesh files, point-to-mesh
+//! distances.
 //!
 //! Sign rule everywhere: a field value `f ≥ 0` is outside, `f < 0` inside (PPSurf's logit
 //! difference `logit_out − logit_in`), so exact zeros are never ambiguous.
 
 pub mod analytic;
+pub mod distance;
 pub mod grid;
 pub mod grow;
 pub mod meshio;
