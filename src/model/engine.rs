@@ -105,7 +105,7 @@ impl Engine {
         out: &mut dyn FnMut(&[f32]) -> std::io::Result<()>,
     ) -> std::io::Result<()> {
         let passes = Passes::Keyed { keys, classes: classes.max(1) };
-        encode_rows_into(&model.valid(), cfg, points, Some(keep), passes, rounds, seed, row_bytes, spill_dir, out)
+        encode_rows_into(&model.valid(), cfg, points, Some(keep), passes, rounds, seed, row_bytes, spill_dir, &mut |v| out(&v))
     }
 
     fn encode(model: &PpsurfNet, cfg: &NetConfig, points: Vec<[f32; 3]>, passes: Passes<'_>, rounds: usize, seed: u64) -> Engine {
@@ -218,9 +218,14 @@ fn encode_rows(
     seed: u64,
     row_bytes: usize,
 ) -> Vec<f32> {
+    // The in-memory sums arrive whole and become the result without a copy.
     let mut rows = Vec::new();
-    let mut out = |v: &[f32]| {
-        rows.extend_from_slice(v);
+    let mut out = |v: Vec<f32>| {
+        if rows.is_empty() {
+            rows = v;
+        } else {
+            rows.extend_from_slice(&v);
+        }
         Ok(())
     };
     // Without a spill directory nothing touches a file and `out` cannot fail.
@@ -232,8 +237,9 @@ fn encode_rows(
 /// chunks, so the rows are the same bits as in memory), 4 MiB at 64 latents.
 const SUM_SLAB: usize = 64 * 256;
 
-/// [`encode_rows`] handed to `out` in order; spills the kept rows' per-round latents to
-/// `spill_dir` when their sums would exceed `row_bytes` (see [`Engine::keyed_rows_each`]).
+/// [`encode_rows`] handed to `out` in order (the in-memory sums in one piece, spilled ones a
+/// slab at a time); spills the kept rows' per-round latents to `spill_dir` when their sums
+/// would exceed `row_bytes` (see [`Engine::keyed_rows_each`]).
 #[allow(clippy::too_many_arguments)]
 fn encode_rows_into(
     model: &PpsurfNet,
@@ -245,7 +251,7 @@ fn encode_rows_into(
     seed: u64,
     row_bytes: usize,
     spill_dir: Option<&Path>,
-    out: &mut dyn FnMut(&[f32]) -> std::io::Result<()>,
+    out: &mut dyn FnMut(Vec<f32>) -> std::io::Result<()>,
 ) -> std::io::Result<()> {
     use rayon::prelude::*;
     let n = points.len();
@@ -374,13 +380,13 @@ fn encode_rows_into(
     match sums {
         Sums::Memory(mut sum) => {
             project(&mut sum, &kept_count);
-            out(&sum)
+            out(sum)
         }
         Sums::Spill(files) => {
             let (Some(keep), Passes::Keyed { keys, classes }) = (keep, passes) else { unreachable!("spilled sums are keyed") };
             let mut readers = files.readers(l)?;
             // `files` (the temporary files) lives until the last slab is out.
-            let mut slab = Vec::with_capacity(SUM_SLAB.min(rows_out) * l);
+            let mut slab = Vec::new();
             for s0 in (0..rows_out).step_by(SUM_SLAB) {
                 let s1 = (s0 + SUM_SLAB).min(rows_out);
                 slab.clear();
@@ -393,7 +399,7 @@ fn encode_rows_into(
                     }
                 }
                 project(&mut slab, &kept_count[s0..s1]);
-                out(&slab)?;
+                out(std::mem::take(&mut slab))?;
             }
             Ok(())
         }
