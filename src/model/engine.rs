@@ -474,7 +474,10 @@ impl RoundFiles {
 
     fn begin_round(&mut self) -> std::io::Result<()> {
         std::fs::create_dir_all(&self.dir)?;
-        let f = tempfile::Builder::new().prefix("encode-round-").tempfile_in(&self.dir)?;
+        // `.encode-round-XXXXXX.<pid>.tmp`: the work directory's temporary-file pattern, so
+        // that the next run sweeps what a killed one left (`pipeline::sweep_all`).
+        let suffix = format!(".{}.tmp", std::process::id());
+        let f = tempfile::Builder::new().prefix(".encode-round-").suffix(&suffix).tempfile_in(&self.dir)?;
         self.current = Some((std::io::BufWriter::with_capacity(1 << 20, f), vec![0; self.classes]));
         self.rows = 0;
         Ok(())

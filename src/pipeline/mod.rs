@@ -221,6 +221,12 @@ fn sweep_temps(dir: &Path, ours: &dyn Fn(&str) -> bool) {
 fn sweep_all(dir: &Path, output: &Path) {
     sweep_temps(dir, &|_| true);
     sweep_temps(&dir.join("tiles"), &|_| true);
+    // The block folders (`blocks_<key>`): block files being written, encoder round sums.
+    for e in std::fs::read_dir(dir).into_iter().flatten().filter_map(|e| e.ok()) {
+        if e.file_name().to_string_lossy().starts_with("blocks_") && e.path().is_dir() {
+            sweep_temps(&e.path(), &|_| true);
+        }
+    }
     let name = output.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
     let stem = output.file_stem().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
     let parent = output.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
@@ -1164,4 +1170,28 @@ fn write_sidecars(output: &Path, cfg: &Config, plan: &Plan, crs: Option<&str>) -
         io::atomic_write(&sidecar(output, "prj"), wkt.as_bytes())?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_sweep_removes_dead_runs_temporaries_in_block_folders_only() {
+        // An encoder round file of a killed run (a pid above Linux's `pid_max` ceiling, 2²²),
+        // one of this live process, and a finished block file.
+        let dir = tempfile::tempdir().unwrap();
+        let blocks = dir.path().join("blocks_0123456789abcdef");
+        std::fs::create_dir_all(&blocks).unwrap();
+        let dead = blocks.join(".encode-round-Ab12Cd.4194999.tmp");
+        let live = blocks.join(format!(".encode-round-Ef34Gh.{}.tmp", std::process::id()));
+        let done = blocks.join("block_0_0_0_00000000000000aa.rows");
+        for f in [&dead, &live, &done] {
+            std::fs::write(f, b"x").unwrap();
+        }
+        sweep_all(dir.path(), &dir.path().join("out.ply"));
+        assert!(!dead.exists(), "a killed run's round file is removed");
+        assert!(live.exists(), "a running process's file is kept");
+        assert!(done.exists(), "block files are kept");
+    }
 }
