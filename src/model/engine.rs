@@ -463,13 +463,15 @@ struct RoundFiles {
     /// The round being written: its file and the first row of each class.
     current: Option<(std::io::BufWriter<tempfile::NamedTempFile>, Vec<u64>)>,
     rows: u64,
+    /// The row being written, as bytes.
+    row: Vec<u8>,
     /// The first write error (the encoder's sink cannot return one).
     error: Option<std::io::Error>,
 }
 
 impl RoundFiles {
     fn new(dir: &Path, classes: usize) -> RoundFiles {
-        RoundFiles { dir: dir.to_path_buf(), classes, done: Vec::new(), current: None, rows: 0, error: None }
+        RoundFiles { dir: dir.to_path_buf(), classes, done: Vec::new(), current: None, rows: 0, row: Vec::new(), error: None }
     }
 
     fn begin_round(&mut self) -> std::io::Result<()> {
@@ -495,16 +497,10 @@ impl RoundFiles {
             return;
         }
         let Some((w, _)) = &mut self.current else { return };
-        let mut bytes = [0u8; 4 * 64];
-        let r = if v.len() <= 64 {
-            for (b, x) in bytes.chunks_exact_mut(4).zip(v) {
-                b.copy_from_slice(&x.to_le_bytes());
-            }
-            w.write_all(&bytes[..4 * v.len()])
-        } else {
-            v.iter().try_for_each(|x| w.write_all(&x.to_le_bytes()))
-        };
-        match r {
+        // One row per write: the writer's per-call cost is paid per row, not per value.
+        self.row.clear();
+        self.row.extend(v.iter().flat_map(|x| x.to_le_bytes()));
+        match w.write_all(&self.row) {
             Ok(()) => self.rows += 1,
             Err(e) => self.error = Some(e),
         }
