@@ -131,6 +131,10 @@ pub struct PipelineConfig {
     /// stitch) before the least recently used tiles' go to the work directory; 0 = a 512th of
     /// `memory_budget_bytes`, at least 4 MiB.
     pub stitch_added_bytes: u64,
+    /// Bytes of decoded tile shells (three quarters) and tile cores (a quarter) the stitch keeps
+    /// in memory; they fill on any scan of more than a few strips of tiles; 0 = a thirty-second of
+    /// `memory_budget_bytes`.
+    pub stitch_cache_bytes: u64,
     /// Bytes of neighbour rows one encoder convolution holds at once; past it the conv runs
     /// in groups and recomputes its cheap passes (the same rows, more encoder time); 0 = a
     /// sixty-fourth of `memory_budget_bytes`.
@@ -150,6 +154,7 @@ impl Default for PipelineConfig {
             max_tile_evaluations: 200_000_000,
             allow_partial: false,
             stitch_added_bytes: 0,
+            stitch_cache_bytes: 0,
             encoder_bytes: 0,
         }
     }

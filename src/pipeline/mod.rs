@@ -917,7 +917,10 @@ fn stitch_in(
         grow,
         max_repair_waves: cfg.pipeline.max_repair_waves,
         cached_tiles,
-        cache_bytes: cfg.pipeline.memory_budget_bytes / 32,
+        cache_bytes: match cfg.pipeline.stitch_cache_bytes {
+            0 => cfg.pipeline.memory_budget_bytes / 32,
+            n => n,
+        },
         // The stitch's own additions grow with the scan (10M block: ~25 MB of them); 4 MiB (a
         // 512th of the default budget) in memory, the rest in the work directory. The 10M stitch
         // alone: 236 MB all in memory, 221 / 215 / 209 / 207 MB with 16 / 8 / 4 / 1 MiB, the same
