@@ -195,6 +195,12 @@ pub enum MeshError {
         /// What failed, with offending ids.
         summary: String,
     },
+    /// A mesh file does not exist (exit 66, as a missing scan).
+    #[error("mesh not found: {}", path.display())]
+    NotFound {
+        /// The path.
+        path: PathBuf,
+    },
     /// A mesh file could not be parsed.
     #[error("cannot read mesh: {what}: {}", path.display())]
     Read {
@@ -225,6 +231,12 @@ pub enum ModelError {
         path: PathBuf,
         /// First mismatched tensor and both shapes.
         what: String,
+    },
+    /// A weights file does not exist (exit 66).
+    #[error("weights not found: {}", path.display())]
+    NotFound {
+        /// The path.
+        path: PathBuf,
     },
     /// A weights file cannot be read.
     #[error("cannot read weights ({what}): {}", path.display())]
@@ -298,6 +310,7 @@ impl Error {
             // A capability this build does not have yet is not the user's mistake.
             Error::Config(ConfigError::Unsupported(_)) => ExitCode::Software,
             Error::Config(_) => ExitCode::Usage,
+            Error::Mesh(MeshError::NotFound { .. }) | Error::Model(ModelError::NotFound { .. }) => ExitCode::NoInput,
             Error::Mesh(MeshError::Read { .. }) => ExitCode::DataErr,
             Error::Mesh(_) => ExitCode::Software,
             Error::Model(ModelError::Read { .. } | ModelError::Mismatch { .. }) => ExitCode::DataErr,

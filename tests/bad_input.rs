@@ -237,3 +237,36 @@ fn regression_fuzz_las_huge_evlr() {
     let e = ppsurf_stream::io::las::parse_header_bytes(bytes).unwrap_err();
     assert_eq!(e.exit_code(), ExitCode::DataErr, "{e}");
 }
+
+#[test]
+fn a_missing_mesh_or_weights_file_exits_66_naming_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let gone = dir.path().join("gone.ply");
+    let out = bin().arg("validate").arg(&gone).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(66), "{err}");
+    assert!(err.contains("not found") && err.contains("gone.ply"), "{err}");
+    let out = bin().arg("eval").arg(&gone).arg(dir.path().join("gone_too.off")).output().unwrap();
+    assert_eq!(out.status.code(), Some(66), "{}", String::from_utf8_lossy(&out.stderr));
+    // A present file that is not a mesh stays a data error.
+    let junk = dir.path().join("junk.ply");
+    std::fs::write(&junk, b"not a ply").unwrap();
+    let out = bin().arg("validate").arg(&junk).output().unwrap();
+    assert_eq!(out.status.code(), Some(65), "{}", String::from_utf8_lossy(&out.stderr));
+    let pts = dir.path().join("pts.xyz");
+    // Enough points that recon gets past its input check to the weights.
+    let cloud: String = (0..64).map(|i| format!("{} {} {}\n", (i % 4) as f32, ((i / 4) % 4) as f32, (i / 16) as f32)).collect();
+    std::fs::write(&pts, cloud).unwrap();
+    let out = bin()
+        .arg("recon")
+        .arg(&pts)
+        .arg("-o")
+        .arg(dir.path().join("r.ply"))
+        .arg("--weights")
+        .arg(dir.path().join("w.ppsw"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(66), "{err}");
+    assert!(err.contains("weights not found") && err.contains("w.ppsw"), "{err}");
+}

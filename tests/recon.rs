@@ -60,5 +60,8 @@ fn recon_writes_only_validated_meshes() {
         .arg(dir.path().join("none.ppsw"))
         .output()
         .unwrap();
-    assert_eq!(o.status.code(), Some(65), "{}", String::from_utf8_lossy(&o.stderr));
+    // A missing weights file is a missing input (DESIGN.md §6: 66), named in the message.
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(66), "{err}");
+    assert!(err.contains("weights not found") && err.contains("none.ppsw"), "{err}");
 }

@@ -13,6 +13,11 @@ fn err(path: &Path, what: impl Into<String>) -> MeshError {
     MeshError::Read { path: path.to_path_buf(), what: what.into() }
 }
 
+/// An open or read failure: a missing file is its own error (exit 66, DESIGN.md §6).
+fn io_err(path: &Path, e: &std::io::Error) -> MeshError {
+    if e.kind() == std::io::ErrorKind::NotFound { MeshError::NotFound { path: path.to_path_buf() } } else { err(path, e.to_string()) }
+}
+
 fn scalar(p: &Property) -> Option<f64> {
     Some(match p {
         Property::Char(v) => *v as f64,
@@ -66,7 +71,7 @@ pub fn read_mesh(path: &Path) -> Result<TriMesh, MeshError> {
 }
 
 fn read_ply(path: &Path) -> Result<TriMesh, MeshError> {
-    let mut f = std::fs::File::open(path).map_err(|e| err(path, e.to_string()))?;
+    let mut f = std::fs::File::open(path).map_err(|e| io_err(path, &e))?;
     let ply = Parser::<DefaultElement>::new().read_ply(&mut f).map_err(|e| err(path, e.to_string()))?;
     let mut mesh = TriMesh::default();
     let verts = ply.payload.get("vertex").ok_or_else(|| err(path, "no vertex element"))?;
@@ -89,7 +94,7 @@ fn read_ply(path: &Path) -> Result<TriMesh, MeshError> {
 }
 
 fn read_obj(path: &Path) -> Result<TriMesh, MeshError> {
-    let text = std::fs::read_to_string(path).map_err(|e| err(path, e.to_string()))?;
+    let text = std::fs::read_to_string(path).map_err(|e| io_err(path, &e))?;
     let mut mesh = TriMesh::default();
     let mut faces: Vec<Vec<i64>> = Vec::new();
     for (no, line) in text.lines().enumerate() {
@@ -126,7 +131,7 @@ fn read_obj(path: &Path) -> Result<TriMesh, MeshError> {
 }
 
 fn read_off(path: &Path) -> Result<TriMesh, MeshError> {
-    let text = std::fs::read_to_string(path).map_err(|e| err(path, e.to_string()))?;
+    let text = std::fs::read_to_string(path).map_err(|e| io_err(path, &e))?;
     let mut toks = text.lines().map(|l| l.split('#').next().unwrap_or("")).flat_map(|l| l.split_whitespace());
     let head = toks.next().ok_or_else(|| err(path, "empty file"))?;
     let mut first = None;

@@ -35,6 +35,13 @@ fn rd(path: &Path, what: impl Into<String>) -> ModelError {
     ModelError::Read { path: path.to_path_buf(), what: what.into() }
 }
 
+/// A failed read: a missing file is its own error (exit 66, DESIGN.md §6).
+fn read_bytes(path: &Path) -> Result<Vec<u8>, ModelError> {
+    std::fs::read(path).map_err(|e| {
+        if e.kind() == std::io::ErrorKind::NotFound { ModelError::NotFound { path: path.to_path_buf() } } else { rd(path, e.to_string()) }
+    })
+}
+
 /// Shapes of every float tensor by module path (for mismatch messages).
 fn shapes<M: Module>(m: &M) -> Vec<(String, Vec<usize>)> {
     struct V {
@@ -86,7 +93,7 @@ pub type ShapeTable = Vec<(String, Vec<usize>)>;
 
 /// Reads only the header: what the file says, its shape table, and where the record starts.
 pub fn read_header(path: &Path) -> Result<(WeightsHeader, ShapeTable, usize), ModelError> {
-    let bytes = std::fs::read(path).map_err(|e| rd(path, e.to_string()))?;
+    let bytes = read_bytes(path)?;
     if bytes.len() < 12 || &bytes[..8] != MAGIC {
         return Err(rd(path, "not a ppsurf-stream weights file (bad magic)"));
     }
@@ -127,7 +134,7 @@ pub fn load(path: &Path, cfg: Option<&NetConfig>, device: &Device) -> Result<(Pp
         let (n, s) = &file_shapes[want.len()];
         return Err(ModelError::Mismatch { path: path.to_path_buf(), what: format!("the file has an extra tensor {n} with shape {s:?}") });
     }
-    let bytes = std::fs::read(path).map_err(|e| rd(path, e.to_string()))?;
+    let bytes = read_bytes(path)?;
     let raw = zstd::decode_all(&bytes[offset..]).map_err(|e| rd(path, format!("zstd: {e}")))?;
     let record = burn::store::ModuleRecord::from_bytes(Bytes::from_bytes_vec(raw)).map_err(|e| rd(path, e.to_string()))?;
     let model = model.try_load_record(record).map_err(|e| ModelError::Mismatch { path: path.to_path_buf(), what: e.to_string() })?;
