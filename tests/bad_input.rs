@@ -239,7 +239,7 @@ fn regression_fuzz_las_huge_evlr() {
 }
 
 #[test]
-fn a_missing_mesh_or_weights_file_exits_66_naming_it() {
+fn a_missing_mesh_file_exits_66_naming_it() {
     let dir = tempfile::tempdir().unwrap();
     let gone = dir.path().join("gone.ply");
     let out = bin().arg("validate").arg(&gone).output().unwrap();
@@ -253,20 +253,5 @@ fn a_missing_mesh_or_weights_file_exits_66_naming_it() {
     std::fs::write(&junk, b"not a ply").unwrap();
     let out = bin().arg("validate").arg(&junk).output().unwrap();
     assert_eq!(out.status.code(), Some(65), "{}", String::from_utf8_lossy(&out.stderr));
-    let pts = dir.path().join("pts.xyz");
-    // Enough points that recon gets past its input check to the weights.
-    let cloud: String = (0..64).map(|i| format!("{} {} {}\n", (i % 4) as f32, ((i / 4) % 4) as f32, (i / 16) as f32)).collect();
-    std::fs::write(&pts, cloud).unwrap();
-    let out = bin()
-        .arg("recon")
-        .arg(&pts)
-        .arg("-o")
-        .arg(dir.path().join("r.ply"))
-        .arg("--weights")
-        .arg(dir.path().join("w.ppsw"))
-        .output()
-        .unwrap();
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(66), "{err}");
-    assert!(err.contains("weights not found") && err.contains("w.ppsw"), "{err}");
+    // A missing weights file: tests/recon.rs (`recon_writes_only_validated_meshes`).
 }

@@ -37,13 +37,16 @@ def mesh_file(name):
     raise FileNotFoundError(f"no mesh {name} in {MESHES}")
 
 
-def scans(work):
-    """(set, name, points, ground truth) for the 20 scans, making the virtual ones if missing."""
+def scans(work, sets):
+    """(set, name, points, ground truth) of the scans in `sets`, making the virtual ones if missing."""
     out = []
     abc = DATA / "abc_minimal"
-    for line in (abc / "testset.txt").read_text().split():
-        out.append(("abc", line[:8], abc / "04_pts_vis" / f"{line}.xyz.ply", abc / "03_meshes" / f"{line}.ply"))
+    if "abc" in sets:
+        for line in (abc / "testset.txt").read_text().split():
+            out.append(("abc", line[:8], abc / "04_pts_vis" / f"{line}.xyz.ply", abc / "03_meshes" / f"{line}.ply"))
     for variant, names in (("med", NOISY), ("high", NOISY), ("none", CLEAN)):
+        if variant not in sets:
+            continue
         for name in names:
             pts = work / "scans" / f"{name}_{variant}.ply"
             gt = work / "scans" / f"{name}_gt.ply"
@@ -80,9 +83,7 @@ def main():
     keys = ["chamfer_x100", "iou", "f1", "normal_error", "components", "genus", "secs"]
     rows = []
     print("set\tname\t" + "\t".join(keys) + "\tvalid", flush=True)
-    for s, name, pts, gt in scans(a.work):
-        if s not in sets:
-            continue
+    for s, name, pts, gt in scans(a.work, sets):
         rec = rec_dir / f"{name}_{s}.ply"
         cmd = [BIN, "-q"]
         if a.config:
