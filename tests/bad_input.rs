@@ -229,6 +229,30 @@ fn pipeline_toml_documents_exactly_the_defaults() {
     }
 }
 
+/// The example configurations in `tools/` are read with the same strict parser as any
+/// `--config` (unknown keys are errors), so a renamed setting fails here, not in a user's run.
+#[test]
+fn shipped_example_configs_parse_and_change_what_they_say() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tools");
+    let mut seen = 0;
+    for e in std::fs::read_dir(&dir).unwrap() {
+        let path = e.unwrap().path();
+        if path.extension().and_then(|x| x.to_str()) != Some("toml") {
+            continue;
+        }
+        let text = std::fs::read_to_string(&path).unwrap();
+        let cfg = ppsurf_stream::config::Config::from_toml(&text, &path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        assert_ne!(cfg, ppsurf_stream::config::Config::default(), "{} changes nothing", path.display());
+        seen += 1;
+    }
+    assert!(seen >= 3, "expected the example configs in tools/, found {seen}");
+    let fast = std::fs::read_to_string(dir.join("fast.toml")).unwrap();
+    let cfg = ppsurf_stream::config::Config::from_toml(&fast, &dir.join("fast.toml")).unwrap();
+    assert_eq!(cfg.model.tta_rounds, 2);
+    assert_eq!(cfg.model.block_halo_units, 0.5);
+    assert_eq!(cfg.tiling, ppsurf_stream::config::Config::default().tiling, "fast.toml keeps the default lattice");
+}
+
 // See: the las_header fuzz target found an EVLR length of ~1 TB that made the las crate try
 // to allocate it (an abort, not a panic). Such files must be rejected as bad data.
 #[test]

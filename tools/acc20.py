@@ -11,11 +11,15 @@ per scan, then means per set and over all 20.
 
 Scans are made once per work directory and reused; reconstructions are per tag. `--only none`
 restricts the sets (comma list of abc, med, high, none). `--components` also prints, per mesh,
-each component's faces, genus and signed volume (tools/components.py).
+each component's faces, genus and signed volume (tools/components.py). `--tile T` runs the main
+job instead of `recon` (`ppsurf-stream --tile T SCAN -o OUT`: the streaming pipeline at its
+derived h, e.g. T = 0.5 cuts these unit-cube scans into 2-3 tiles per axis); `--config` then
+changes the pipeline's settings.
 """
 
 import argparse
 import json
+import shutil
 import subprocess
 import sys
 import time
@@ -76,6 +80,7 @@ def main():
     ap.add_argument("--resolution", type=int, default=128)
     ap.add_argument("--only", default="abc,med,high,none")
     ap.add_argument("--components", action="store_true")
+    ap.add_argument("--tile", type=float, help="run the tiled main job with this tile edge instead of recon")
     a = ap.parse_args()
     sets = a.only.split(",")
     rec_dir = a.work / a.tag
@@ -88,12 +93,16 @@ def main():
         cmd = [BIN, "-q"]
         if a.config:
             cmd += ["--config", a.config]
-        cmd += ["recon", pts, "-o", rec, "--resolution", str(a.resolution)]
+        if a.tile:
+            cmd += ["--tile", str(a.tile), pts, "-o", rec]
+        else:
+            cmd += ["recon", pts, "-o", rec, "--resolution", str(a.resolution)]
         if a.weights:
             cmd += ["--weights", a.weights]
         t = time.time()
         subprocess.run([str(c) for c in cmd], check=True)
         secs = time.time() - t
+        shutil.rmtree(f"{rec}.work", ignore_errors=True)
         ev, _ = run_json([BIN, "-q", "eval", rec, gt, "--json"])
         va, code = run_json([BIN, "-q", "validate", rec, "--json"], ok_codes=(0, 70))
         r = {"set": s, "name": name, "secs": secs, **{k: ev[k] for k in keys[:4]},
