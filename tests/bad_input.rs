@@ -234,7 +234,7 @@ fn pipeline_toml_documents_exactly_the_defaults() {
 #[test]
 fn shipped_example_configs_parse_and_change_what_they_say() {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tools");
-    let mut seen = 0;
+    let (mut seen, mut fast) = (0, None);
     for e in std::fs::read_dir(&dir).unwrap() {
         let path = e.unwrap().path();
         if path.extension().and_then(|x| x.to_str()) != Some("toml") {
@@ -244,10 +244,12 @@ fn shipped_example_configs_parse_and_change_what_they_say() {
         let cfg = ppsurf_stream::config::Config::from_toml(&text, &path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
         assert_ne!(cfg, ppsurf_stream::config::Config::default(), "{} changes nothing", path.display());
         seen += 1;
+        if path.file_name().is_some_and(|n| n == "fast.toml") {
+            fast = Some(cfg);
+        }
     }
     assert!(seen >= 3, "expected the example configs in tools/, found {seen}");
-    let fast = std::fs::read_to_string(dir.join("fast.toml")).unwrap();
-    let cfg = ppsurf_stream::config::Config::from_toml(&fast, &dir.join("fast.toml")).unwrap();
+    let cfg = fast.expect("tools/fast.toml");
     assert_eq!(cfg.model.tta_rounds, 2);
     assert_eq!(cfg.model.block_halo_units, 0.5);
     assert_eq!(cfg.tiling, ppsurf_stream::config::Config::default().tiling, "fast.toml keeps the default lattice");

@@ -93,7 +93,11 @@ pub type ShapeTable = Vec<(String, Vec<usize>)>;
 
 /// Reads only the header: what the file says, its shape table, and where the record starts.
 pub fn read_header(path: &Path) -> Result<(WeightsHeader, ShapeTable, usize), ModelError> {
-    let bytes = read_bytes(path)?;
+    parse_header(&read_bytes(path)?, path)
+}
+
+/// [`read_header`] of a file's bytes already read (`path` for the messages).
+fn parse_header(bytes: &[u8], path: &Path) -> Result<(WeightsHeader, ShapeTable, usize), ModelError> {
     if bytes.len() < 12 || &bytes[..8] != MAGIC {
         return Err(rd(path, "not a ppsurf-stream weights file (bad magic)"));
     }
@@ -109,7 +113,9 @@ pub fn read_header(path: &Path) -> Result<(WeightsHeader, ShapeTable, usize), Mo
 
 /// Loads into a network built from `cfg` (the file's own sizes when `None`).
 pub fn load(path: &Path, cfg: Option<&NetConfig>, device: &Device) -> Result<(PpsurfNet, WeightsHeader), ModelError> {
-    let (header, file_shapes, offset) = read_header(path)?;
+    // One read serves the header and the record.
+    let bytes = read_bytes(path)?;
+    let (header, file_shapes, offset) = parse_header(&bytes, path)?;
     let cfg = cfg.cloned().unwrap_or_else(|| header.net.clone());
     let model = PpsurfNet::new(&cfg, device);
     let want = shapes(&model);
@@ -134,7 +140,6 @@ pub fn load(path: &Path, cfg: Option<&NetConfig>, device: &Device) -> Result<(Pp
         let (n, s) = &file_shapes[want.len()];
         return Err(ModelError::Mismatch { path: path.to_path_buf(), what: format!("the file has an extra tensor {n} with shape {s:?}") });
     }
-    let bytes = read_bytes(path)?;
     let raw = zstd::decode_all(&bytes[offset..]).map_err(|e| rd(path, format!("zstd: {e}")))?;
     let record = burn::store::ModuleRecord::from_bytes(Bytes::from_bytes_vec(raw)).map_err(|e| rd(path, e.to_string()))?;
     let model = model.try_load_record(record).map_err(|e| ModelError::Mismatch { path: path.to_path_buf(), what: e.to_string() })?;
