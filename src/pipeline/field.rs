@@ -52,6 +52,13 @@ pub trait TileField: Sync {
     fn core_secs_per_point(&self) -> f64 {
         1e-5
     }
+    /// How many nearest tile points a value depends on (the network's largest neighbourhood;
+    /// the stand-ins' nearest point). A tile whose gather box cuts through a point's
+    /// neighbourhood computes a value there that the owner, seeing the whole neighbourhood,
+    /// does not: such margin values are not stored ([`super::tile::run_gathered`]).
+    fn neighbours(&self) -> usize {
+        1
+    }
 }
 
 /// Nearest-point distances over a tile's points.
@@ -73,6 +80,14 @@ impl Nearest {
             Some(t) => t.query(&q).nearest_one::<SquaredEuclidean<f64>>().execute().distance.sqrt(),
         }
     }
+
+    /// Distance to the `k`-th nearest point (the farthest there is when there are fewer).
+    pub fn kth_distance(&self, q: [f64; 3], k: usize) -> f64 {
+        let Some(t) = &self.tree else { return f64::INFINITY };
+        let Some(k) = std::num::NonZero::new(k.min(t.size())) else { return f64::INFINITY };
+        let res = t.query(&q).nearest_n::<SquaredEuclidean<f64>>(k).execute();
+        res.iter().map(|r| r.distance).fold(0.0, f64::max).sqrt()
+    }
 }
 
 /// Wraps a field: points farther than `max_distance` from the tile's points are outside.
@@ -91,6 +106,15 @@ impl<'a> Capped<'a> {
     /// The capped field.
     pub fn new(inner: Box<dyn Occupancy + 'a>, points: &[[f64; 3]], max_distance: f64) -> Capped<'a> {
         Capped { inner, near: Nearest::new(points), max_distance, capped: 0, idx: Vec::new(), sub: Vec::new(), vals: Vec::new() }
+    }
+
+    /// How far from `q` the points lie that its value depends on: the inner field's
+    /// neighbourhood of `k` points, or for a capped point (nearest point beyond the cap) the cap.
+    pub fn reach(&self, q: [f64; 3], k: usize) -> f64 {
+        if self.near.distance(q) > self.max_distance {
+            return self.max_distance;
+        }
+        self.near.kth_distance(q, k)
     }
 }
 
@@ -633,6 +657,10 @@ impl TileField for Learned {
         if let Some(s) = self.block_store() {
             s.end_queries();
         }
+    }
+
+    fn neighbours(&self) -> usize {
+        self.max_neighbours()
     }
 
     fn core_secs_per_point(&self) -> f64 {

@@ -942,6 +942,19 @@ fn stitch_in(
     let (sstats, totals, report, failure) = stitch::stitch(plan, spill, field, &done, &load_result, &scfg, &state_of, &mut writer)?;
     push_stage(&mut stages, timed_stage("stitch", report.faces as u64, ts));
     crate::signal::check()?;
+    if totals.core_cut > 0 {
+        // The halo is sized for the median spacing; a much sparser part of the scan near a
+        // tile face has neighbourhoods wider than that, and the values there depend on the tiling.
+        let need = plan.halo + totals.halo_short;
+        tracing::warn!(
+            values = totals.core_cut,
+            halo = plan.halo,
+            halo_needed = need,
+            "owned values near tile faces had neighbourhoods reaching past the halo (the scan is sparse there); \
+             the mesh there may depend on the tiling: tiling.halo_fraction = {:.3} covers them",
+            (need / plan.tile_size()).min(1.0)
+        );
+    }
     if let Some(f) = &failure {
         if !cfg.mesh.allow_open {
             return Err(MeshError::Invalid { summary: f.clone() }.into());

@@ -46,7 +46,8 @@ use crate::mesh::{Occupancy, TriMesh};
 pub struct StitchStats {
     /// Lattice points no owner evaluated, taken from a neighbour's margin.
     pub margin_filled: u64,
-    /// Seam samples: lattice points evaluated both by their owner and by a neighbour's margin.
+    /// Seam samples: lattice points evaluated both by their owner and by a neighbour's margin
+    /// (a neighbour stores only the margin values whose neighbourhood its gather box holds).
     pub seam_samples: u64,
     /// Of those, where the two disagree on inside/outside.
     pub seam_disagreements: u64,
@@ -624,7 +625,9 @@ pub fn stitch(
     let mut totals = TileStats::default();
     // Seam sign agreement (DESIGN §3): where a tile's margin overlaps its neighbour's own points,
     // both evaluated the same lattice points; compare their inside/outside per tile pair (the
-    // owners' values only). The same pass sums the tiles' counters and finds the tiles that own
+    // owners' values only). The neighbour kept only values it saw the whole neighbourhood of, so
+    // a disagreement is two fields differing, not a halo too short for a sparse spot (counted
+    // per tile as `margin_cut` / `core_cut`). The same pass sums the tiles' counters and finds the tiles that own
     // grown cells.
     let mut seams: BTreeMap<(TileId, TileId), (u64, u64)> = BTreeMap::new();
     let mut sweep: BTreeSet<TileId> = BTreeSet::new();
@@ -638,6 +641,9 @@ pub fn stitch(
         totals.points_used += s.points_used;
         totals.lattice_evaluations += s.lattice_evaluations;
         totals.margin_evaluations += s.margin_evaluations;
+        totals.margin_cut += s.margin_cut;
+        totals.core_cut += s.core_cut;
+        totals.halo_short = totals.halo_short.max(s.halo_short);
         totals.capped += s.capped;
         totals.refine_evaluations += s.refine_evaluations;
         totals.cells += s.cells;

@@ -26,8 +26,22 @@ pub struct TileStats {
     pub points_used: u64,
     /// Owned lattice points evaluated (the stored values).
     pub lattice_evaluations: u64,
-    /// Margin points evaluated only to steer growth (not stored).
+    /// Margin points evaluated to steer growth (stored for the stitch unless cut, below).
     pub margin_evaluations: u64,
+    /// Of those, points whose neighbourhood reached past the tile's gather box (a sparse part
+    /// of the scan near the tile's faces): the value is not what the owner computes, so it
+    /// is not stored.
+    #[serde(default)]
+    pub margin_cut: u64,
+    /// Owned points within `margin_cells + 1` cells of the core's faces whose neighbourhood
+    /// reached past the gather box: values a larger halo would change (the halo is sized for
+    /// the median spacing; where a scan is much sparser the mesh there depends on the tiling).
+    #[serde(default)]
+    pub core_cut: u64,
+    /// How much farther than the gather box the farthest of those neighbourhoods reached (world
+    /// units; 0 when none did): the halo would need to be this much larger.
+    #[serde(default)]
+    pub halo_short: f64,
     /// Of those, answered by the distance cap.
     pub capped: u64,
     /// Evaluations spent refining edges (including probes of a neighbour's end point).
@@ -243,6 +257,42 @@ pub fn run_gathered(
     for (i, t) in which.into_iter().zip(ts) {
         edges[i].1 = t;
     }
+    // Values whose neighbourhood the gather box cuts: margin ones are not stored (the owner's
+    // value is the field there, evaluated at the stitch if the owner has none); owned ones near
+    // the faces are counted. Checked only there (a k-nearest query per point): a point deeper in
+    // the core has a halo plus that depth of room.
+    let (glo, ghi) = plan.gather_box(tile);
+    let room = |p: [i64; 3]| {
+        let w = lattice.world(p);
+        (0..3).map(|a| (w[a] - glo[a]).min(ghi[a] - w[a])).fold(f64::INFINITY, f64::min)
+    };
+    let k = field.neighbours();
+    let band = m + 1;
+    let near_face = |p: [i64; 3]| (0..3).any(|a| p[a] < core.0[a] + band || p[a] > core.1[a] - band);
+    let corner_of_grown = |p: [i64; 3]| {
+        (0..8u8).any(|k| {
+            let o = corner_offset(k);
+            g.cells.contains([p[0] - o[0], p[1] - o[1], p[2] - o[2]])
+        })
+    };
+    let mut cut: FxHashSet<[i64; 3]> = FxHashSet::default();
+    let (mut core_cut, mut halo_short) = (0u64, 0f64);
+    for (p, _) in g.field.iter() {
+        let own = owned(&core, p);
+        // Owned points deep in the core are not checked (above).
+        if (own && !near_face(p)) || !corner_of_grown(p) {
+            continue;
+        }
+        let short = lt.occ.reach(lattice.world(p), k) - room(p);
+        if short > 0.0 {
+            if own {
+                core_cut += 1;
+                halo_short = halo_short.max(short);
+            } else {
+                cut.insert(p);
+            }
+        }
+    }
     // The last evaluation: the field (the tile's latent rows, tens of MB) goes before the
     // results are assembled.
     let (points_seen, points_used) = (lt.points_seen, lt.used.len() as u64);
@@ -253,23 +303,22 @@ pub fn run_gathered(
     // values for an interior tile of the 10M block, held beside the other worker's encode).
     // An owned point's cells all touch the core, so "a corner of a cell touching the core" is
     // "a corner of a grown cell" for it.
-    let corner_of_grown = |p: [i64; 3]| {
-        (0..8u8).any(|k| {
-            let o = corner_offset(k);
-            g.cells.contains([p[0] - o[0], p[1] - o[1], p[2] - o[2]])
-        })
-    };
     type Values = Vec<([i64; 3], f32)>;
     let (mut values, mut margin_values): (Values, Values) =
         g.field.iter().filter(|&(p, _)| corner_of_grown(p)).partition(|&(p, _)| owned(&core, p));
     values.sort_unstable_by_key(|a| a.0);
-    margin_values.sort_unstable_by_key(|a| a.0);
     let margin_evaluations = margin_values.len() as u64;
+    margin_values.retain(|e| !cut.contains(&e.0));
+    let margin_cut = margin_evaluations - margin_values.len() as u64;
+    margin_values.sort_unstable_by_key(|a| a.0);
     let stats = TileStats {
         points_seen,
         points_used,
         lattice_evaluations: values.len() as u64,
         margin_evaluations,
+        margin_cut,
+        core_cut,
+        halo_short,
         capped: capped_lattice,
         refine_evaluations: gs.refine_evaluations + probes.len() as u64,
         cells: cells.len() as u64,
@@ -383,6 +432,108 @@ mod tests {
         let b = r.to_bytes();
         assert_eq!(TileResult::from_bytes(&b), Some(r));
         assert_eq!(TileResult::from_bytes(&b[..b.len() - 3]), None);
+    }
+
+    /// A stand-in whose value depends on the k nearest points, as the network's does:
+    /// `f(x) = d_k(x) − r` over the tile's points.
+    struct KthBalls {
+        k: usize,
+        r: f64,
+    }
+
+    struct KthField {
+        near: super::super::field::Nearest,
+        k: usize,
+        r: f64,
+    }
+
+    impl Occupancy for KthField {
+        fn eval_batch(&mut self, points: &[[f64; 3]], out: &mut Vec<f32>) -> Result<(), MeshError> {
+            out.clear();
+            out.extend(points.iter().map(|p| (self.near.kth_distance(*p, self.k) - self.r) as f32));
+            Ok(())
+        }
+    }
+
+    impl TileField for KthBalls {
+        fn build<'a>(&'a self, _: &Plan, _: TileId, points: &[[f64; 3]], _: Option<&Path>) -> Result<Box<dyn Occupancy + 'a>, Error> {
+            Ok(Box::new(KthField { near: super::super::field::Nearest::new(points), k: self.k, r: self.r }))
+        }
+        fn describe(&self) -> String {
+            format!("kth(k={}, r={})", self.k, self.r)
+        }
+        fn neighbours(&self) -> usize {
+            self.k
+        }
+    }
+
+    /// Runs tiles (0,0,0) and (1,0,0) on `points` (given relative to the point where their
+    /// cores meet) and returns them.
+    fn two_tiles(points: impl Fn([f64; 3]) -> Vec<[f64; 3]>) -> (Plan, TileResult, TileResult) {
+        let params = super::super::plan::PlanParams {
+            tile_size: 1.0,
+            voxel_size: 0.0,
+            voxel_spacing_ratio: 4.0,
+            thin_ratio: 4.0,
+            max_distance_voxels: 6.0,
+            halo_fraction: 0.05,
+            margin_voxels: 2,
+            seed_dilation_cells: 1,
+            max_neighbours: 8,
+        };
+        let plan = Plan::new(([0.0; 3], [2.0, 1.0, 1.0]), 0.01, &params);
+        let (lo, hi) = plan.core_box([0, 0, 0]);
+        let seam = [hi[0], 0.5 * (lo[1] + hi[1]), 0.5 * (lo[2] + hi[2])];
+        let pts = points(seam);
+        let field = KthBalls { k: 8, r: 0.5 * plan.h() };
+        let run = |t: TileId| {
+            let (glo, ghi) = plan.gather_box(t);
+            let positions = pts.iter().copied().filter(|p| (0..3).all(|a| p[a] >= glo[a] && p[a] < ghi[a])).collect();
+            run_gathered(&plan, &field, t, Gathered { positions, rgb: Vec::new() }, &GrowConfig::default(), None).unwrap()
+        };
+        let (a, b) = (run([0, 0, 0]), run([1, 0, 0]));
+        (plan, a, b)
+    }
+
+    /// Margin values of `a` at points `b` owns, compared with `b`'s: (compared, differing).
+    fn compare(a: &TileResult, b: &TileResult) -> (usize, usize) {
+        let mut n = (0, 0);
+        for (p, v) in &a.margin_values {
+            if let Ok(i) = b.values.binary_search_by_key(p, |e| e.0) {
+                n.0 += 1;
+                n.1 += usize::from(b.values[i].1 != *v);
+            }
+        }
+        n
+    }
+
+    #[test]
+    fn margin_values_with_cut_neighbourhoods_are_not_stored() {
+        // A dense patch across the seam: every neighbourhood fits both gather boxes, so the
+        // margin values are the owner's, bit for bit.
+        let (_, a, b) = two_tiles(|c| {
+            let mut v = Vec::new();
+            for i in -30..=30 {
+                for j in -30..=30 {
+                    v.push([c[0] + 0.01 * i as f64 + 0.003, c[1] + 0.01 * j as f64, c[2]]);
+                }
+            }
+            v
+        });
+        let (n, bad) = compare(&a, &b);
+        assert!(n > 100, "{n} margin values compared");
+        assert_eq!(bad, 0);
+        assert_eq!((a.stats.margin_cut, a.stats.core_cut, b.stats.core_cut), (0, 0, 0));
+        // A sparse row across the seam, 10 cells apart: the 8 nearest points of a lattice point
+        // by the seam span ±1.6 along it, past both gather boxes (halo about 0.5). The margin
+        // values tile (0,0,0) computes there see only its side of the row; they are dropped,
+        // and the owner counts its own cut values.
+        let (plan, a, b) = two_tiles(|c| (-4..=4).map(|i| [c[0] + 0.01 + 0.4 * i as f64, c[1], c[2]]).collect());
+        assert!(plan.halo < 0.6, "halo {}", plan.halo);
+        assert!(a.stats.margin_cut > 0, "{:?}", a.stats);
+        assert!(b.stats.core_cut > 0 && b.stats.halo_short > 0.5, "{:?}", b.stats);
+        assert_eq!(compare(&a, &b).1, 0, "stored margin values differ from the owner's");
+        assert_eq!(a.margin_values.len() as u64, a.stats.margin_evaluations - a.stats.margin_cut);
     }
 
     #[test]
