@@ -627,8 +627,8 @@ pub fn stitch(
     // both evaluated the same lattice points; compare their inside/outside per tile pair (the
     // owners' values only). The neighbour kept only values it saw the whole neighbourhood of, so
     // a disagreement is two fields differing, not a halo too short for a sparse spot (counted
-    // per tile as `margin_cut` / `core_cut`). The same pass sums the tiles' counters and finds the tiles that own
-    // grown cells.
+    // per tile as `margin_cut` / `core_cut`). The same pass sums the tiles' counters and finds
+    // the tiles that own grown cells.
     let mut seams: BTreeMap<(TileId, TileId), (u64, u64)> = BTreeMap::new();
     let mut sweep: BTreeSet<TileId> = BTreeSet::new();
     // Tiles holding values: every tile that ran, and the owners of margin values.
