@@ -943,14 +943,14 @@ fn stitch_in(
     push_stage(&mut stages, timed_stage("stitch", report.faces as u64, ts));
     crate::signal::check()?;
     if totals.core_cut > 0 {
-        // The halo is sized for the median spacing; a much sparser part of the scan near a
-        // tile face has neighbourhoods wider than that, and the values there depend on the tiling.
+        // The halo is sized for the median spacing; a much sparser part of the scan has
+        // neighbourhoods wider than that, and the values there depend on the tiling.
         let need = plan.halo + totals.halo_short;
         tracing::warn!(
             values = totals.core_cut,
             halo = plan.halo,
             halo_needed = need,
-            "owned values near tile faces had neighbourhoods reaching past the halo (the scan is sparse there); \
+            "owned values had neighbourhoods reaching past their tile's halo (the scan is sparse there); \
              the mesh there may depend on the tiling: tiling.halo_fraction = {:.3} covers them",
             (need / plan.tile_size()).min(1.0)
         );

@@ -29,13 +29,12 @@ pub struct TileStats {
     /// Margin points evaluated to steer growth (stored for the stitch unless cut, below).
     pub margin_evaluations: u64,
     /// Of those, points whose neighbourhood reached past the tile's gather box (a sparse part
-    /// of the scan near the tile's faces): the value is not what the owner computes, so it
-    /// is not stored.
+    /// of the scan): the value is not what the owner computes, so it is not stored.
     #[serde(default)]
     pub margin_cut: u64,
-    /// Owned points within `margin_cells + 1` cells of the core's faces whose neighbourhood
-    /// reached past the gather box: values a larger halo would change (the halo is sized for
-    /// the median spacing; where a scan is much sparser the mesh there depends on the tiling).
+    /// Owned points whose neighbourhood reached past the gather box: values a larger halo would
+    /// change (the halo is sized for the median spacing; where a scan is much sparser the mesh
+    /// there depends on the tiling).
     #[serde(default)]
     pub core_cut: u64,
     /// How much farther than the gather box the farthest of those neighbourhoods reached (world
@@ -142,6 +141,80 @@ fn owned(core: &([i64; 3], [i64; 3]), p: [i64; 3]) -> bool {
 /// Cells with at least one owned corner.
 fn touches(core: &([i64; 3], [i64; 3]), c: [i64; 3]) -> bool {
     (0..3).all(|a| c[a] >= core.0[a] - 1 && c[a] <= core.1[a])
+}
+
+/// Counts of a tile's points on a coarse grid over its gather box (at most 64 cells a side,
+/// 1 MiB), as 3-D prefix sums: an O(1) certificate that at least `k` points lie within a radius
+/// of a query, so that only the sparse spots need a k-nearest query.
+struct Counts {
+    origin: [f64; 3],
+    inv: f64,
+    n: [usize; 3],
+    /// `(n + 1)³` prefix sums: points in cells `[0, i) × [0, j) × [0, l)`.
+    prefix: Vec<u32>,
+}
+
+impl Counts {
+    const CELLS: f64 = 64.0;
+
+    fn new(points: &[[f64; 3]], lo: [f64; 3], hi: [f64; 3]) -> Counts {
+        let span = (0..3).map(|a| hi[a] - lo[a]).fold(0.0, f64::max);
+        let cell = (span / Self::CELLS).max(1e-12);
+        let inv = 1.0 / cell;
+        let n = [0, 1, 2].map(|a| (((hi[a] - lo[a]) * inv).ceil() as usize).clamp(1, Self::CELLS as usize));
+        let mut c = Counts { origin: lo, inv, n, prefix: vec![0; (n[0] + 1) * (n[1] + 1) * (n[2] + 1)] };
+        for p in points {
+            // Points outside the box (none are gathered there) would break the certificate.
+            if !(0..3).all(|a| p[a] >= lo[a] && p[a] < hi[a]) {
+                continue;
+            }
+            let i = [0, 1, 2].map(|a| (((p[a] - lo[a]) * inv) as usize).min(n[a] - 1) + 1);
+            let at = c.at(i);
+            c.prefix[at] += 1;
+        }
+        for a in 0..3 {
+            let step = [1, n[0] + 1, (n[0] + 1) * (n[1] + 1)][a];
+            for idx in 0..c.prefix.len() {
+                let coord = idx / step % (n[a] + 1);
+                if coord > 0 {
+                    c.prefix[idx] += c.prefix[idx - step];
+                }
+            }
+        }
+        c
+    }
+
+    fn at(&self, i: [usize; 3]) -> usize {
+        i[0] + (self.n[0] + 1) * (i[1] + (self.n[1] + 1) * i[2])
+    }
+
+    /// Points in the cells `[a, b)`.
+    fn count(&self, a: [usize; 3], b: [usize; 3]) -> i64 {
+        let mut sum = 0i64;
+        for corner in 0..8usize {
+            let i = [0, 1, 2].map(|ax| if corner >> ax & 1 == 1 { b[ax] } else { a[ax] });
+            // Inclusion-exclusion: a corner with j coordinates from `a` counts (-1)^j.
+            let sign = if corner.count_ones() % 2 == 1 { 1 } else { -1 };
+            sum += sign * i64::from(self.prefix[self.at(i)]);
+        }
+        sum
+    }
+
+    /// Whether at least `k` points certainly lie within `r` of `q`: those in the whole cells
+    /// inside the cube inscribed in that ball (a sufficient test, not a necessary one).
+    fn at_least(&self, q: [f64; 3], r: f64, k: usize) -> bool {
+        let h = r / 3f64.sqrt() * (1.0 - 1e-9);
+        let (mut a, mut b) = ([0usize; 3], [0usize; 3]);
+        for ax in 0..3 {
+            let lo = ((q[ax] - h - self.origin[ax]) * self.inv).ceil().max(0.0);
+            let hi = ((q[ax] + h - self.origin[ax]) * self.inv).floor().min(self.n[ax] as f64);
+            if lo.is_nan() || hi.is_nan() || lo >= hi {
+                return false;
+            }
+            (a[ax], b[ax]) = (lo as usize, hi as usize);
+        }
+        self.count(a, b) >= k as i64
+    }
 }
 
 /// Runs one tile on its gathered points.
@@ -258,17 +331,13 @@ pub fn run_gathered(
         edges[i].1 = t;
     }
     // Values whose neighbourhood the gather box cuts: margin ones are not stored (the owner's
-    // value is the field there, evaluated at the stitch if the owner has none); owned ones near
-    // the faces are counted. Checked only there (a k-nearest query per point): a point deeper in
-    // the core has a halo plus that depth of room.
+    // value is the field there, evaluated at the stitch if the owner has none); owned ones are
+    // counted. Only points the coarse counts cannot vouch for (k points certainly within the
+    // room) take a k-nearest query: the sparse spots.
     let (glo, ghi) = plan.gather_box(tile);
-    let room = |p: [i64; 3]| {
-        let w = lattice.world(p);
-        (0..3).map(|a| (w[a] - glo[a]).min(ghi[a] - w[a])).fold(f64::INFINITY, f64::min)
-    };
+    let room = |w: [f64; 3]| (0..3).map(|a| (w[a] - glo[a]).min(ghi[a] - w[a])).fold(f64::INFINITY, f64::min);
     let k = field.neighbours();
-    let band = m + 1;
-    let near_face = |p: [i64; 3]| (0..3).any(|a| p[a] < core.0[a] + band || p[a] > core.1[a] - band);
+    let counts = Counts::new(&lt.used, glo, ghi);
     let corner_of_grown = |p: [i64; 3]| {
         (0..8u8).any(|k| {
             let o = corner_offset(k);
@@ -278,14 +347,17 @@ pub fn run_gathered(
     let mut cut: FxHashSet<[i64; 3]> = FxHashSet::default();
     let (mut core_cut, mut halo_short) = (0u64, 0f64);
     for (p, _) in g.field.iter() {
-        let own = owned(&core, p);
-        // Owned points deep in the core are not checked (above).
-        if (own && !near_face(p)) || !corner_of_grown(p) {
+        if !corner_of_grown(p) {
             continue;
         }
-        let short = lt.occ.reach(lattice.world(p), k) - room(p);
+        let w = lattice.world(p);
+        let r = room(w);
+        if counts.at_least(w, r, k) {
+            continue;
+        }
+        let short = lt.occ.reach(w, k) - r;
         if short > 0.0 {
-            if own {
+            if owned(&core, p) {
                 core_cut += 1;
                 halo_short = halo_short.max(short);
             } else {
@@ -534,6 +606,39 @@ mod tests {
         assert!(b.stats.core_cut > 0 && b.stats.halo_short > 0.5, "{:?}", b.stats);
         assert_eq!(compare(&a, &b).1, 0, "stored margin values differ from the owner's");
         assert_eq!(a.margin_values.len() as u64, a.stats.margin_evaluations - a.stats.margin_cut);
+    }
+
+    #[test]
+    fn coarse_counts_only_vouch_for_balls_holding_k_points() {
+        // Deterministic pseudo-random points: a dense cluster and a sparse spread.
+        let mut x = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            (x >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let mut pts: Vec<[f64; 3]> = (0..3000).map(|_| [0.3 + 0.1 * next(), 0.3 + 0.1 * next(), 0.5]).collect();
+        pts.extend((0..300).map(|_| [next(), next(), next()]));
+        let c = Counts::new(&pts, [0.0; 3], [1.0; 3]);
+        let (mut vouched, mut tried) = (0, 0);
+        for _ in 0..2000 {
+            let q = [next(), next(), next()];
+            let r = 0.3 * next();
+            for k in [1, 32, 500] {
+                tried += 1;
+                if c.at_least(q, r, k) {
+                    vouched += 1;
+                    let within = pts.iter().filter(|p| (0..3).map(|a| (p[a] - q[a]).powi(2)).sum::<f64>() <= r * r).count();
+                    assert!(within >= k, "q {q:?} r {r} k {k}: {within} within");
+                }
+            }
+        }
+        // It must vouch often enough to spare the k-nearest queries on dense data.
+        assert!(vouched > tried / 10, "{vouched} of {tried}");
+        // Near the dense cluster with a room of a few cells, 32 points are vouched for.
+        assert!(c.at_least([0.35, 0.35, 0.5], 0.2, 32));
+        assert!(!c.at_least([0.9, 0.9, 0.1], 0.01, 32));
     }
 
     #[test]
