@@ -946,13 +946,20 @@ fn stitch_in(
         // The halo is sized for the median spacing; a much sparser part of the scan has
         // neighbourhoods wider than that, and the values there depend on the tiling.
         let need = plan.halo + totals.halo_short;
+        let fraction = need / plan.tile_size();
+        let fix = if fraction <= 1.0 {
+            // Rounded up, so that the suggestion covers them.
+            format!("tiling.halo_fraction = {:.3} covers them", (fraction * 1000.0).ceil() / 1000.0)
+        } else {
+            // Isolated points far from the rest: more than a tile's edge of halo.
+            format!("more halo than tiling.halo_fraction = 1 gives; a --tile of at least {need:.4} would allow it")
+        };
         tracing::warn!(
             values = totals.core_cut,
             halo = plan.halo,
             halo_needed = need,
             "owned values had neighbourhoods reaching past their tile's halo (the scan is sparse there); \
-             the mesh there may depend on the tiling: tiling.halo_fraction = {:.3} covers them",
-            (need / plan.tile_size()).min(1.0)
+             the mesh there may depend on the tiling: {fix}"
         );
     }
     if let Some(f) = &failure {
