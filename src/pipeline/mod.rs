@@ -952,7 +952,10 @@ fn stitch_in(
             format!("tiling.halo_fraction = {:.3} covers them", (fraction * 1000.0).ceil() / 1000.0)
         } else {
             // Isolated points far from the rest: more than a tile's edge of halo.
-            format!("more halo than tiling.halo_fraction = 1 gives; a --tile of at least {need:.4} would allow it")
+            format!(
+                "the halo needed, {need:.4}, is more than tiling.halo_fraction = 1 gives at this tile edge; \
+                 with halo_fraction = 1, a --tile of at least {need:.4} gives that halo"
+            )
         };
         tracing::warn!(
             values = totals.core_cut,
