@@ -83,10 +83,16 @@ impl Nearest {
 
     /// Distance to the `k`-th nearest point (the farthest there is when there are fewer).
     pub fn kth_distance(&self, q: [f64; 3], k: usize) -> f64 {
-        let Some(t) = &self.tree else { return f64::INFINITY };
-        let Some(k) = std::num::NonZero::new(k.min(t.size())) else { return f64::INFINITY };
+        self.nearest_and_kth(q, k).1
+    }
+
+    /// Distances to the nearest and to the `k`-th nearest point, from one search.
+    pub fn nearest_and_kth(&self, q: [f64; 3], k: usize) -> (f64, f64) {
+        let Some(t) = &self.tree else { return (f64::INFINITY, f64::INFINITY) };
+        let Some(k) = std::num::NonZero::new(k.min(t.size())) else { return (f64::INFINITY, f64::INFINITY) };
         let res = t.query(&q).nearest_n::<SquaredEuclidean<f64>>(k).execute();
-        res.iter().map(|r| r.distance).fold(0.0, f64::max).sqrt()
+        let (near, far) = res.iter().fold((f64::INFINITY, 0.0f64), |(a, b), r| (a.min(r.distance), b.max(r.distance)));
+        (near.sqrt(), far.sqrt())
     }
 }
 
@@ -111,10 +117,8 @@ impl<'a> Capped<'a> {
     /// How far from `q` the points lie that its value depends on: the inner field's
     /// neighbourhood of `k` points, or for a capped point (nearest point beyond the cap) the cap.
     pub fn reach(&self, q: [f64; 3], k: usize) -> f64 {
-        if self.near.distance(q) > self.max_distance {
-            return self.max_distance;
-        }
-        self.near.kth_distance(q, k)
+        let (near, kth) = self.near.nearest_and_kth(q, k);
+        if near > self.max_distance { self.max_distance } else { kth }
     }
 }
 

@@ -340,22 +340,28 @@ pub fn median_spacing(points: &[[f64; 3]]) -> f64 {
     d[m]
 }
 
+/// Plan parameters of the unit tests: tile edge `tile`, a halo sized for `max_neighbours`.
+#[cfg(test)]
+pub(crate) fn test_params(tile: f64, max_neighbours: usize) -> PlanParams {
+    PlanParams {
+        tile_size: tile,
+        voxel_size: 0.0,
+        voxel_spacing_ratio: 4.0,
+        thin_ratio: 4.0,
+        max_distance_voxels: 6.0,
+        halo_fraction: 0.05,
+        margin_voxels: 2,
+        seed_dilation_cells: 1,
+        max_neighbours,
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
     fn params(tile: f64) -> PlanParams {
-        PlanParams {
-            tile_size: tile,
-            voxel_size: 0.0,
-            voxel_spacing_ratio: 4.0,
-            thin_ratio: 4.0,
-            max_distance_voxels: 6.0,
-            halo_fraction: 0.05,
-            margin_voxels: 2,
-            seed_dilation_cells: 1,
-            max_neighbours: 32,
-        }
+        test_params(tile, 32)
     }
 
     #[test]

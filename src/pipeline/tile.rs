@@ -143,8 +143,8 @@ fn touches(core: &([i64; 3], [i64; 3]), c: [i64; 3]) -> bool {
     (0..3).all(|a| c[a] >= core.0[a] - 1 && c[a] <= core.1[a])
 }
 
-/// Counts of a tile's points on a coarse grid over its gather box (at most 64 cells a side,
-/// 1 MiB), as 3-D prefix sums: an O(1) certificate that at least `k` points lie within a radius
+/// Counts of a tile's points on a coarse grid over its gather box (at most 64 cells a side:
+/// 65³ prefix sums, 1.1 MB), as 3-D prefix sums: an O(1) certificate that at least `k` points lie within a radius
 /// of a query, so that only the sparse spots need a k-nearest query.
 struct Counts {
     origin: [f64; 3],
@@ -542,18 +542,7 @@ mod tests {
     /// Runs tiles (0,0,0) and (1,0,0) on `points` (given relative to the point where their
     /// cores meet) and returns them.
     fn two_tiles(points: impl Fn([f64; 3]) -> Vec<[f64; 3]>) -> (Plan, TileResult, TileResult) {
-        let params = super::super::plan::PlanParams {
-            tile_size: 1.0,
-            voxel_size: 0.0,
-            voxel_spacing_ratio: 4.0,
-            thin_ratio: 4.0,
-            max_distance_voxels: 6.0,
-            halo_fraction: 0.05,
-            margin_voxels: 2,
-            seed_dilation_cells: 1,
-            max_neighbours: 8,
-        };
-        let plan = Plan::new(([0.0; 3], [2.0, 1.0, 1.0]), 0.01, &params);
+        let plan = Plan::new(([0.0; 3], [2.0, 1.0, 1.0]), 0.01, &super::super::plan::test_params(1.0, 8));
         let (lo, hi) = plan.core_box([0, 0, 0]);
         let seam = [hi[0], 0.5 * (lo[1] + hi[1]), 0.5 * (lo[2] + hi[2])];
         let pts = points(seam);
