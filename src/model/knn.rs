@@ -7,9 +7,12 @@ use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rustc_hash::FxHashMap;
 
 /// Exact k-nearest-neighbour search over f32 points in the model frame: a uniform grid of
-/// cells (points sorted by cell, occupied cells in a hash map), searched ring by ring around the
-/// query's cell until no unsearched cell can hold a nearer point. Ties are broken by point index,
-/// so the result is the brute-force order ([`knn_brute`]).
+/// cells (points sorted by cell, occupied cells in a hash map). Queries run in cell order, the
+/// queries of a cell against one gather of the 3 × 3 × 3 cells around it; a query that block
+/// cannot answer is searched ring by ring around its cell until no unsearched cell can hold a
+/// nearer point. Ties are broken by point index, so the result is the brute-force order
+/// ([`knn_brute`]). The cell-ordered blocks took `bench_knn` from 922–1,007 to 462 ns a
+/// 16-neighbour self-query and from 1,381–1,444 to 777 ns a 32-neighbour lattice query (session 30).
 ///
 /// Replaced kiddo's `ImmutableKdTree::nearest_n` for the queries near the cloud (the tiles'
 /// lattice points, the encoder's own points): about 14 µs a 32-neighbour query here, 40 % of the
@@ -39,6 +42,58 @@ pub struct Knn {
 /// Cells looked up (plus ring columns) before a query goes to the k-d tree: the 5 × 5 × 5
 /// cells around the query and a little more.
 const FAR_LOOKUPS: usize = 160;
+
+/// Queries per parallel chunk of [`Knn::knn`]'s cell-ordered search.
+const SEARCH_CHUNK: usize = 256;
+
+/// Queries whose results [`Knn::knn`] holds before copying them to their rows.
+const SEARCH_SLAB: usize = 16_384;
+
+/// [`Knn::cell_key`] of a query outside the occupied cells.
+const FAR_KEY: u64 = u64::MAX;
+
+/// The points of the cells around one cell, as coordinate columns, with the per-query buffers
+/// of [`Knn::search_block`].
+#[derive(Default)]
+struct Block {
+    /// The centre cell gathered.
+    cell: Option<[i64; 3]>,
+    xs: Vec<f32>,
+    ys: Vec<f32>,
+    zs: Vec<f32>,
+    ids: Vec<u32>,
+    d: Vec<f32>,
+    keys: Vec<u64>,
+    best: Vec<(f32, u32)>,
+}
+
+impl Block {
+    /// The points of the occupied cells within `r` cells of `c`.
+    fn gather(&mut self, knn: &Knn, c: [i64; 3], r: i64) {
+        self.cell = Some(c);
+        self.xs.clear();
+        self.ys.clear();
+        self.zs.clear();
+        self.ids.clear();
+        let (lo, hi) = (knn.lo.map(i64::from), knn.hi.map(i64::from));
+        let range = |a: usize| (c[a] - r).max(lo[a])..=(c[a] + r).min(hi[a]);
+        for x in range(0) {
+            for y in range(1) {
+                for z in range(2) {
+                    if let Some(&(s, e)) = knn.cells.get(&[x as i32, y as i32, z as i32]) {
+                        let (s, e) = (s as usize, e as usize);
+                        for p in &knn.pts[s..e] {
+                            self.xs.push(p[0]);
+                            self.ys.push(p[1]);
+                            self.zs.push(p[2]);
+                        }
+                        self.ids.extend_from_slice(&knn.ids[s..e]);
+                    }
+                }
+            }
+        }
+    }
+}
 
 /// Average points per occupied cell the grid aims at. On surface samples a query's 3 × 3 × 3
 /// cells then hold about 90 points, so the 32 neighbours of the query path are mostly found in
@@ -101,6 +156,13 @@ impl Knn {
     /// The `k` nearest points of each query (nearest first, ties by index), `k` clamped to the
     /// cloud size and padded by repeating the last neighbour when the cloud is smaller.
     /// Row-major `[q, k]`.
+    ///
+    /// The queries are searched in cell order: the queries of one cell share one gather of the
+    /// points of the cells around it ([`Block`]), so the cell lookups are paid once a cell
+    /// instead of once a query, and the distances run over contiguous coordinates. A query
+    /// whose k-th neighbour the block cannot vouch for (nearer than anything outside it) and
+    /// a query outside the occupied cells take the ring search ([`Knn::nearest`]); both give
+    /// the brute-force order.
     pub fn knn(&self, queries: &[[f32; 3]], k: usize, out: &mut Vec<u32>) {
         out.clear();
         out.resize(queries.len() * k, 0);
@@ -108,19 +170,104 @@ impl Knn {
             return;
         }
         let kk = k.min(self.pts.len());
-        out.par_chunks_mut(k).zip(queries.par_iter()).for_each_init(
-            || Vec::with_capacity(kk + 1),
-            |best, (row, q)| {
-                self.nearest(q, kk, best);
-                for (j, &(_, i)) in best.iter().enumerate() {
-                    row[j] = i;
+        // The block: the 3 × 3 × 3 cells around a query's cell. On surface samples (about
+        // POINTS_PER_CELL a cell) it vouches for the 16 nearest of every query and the 32
+        // nearest of 94 % of lattice queries (bench_knn); 5 × 5 × 5 cells cost more than the
+        // ring searches they save.
+        let reach_cells = 1;
+        let mut order: Vec<(u64, u32)> = queries.iter().enumerate().map(|(i, q)| (self.cell_key(q), i as u32)).collect();
+        order.sort_unstable();
+        // Results in cell order a slab at a time, then copied to their rows: a slab's buffer,
+        // not a second `[q, k]` array (the encoder's level-0 search is 12.8 MB of rows).
+        let mut slab = vec![0u32; SEARCH_SLAB.min(queries.len()) * k];
+        for part in order.chunks(SEARCH_SLAB) {
+            let rows = &mut slab[..part.len() * k];
+            rows.par_chunks_mut(SEARCH_CHUNK * k).zip(part.par_chunks(SEARCH_CHUNK)).for_each_init(Block::default, |b, (rows, ord)| {
+                for (row, &(key, qi)) in rows.chunks_exact_mut(k).zip(ord) {
+                    let q = &queries[qi as usize];
+                    if key == FAR_KEY || !self.search_block(q, kk, reach_cells, b) {
+                        self.nearest(q, kk, &mut b.best);
+                    }
+                    for (j, &(_, i)) in b.best.iter().enumerate() {
+                        row[j] = i;
+                    }
+                    let last = row[kk - 1];
+                    for v in row.iter_mut().skip(kk) {
+                        *v = last;
+                    }
                 }
-                let last = row[kk - 1];
-                for v in row.iter_mut().skip(kk) {
-                    *v = last;
-                }
-            },
-        );
+            });
+            for (row, &(_, qi)) in rows.chunks_exact(k).zip(part) {
+                let qi = qi as usize;
+                out[qi * k..(qi + 1) * k].copy_from_slice(row);
+            }
+        }
+    }
+
+    /// The sort key of a query's cell, or [`FAR_KEY`] outside the occupied cells' box (grown by
+    /// two cells): 21 bits an axis, enough for the grid's at most 10⁶ cells a side.
+    fn cell_key(&self, q: &[f32; 3]) -> u64 {
+        let c = cell_of(q, self.origin, self.inv);
+        let mut key = 0u64;
+        for a in 0..3 {
+            let v = c[a] - (i64::from(self.lo[a]) - 2);
+            if v < 0 || c[a] > i64::from(self.hi[a]) + 2 {
+                return FAR_KEY;
+            }
+            key = (key << 21) | v as u64;
+        }
+        key
+    }
+
+    /// The `k` nearest of `q` into `b.best` from the points of the cells within
+    /// `reach_cells` of `q`'s cell (gathered once per cell); false when that block cannot
+    /// vouch for them (fewer than `k` points, or a k-th neighbour as far as the block's edge).
+    fn search_block(&self, q: &[f32; 3], k: usize, reach_cells: i64, b: &mut Block) -> bool {
+        let qc = cell_of(q, self.origin, self.inv);
+        if b.cell != Some(qc) {
+            b.gather(self, qc, reach_cells);
+        }
+        let n = b.xs.len();
+        if n < k {
+            return false;
+        }
+        let u = [0, 1, 2].map(|a| (f64::from(q[a]) - self.origin[a]) * self.inv);
+        let face = (0..3).map(|a| (u[a] - qc[a] as f64).min(qc[a] as f64 + 1.0 - u[a])).fold(f64::INFINITY, f64::min).max(0.0) * self.cell;
+        // As in `nearest`: every point outside the block is at least this far; only points
+        // nearer than that can be vouched for (all of them when the block covers the cloud).
+        let reach = (face + reach_cells as f64 * self.cell) * (1.0 - 1e-5);
+        let covered = (0..3).all(|a| qc[a] - reach_cells <= i64::from(self.lo[a]) && qc[a] + reach_cells >= i64::from(self.hi[a]));
+        let limit = if covered { f64::INFINITY } else { reach * reach };
+        // (distance bits, index) in one u64: distances are finite and ≥ 0, so the integer order
+        // is the (distance, index) order and the selection and sort compare plain integers.
+        // Every candidate is written; the end moves past it only if it is near enough.
+        let Block { xs, ys, zs, ids, d, keys, .. } = b;
+        let n = xs.len();
+        let (xs, ys, zs, ids) = (&xs[..n], &ys[..n], &zs[..n], &ids[..n]);
+        d.clear();
+        d.resize(n, 0.0);
+        // Columns of one length: the loop vectorises.
+        for (((di, &x), &y), &z) in d.iter_mut().zip(xs).zip(ys).zip(zs) {
+            *di = (x - q[0]).powi(2) + (y - q[1]).powi(2) + (z - q[2]).powi(2);
+        }
+        keys.clear();
+        keys.resize(n, 0);
+        let mut w = 0;
+        for (&di, &id) in d.iter().zip(ids) {
+            keys[w] = (u64::from(di.to_bits()) << 32) | u64::from(id);
+            w += usize::from(f64::from(di) < limit);
+        }
+        if w < k {
+            return false;
+        }
+        // The k nearest by (distance, index): every point as near as the k-th is among them.
+        let keys = &mut b.keys[..w];
+        keys.select_nth_unstable(k - 1);
+        let keys = &mut keys[..k];
+        keys.sort_unstable();
+        b.best.clear();
+        b.best.extend(keys.iter().map(|&key| (f32::from_bits((key >> 32) as u32), key as u32)));
+        true
     }
 
     /// The `k` (≤ the cloud size) nearest points of `q` into `best`: (squared distance, index),
