@@ -74,11 +74,15 @@ fn rate(threads: usize, lanes: u64, f: fn() -> f32) -> f64 {
     (threads as u64 * OPS * lanes * 2) as f64 / t.elapsed().as_secs_f64() / 1e9
 }
 
+/// A measurement: name, whether the CPU has it, products per instruction, the loop.
+#[cfg(target_arch = "x86_64")]
+type Run = (&'static str, bool, u64, fn() -> f32);
+
 #[cfg(target_arch = "x86_64")]
 #[allow(unsafe_code)]
 fn main() {
     // SAFETY (each call below): the features were detected on this CPU first.
-    let runs: [(&str, bool, u64, fn() -> f32); 3] = [
+    let runs: [Run; 3] = [
         ("f32 FMA, AVX-512", is_x86_feature_detected!("avx512f"), 16, || unsafe { fma512() }),
         ("f32 FMA, AVX2", is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma"), 8, || unsafe { fma256() }),
         ("u8 x i8 VNNI, AVX-512", is_x86_feature_detected!("avx512vnni"), 64, || unsafe { vnni512() }),

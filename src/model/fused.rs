@@ -546,20 +546,31 @@ fn dense_blocks<const R: usize, const W: usize, const FMA: bool>(d: View, x: &[f
 #[inline(always)]
 fn rows_block<const R: usize, const W: usize, const FMA: bool>(d: View, x: &[f32], relu: bool, y: &mut [f32]) {
     let (k, n) = (d.k, d.n);
-    let x: [&[f32]; R] = std::array::from_fn(|r| &x[r * k..(r + 1) * k]);
-    // The AVX2 blocks (R ≤ 4; AVX-512 runs R = 8 and vectorises well as written) and the
-    // AVX-512 path's single-row tails. `FMA` is set only by the AVX2 and AVX-512 entry points,
-    // which `Isa::detect` chose after checking AVX2 and FMA on this CPU.
+    // The AVX-512 blocks (R = 8) and the AVX2 ones (R ≤ 4, and the AVX-512 path's 8-column
+    // blocks and single-row tails). `FMA` is set only by the AVX2 and AVX-512 entry points,
+    // which `Isa::detect` chose after checking AVX2 and FMA (and AVX-512F for R = 8).
     #[cfg(target_arch = "x86_64")]
-    if FMA && R <= 4 {
-        assert!(y.len() >= R * n && d.packed.len() >= n / W * k * W && d.b.len() >= n);
-        // SAFETY: AVX2 and FMA are present (above); the asserts and `x`'s slices bound every access.
+    if FMA && R == 8 && W == NC {
+        assert!(x.len() >= R * k && y.len() >= R * n && d.packed.len() >= n / W * k * W && d.b.len() >= n);
+        // SAFETY: R = 8 with FMA comes only from the AVX-512 entry points, which
+        // `Isa::detect` chose after checking AVX-512F on this CPU; the asserts bound every access.
         #[allow(unsafe_code)]
         unsafe {
-            rows_block_avx2::<R, W>(d, &x, relu, y)
+            rows_block_avx512::<R>(d, x, relu, y)
         };
         return;
     }
+    #[cfg(target_arch = "x86_64")]
+    if FMA && (R <= 4 || W == NC_HALF) {
+        assert!(x.len() >= R * k && y.len() >= R * n && d.packed.len() >= n / W * k * W && d.b.len() >= n);
+        // SAFETY: AVX2 and FMA are present (above); the asserts bound every access.
+        #[allow(unsafe_code)]
+        unsafe {
+            rows_block_avx2::<R, W>(d, x, relu, y)
+        };
+        return;
+    }
+    let x: [&[f32]; R] = std::array::from_fn(|r| &x[r * k..(r + 1) * k]);
     for (cb, wblock) in d.packed.chunks_exact(k * W).enumerate() {
         let c0 = cb * W;
         let bias: &[f32; W] = d.b[c0..c0 + W].try_into().expect("bias block");
@@ -592,7 +603,7 @@ fn rows_block<const R: usize, const W: usize, const FMA: bool>(d: View, x: &[f32
 #[target_feature(enable = "avx2,fma")]
 #[inline]
 #[allow(unsafe_code)]
-unsafe fn rows_block_avx2<const R: usize, const W: usize>(d: View, x: &[&[f32]; R], relu: bool, y: &mut [f32]) {
+unsafe fn rows_block_avx2<const R: usize, const W: usize>(d: View, x: &[f32], relu: bool, y: &mut [f32]) {
     use std::arch::x86_64::*;
     const { assert!(W == 8 || W == 16) };
     let (k, n) = (d.k, d.n);
@@ -601,7 +612,7 @@ unsafe fn rows_block_avx2<const R: usize, const W: usize>(d: View, x: &[&[f32]; 
     for (cb, wblock) in d.packed.chunks_exact(k * W).enumerate() {
         let c0 = cb * W;
         // SAFETY (all pointer reads and writes below): `wblock` holds `k` rows of `W`, the bias
-        // `n ≥ c0 + W` values, each `x[r]` `k` values, and `y` `R` rows of `n`.
+        // `n ≥ c0 + W` values, `x` `R` rows of `k`, and `y` `R` rows of `n`.
         unsafe {
             let bp = d.b.as_ptr().add(c0);
             let mut acc = [[zero; 2]; R];
@@ -612,7 +623,7 @@ unsafe fn rows_block_avx2<const R: usize, const W: usize>(d: View, x: &[&[f32]; 
                 }
             }
             let wp = wblock.as_ptr();
-            let xp: [*const f32; R] = std::array::from_fn(|r| x[r].as_ptr());
+            let xp: [*const f32; R] = std::array::from_fn(|r| x.as_ptr().add(r * k));
             for kk in 0..k {
                 let w0 = _mm256_loadu_ps(wp.add(kk * W));
                 let w1 = if W == 16 { _mm256_loadu_ps(wp.add(kk * W + 8)) } else { zero };
@@ -629,6 +640,66 @@ unsafe fn rows_block_avx2<const R: usize, const W: usize>(d: View, x: &[&[f32]; 
                     let o = if relu { _mm256_max_ps(av, zero) } else { av };
                     _mm256_storeu_ps(yp.add(r * n + c0 + 8 * v), o);
                 }
+            }
+        }
+    }
+}
+
+/// [`rows_block`] for AVX-512 and 16-column blocks, two blocks at a time: each weight row is
+/// loaded into a register once for all `R` rows, and the rows are read through raw pointers.
+/// The generic loop compiled to a weight load and a bounds check per row and multiply-add
+/// (`perf annotate`: 20 loads for 8 multiply-adds, a quarter of the machine's multiply-add
+/// peak, `examples/bench_peak`). Each output is the same chain of fused multiply-adds onto its
+/// bias in the same order, so the bits do not change.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+#[allow(unsafe_code)]
+unsafe fn rows_block_avx512<const R: usize>(d: View, x: &[f32], relu: bool, y: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let (k, n) = (d.k, d.n);
+    let blocks = n / NC;
+    let zero = _mm512_setzero_ps();
+    let yp = y.as_mut_ptr();
+    let mut cb = 0;
+    // SAFETY (all pointer reads and writes below): the packed weights hold `blocks` blocks of
+    // `k` rows of 16, the bias `n` values, `x` `R` rows of `k`, and `y` `R` rows of `n`.
+    unsafe {
+        let xp: [*const f32; R] = std::array::from_fn(|r| x.as_ptr().add(r * k));
+        while cb + 2 <= blocks {
+            let c0 = cb * NC;
+            let (w0, w1) = (d.packed.as_ptr().add(cb * k * NC), d.packed.as_ptr().add((cb + 1) * k * NC));
+            let (b0, b1) = (_mm512_loadu_ps(d.b.as_ptr().add(c0)), _mm512_loadu_ps(d.b.as_ptr().add(c0 + NC)));
+            let mut a0 = [b0; R];
+            let mut a1 = [b1; R];
+            for kk in 0..k {
+                let (v0, v1) = (_mm512_loadu_ps(w0.add(kk * NC)), _mm512_loadu_ps(w1.add(kk * NC)));
+                for r in 0..R {
+                    let xv = _mm512_set1_ps(*xp[r].add(kk));
+                    a0[r] = _mm512_fmadd_ps(xv, v0, a0[r]);
+                    a1[r] = _mm512_fmadd_ps(xv, v1, a1[r]);
+                }
+            }
+            for r in 0..R {
+                let (o0, o1) = if relu { (_mm512_max_ps(a0[r], zero), _mm512_max_ps(a1[r], zero)) } else { (a0[r], a1[r]) };
+                _mm512_storeu_ps(yp.add(r * n + c0), o0);
+                _mm512_storeu_ps(yp.add(r * n + c0 + NC), o1);
+            }
+            cb += 2;
+        }
+        if cb < blocks {
+            let c0 = cb * NC;
+            let w0 = d.packed.as_ptr().add(cb * k * NC);
+            let mut a0 = [_mm512_loadu_ps(d.b.as_ptr().add(c0)); R];
+            for kk in 0..k {
+                let v0 = _mm512_loadu_ps(w0.add(kk * NC));
+                for r in 0..R {
+                    a0[r] = _mm512_fmadd_ps(_mm512_set1_ps(*xp[r].add(kk)), v0, a0[r]);
+                }
+            }
+            for r in 0..R {
+                let o0 = if relu { _mm512_max_ps(a0[r], zero) } else { a0[r] };
+                _mm512_storeu_ps(yp.add(r * n + c0), o0);
             }
         }
     }
@@ -842,9 +913,19 @@ mod tests {
 
     #[test]
     fn column_blocks_give_the_dot_products_bits() {
-        // 8 outputs take the half-width blocks, 16 and 32 the full ones, 3 and 12 the narrow path.
-        let isa = Isa::detect();
-        for n in [3usize, 8, 12, 16, 24, 32] {
+        // 8 and 24 outputs take the half-width blocks, 16, 32 and 48 the full ones (AVX-512: one
+        // block, a pair, a pair and one), 3 and 12 the narrow path.
+        let mut simd = Vec::new();
+        #[cfg(target_arch = "x86_64")]
+        {
+            if matches!(Isa::detect(), Isa::Avx512) {
+                simd.push(Isa::Avx512);
+            }
+            if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+                simd.push(Isa::Avx2);
+            }
+        }
+        for n in [3usize, 8, 12, 16, 24, 32, 48] {
             for k in [1usize, 3, 17, 128] {
                 let d = Dense::new(k, n, values(k * n, 1 + n as u64), values(n, 2 + k as u64));
                 for rows in [1usize, 7, 8, 9, 64] {
@@ -856,8 +937,9 @@ mod tests {
                         dense::<4, false>(&d, &x, rows, relu, &mut got);
                         let same = want.iter().zip(&got).all(|(a, b)| a.to_bits() == b.to_bits());
                         assert!(same, "n {n}, k {k}, rows {rows}, relu {relu}: blocks differ from the dot products");
-                        // The detected SIMD kernels against the dot products with multiply-adds.
-                        if isa.name() != "portable" {
+                        // The detected SIMD kernels (and the AVX2 ones on an AVX-512 machine)
+                        // against the dot products with multiply-adds.
+                        for isa in simd.iter().copied() {
                             dense_narrow::<true>(d.view(), &x, rows, relu, &mut want);
                             isa.dense(&d, &x, rows, relu, &mut got);
                             let same = want.iter().zip(&got).all(|(a, b)| a.to_bits() == b.to_bits());

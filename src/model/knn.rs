@@ -244,14 +244,16 @@ impl Knn {
         let Block { xs, ys, zs, ids, d, keys, .. } = b;
         let n = xs.len();
         let (xs, ys, zs, ids) = (&xs[..n], &ys[..n], &zs[..n], &ids[..n]);
-        d.clear();
-        d.resize(n, 0.0);
+        // The buffers only grow (every entry used is written first): no fill per query.
+        if d.len() < n {
+            d.resize(n, 0.0);
+            keys.resize(n, 0);
+        }
+        let d = &mut d[..n];
         // Columns of one length: the loop vectorises.
         for (((di, &x), &y), &z) in d.iter_mut().zip(xs).zip(ys).zip(zs) {
             *di = (x - q[0]).powi(2) + (y - q[1]).powi(2) + (z - q[2]).powi(2);
         }
-        keys.clear();
-        keys.resize(n, 0);
         let mut w = 0;
         for (&di, &id) in d.iter().zip(ids) {
             keys[w] = (u64::from(di.to_bits()) << 32) | u64::from(id);
