@@ -219,6 +219,17 @@ impl Knn {
         key
     }
 
+    /// Distance from `q` to the nearest face of its cell `qc`.
+    fn face_distance(&self, q: &[f32; 3], qc: [i64; 3]) -> f64 {
+        let u = [0, 1, 2].map(|a| (f64::from(q[a]) - self.origin[a]) * self.inv);
+        (0..3).map(|a| (u[a] - qc[a] as f64).min(qc[a] as f64 + 1.0 - u[a])).fold(f64::INFINITY, f64::min).max(0.0) * self.cell
+    }
+
+    /// Whether the cells within `r` of `qc` hold every occupied cell.
+    fn covers(&self, qc: [i64; 3], r: i64) -> bool {
+        (0..3).all(|a| qc[a] - r <= i64::from(self.lo[a]) && qc[a] + r >= i64::from(self.hi[a]))
+    }
+
     /// The `k` nearest of `q` into `b.best` from the points of the cells within
     /// `reach_cells` of `q`'s cell (gathered once per cell); false when that block cannot
     /// vouch for them (fewer than `k` points, or a k-th neighbour as far as the block's edge).
@@ -231,18 +242,16 @@ impl Knn {
         if n < k {
             return false;
         }
-        let u = [0, 1, 2].map(|a| (f64::from(q[a]) - self.origin[a]) * self.inv);
-        let face = (0..3).map(|a| (u[a] - qc[a] as f64).min(qc[a] as f64 + 1.0 - u[a])).fold(f64::INFINITY, f64::min).max(0.0) * self.cell;
+        let face = self.face_distance(q, qc);
         // As in `nearest`: every point outside the block is at least this far; only points
         // nearer than that can be vouched for (all of them when the block covers the cloud).
         let reach = (face + reach_cells as f64 * self.cell) * (1.0 - 1e-5);
-        let covered = (0..3).all(|a| qc[a] - reach_cells <= i64::from(self.lo[a]) && qc[a] + reach_cells >= i64::from(self.hi[a]));
+        let covered = self.covers(qc, reach_cells);
         let limit = if covered { f64::INFINITY } else { reach * reach };
         // (distance bits, index) in one u64: distances are finite and ≥ 0, so the integer order
         // is the (distance, index) order and the selection and sort compare plain integers.
         // Every candidate is written; the end moves past it only if it is near enough.
         let Block { xs, ys, zs, ids, d, keys, .. } = b;
-        let n = xs.len();
         let (xs, ys, zs, ids) = (&xs[..n], &ys[..n], &zs[..n], &ids[..n]);
         // The buffers only grow (every entry used is written first): no fill per query.
         if d.len() < n {
@@ -281,10 +290,8 @@ impl Knn {
     /// mispredicted compares and shifts (`perf annotate`: the search was 23 % of a tile).
     fn nearest(&self, q: &[f32; 3], k: usize, best: &mut Vec<(f32, u32)>) {
         best.clear();
-        let u = [0, 1, 2].map(|a| (f64::from(q[a]) - self.origin[a]) * self.inv);
         let qc = cell_of(q, self.origin, self.inv);
-        // Distance from q to the nearest face of its own cell.
-        let face = (0..3).map(|a| (u[a] - qc[a] as f64).min(qc[a] as f64 + 1.0 - u[a])).fold(f64::INFINITY, f64::min).max(0.0) * self.cell;
+        let face = self.face_distance(q, qc);
         // Rings nearer than the occupied cells' box are empty: start at the first that meets it.
         let mut r: i64 = (0..3).map(|a| (i64::from(self.lo[a]) - qc[a]).max(qc[a] - i64::from(self.hi[a])).max(0)).max().unwrap_or(0);
         let mut lookups = 0usize;
@@ -309,7 +316,7 @@ impl Knn {
             // covers the f32 rounding of the distances compared with it.
             let reach = (face + r as f64 * self.cell) * (1.0 - 1e-5);
             let done = best.len() == k && f64::from(limit) < reach * reach;
-            let covered = (0..3).all(|a| qc[a] - r <= i64::from(self.lo[a]) && qc[a] + r >= i64::from(self.hi[a]));
+            let covered = self.covers(qc, r);
             if done || covered {
                 best.sort_unstable_by(order);
                 return;
