@@ -19,6 +19,15 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
+/// This process's user + system CPU seconds (from `/proc/self/stat`; 0 where it is missing).
+fn cpu_secs() -> f64 {
+    let s = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    // Fields after the command name (which may hold spaces): utime and stime are the 12th and 13th.
+    let rest = s.rsplit_once(')').map_or("", |(_, r)| r);
+    let f: Vec<f64> = rest.split_whitespace().skip(11).take(2).filter_map(|v| v.parse().ok()).collect();
+    f.iter().sum::<f64>() / 100.0
+}
+
 fn main() {
     let profile = std::env::args().nth(1).unwrap_or_else(|| "cpu".into());
     let cfg = NetConfig::by_name(&profile).expect("profile: cpu, paper or tiny");
@@ -46,22 +55,31 @@ fn main() {
     let fused = FusedEncoder::new(&model, &cfg);
     let mut ws = Workspace::with_budget(budget);
     let (mut prep_s, mut fused_s) = (Vec::new(), Vec::new());
+    let (mut prep_cpu, mut fused_cpu) = (0.0, 0.0);
     let reps = if points > 50_000 { 3 } else { 7 };
     for _ in 0..reps {
         let c = cloud(&mut rng);
-        let t = Instant::now();
+        let (t, c0) = (Instant::now(), cpu_secs());
         let prep = prepare_encoder(c, &cfg, &mut rng);
         prep_s.push(t.elapsed().as_secs_f64());
-        let t = Instant::now();
+        let (t, c1) = (Instant::now(), cpu_secs());
+        prep_cpu += c1 - c0;
         let v = fused.forward_in(&prep, &mut ws);
         fused_s.push(t.elapsed().as_secs_f64());
+        fused_cpu += cpu_secs() - c1;
         assert_eq!(v.len(), points * cfg.latent);
     }
-    let fused_ms = median(fused_s) * 1e3;
+    let fused_ms = median(fused_s.clone()) * 1e3;
     println!(
         "fused: prepare {:.1} ms, forward {fused_ms:.1} ms / pass (medians of {reps}); {:.0} points/s through the forward",
-        median(prep_s) * 1e3,
+        median(prep_s.clone()) * 1e3,
         points as f64 / (fused_ms * 1e-3)
+    );
+    println!(
+        "CPU use (all passes; {} threads): prepare {:.0} %, forward {:.0} %",
+        rayon::current_num_threads(),
+        100.0 * prep_cpu / prep_s.iter().sum::<f64>(),
+        100.0 * fused_cpu / fused_s.iter().sum::<f64>()
     );
     if args.get(2).map(String::as_str) == Some("fused-only") {
         return;
@@ -81,7 +99,7 @@ fn main() {
         let burn_ms = median(fwd_s) * 1e3;
         println!(
             "burn, {b} per forward: prepare {:.1} ms / pass, forward {burn_ms:.1} ms / pass (medians of 5), fused {:.1}× faster",
-            median(prep_s) * 1e3,
+            median(prep_s.clone()) * 1e3,
             burn_ms / fused_ms
         );
     }

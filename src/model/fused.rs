@@ -34,6 +34,18 @@ pub(crate) fn zeros(n: usize) -> Vec<f32> {
     v
 }
 
+/// [`zeros`] written by the thread pool for large `n`: the encoder's level-0 buffers (megabytes)
+/// were zeroed, and their pages faulted in, by the calling thread while the other cores
+/// waited for the layer that fills them.
+pub(crate) fn zeros_par(n: usize) -> Vec<f32> {
+    if n < 1 << 16 {
+        return zeros(n);
+    }
+    let mut v = Vec::with_capacity(n);
+    v.par_extend(rayon::iter::repeat_n(0.0f32, n));
+    v
+}
+
 /// A 1-D burn tensor as `f32`s (also what the fused encoder copies its scalars with).
 pub(crate) fn vec1(t: Tensor<1>) -> Vec<f32> {
     t.into_data().convert::<f32>().try_to_vec::<f32>().unwrap_or_default()
@@ -68,16 +80,16 @@ impl Dense {
     /// `y = x·W + b` for `rows` rows of `x` (`[rows, k]` row-major) with the kernels the query
     /// path uses, parallel over 64-row chunks: what `bench_model` compares with burn's matmul.
     pub fn forward(&self, x: &[f32], rows: usize, y: &mut [f32]) {
-        self.forward_with(Isa::detect(), x, rows, y);
+        self.forward_with(Isa::detect(), x, rows, false, y);
     }
 
     /// [`Dense::forward`] with the kernels of `isa` (the fused encoder passes its own, so that
-    /// tests can force the portable ones).
-    pub(crate) fn forward_with(&self, isa: Isa, x: &[f32], rows: usize, y: &mut [f32]) {
+    /// tests can force the portable ones), then `max(·, 0)` when `relu`.
+    pub(crate) fn forward_with(&self, isa: Isa, x: &[f32], rows: usize, relu: bool, y: &mut [f32]) {
         let (k, n) = (self.k, self.n);
         assert!(x.len() >= rows * k && y.len() >= rows * n, "dense buffers");
         y[..rows * n].par_chunks_mut(64 * n).zip(x[..rows * k].par_chunks(64 * k)).for_each(|(yc, xc)| {
-            isa.dense(self, xc, xc.len() / k, false, yc);
+            isa.dense(self, xc, xc.len() / k, relu, yc);
         });
     }
 
@@ -372,7 +384,7 @@ pub(crate) fn sized(v: &mut Vec<f32>, n: usize) -> &mut [f32] {
 pub(crate) fn sized_fresh(v: &mut Vec<f32>, n: usize) -> &mut [f32] {
     if v.len() < n {
         *v = Vec::new();
-        *v = zeros(n);
+        *v = zeros_par(n);
     }
     &mut v[..n]
 }

@@ -13,7 +13,7 @@ use burn::module::Module;
 use rayon::prelude::*;
 
 use super::batch::EncoderPrep;
-use super::fused::{Dense, Isa, sized_fresh, vec1, zeros};
+use super::fused::{Dense, Isa, sized_fresh, vec1, zeros, zeros_par};
 use super::net::{Encoder, FkaConv, InstanceNorm, NetConfig, PpsurfNet, ResBlock};
 
 /// Support points per parallel chunk.
@@ -189,7 +189,7 @@ impl Conv {
     }
 
     /// `x`: `[Nsrc × cin]` at `src`; `idx`: `[M·k]` rows of `src` around each `support` point
-    /// → `[M × cout]` (batch norm applied, no activation).
+    /// → `[M × cout]` (batch norm applied, then the ReLU that follows every conv of the encoder).
     ///
     /// The three passes work on `[M·k × ks]` neighbour rows, and the two instance norms need
     /// statistics over all of them before the next pass. A block's keyed pass can hold a few
@@ -203,7 +203,7 @@ impl Conv {
         assert_eq!(idx.len(), m * k, "neighbour rows");
         let rows = m * k;
         let cout = self.cv.dims().1;
-        let mut y = zeros(m * cout);
+        let mut y = zeros_par(m * cout);
         if m == 0 {
             return y;
         }
@@ -312,7 +312,7 @@ impl Conv {
                 let mix = Mix { k, ks, scale: sc, shift: sh, wa: &self.fc3_a, wg: &self.fc3_g };
                 let c = Nbhd { src, support: &support[m0..m0 + n], idx: &idx[m0 * k..(m0 + n) * k], k };
                 kernel_and_aggregate(isa, &mix, &c, bc, wc, x, cin, agg);
-                isa.dense(&self.cv, agg, n, false, yc);
+                isa.dense(&self.cv, agg, n, true, yc);
             });
     }
 }
@@ -503,10 +503,10 @@ fn kernel_and_aggregate_body(isa: Isa, mix: &Mix<'_>, c: &Nbhd<'_>, b: &mut [f32
     }
 }
 
-/// `y = x·W + b` over `rows` rows, parallel over row chunks.
-fn dense_par(isa: Isa, d: &Dense, x: &[f32], rows: usize) -> Vec<f32> {
-    let mut y = zeros(rows * d.dims().1);
-    d.forward_with(isa, x, rows, &mut y);
+/// `y = x·W + b` over `rows` rows (then `max(·, 0)` when `relu`), parallel over row chunks.
+fn dense_par(isa: Isa, d: &Dense, x: &[f32], rows: usize, relu: bool) -> Vec<f32> {
+    let mut y = zeros_par(rows * d.dims().1);
+    d.forward_with(isa, x, rows, relu, &mut y);
     y
 }
 
@@ -524,7 +524,7 @@ fn dense_cat_relu(isa: Isa, d: &Dense, rows: usize, fill: impl Fn(usize, &mut [f
 fn dense_cat_relu_then(isa: Isa, d: &Dense, then: Option<&Dense>, rows: usize, fill: impl Fn(usize, &mut [f32]) + Sync) -> Vec<f32> {
     let (k, n) = d.dims();
     let out_cols = then.map_or(n, |t| t.dims().1);
-    let mut y = zeros(rows * out_cols);
+    let mut y = zeros_par(rows * out_cols);
     y.par_chunks_mut(64 * out_cols).enumerate().for_each_init(
         || (Vec::new(), Vec::new()),
         |(buf, mid), (ci, yc)| {
@@ -535,15 +535,11 @@ fn dense_cat_relu_then(isa: Isa, d: &Dense, then: Option<&Dense>, rows: usize, f
                 fill(ci * 64 + r, row);
             }
             match then {
-                None => {
-                    isa.dense(d, buf, nr, false, yc);
-                    relu_in_place(yc);
-                }
+                None => isa.dense(d, buf, nr, true, yc),
                 Some(t) => {
                     mid.clear();
                     mid.resize(nr * n, 0.0);
-                    isa.dense(d, buf, nr, false, mid);
-                    relu_in_place(mid);
+                    isa.dense(d, buf, nr, true, mid);
                     isa.dense(t, mid, nr, false, yc);
                 }
             }
@@ -558,12 +554,6 @@ fn up_row(x: &[f32], c: usize, skip: &[f32], cs: usize, up: &[u32], i: usize, ro
     let u = up[i] as usize;
     row[..c].copy_from_slice(&x[u * c..(u + 1) * c]);
     row[c..].copy_from_slice(&skip[i * cs..(i + 1) * cs]);
-}
-
-fn relu_in_place(v: &mut [f32]) {
-    for x in v {
-        *x = x.max(0.0);
-    }
 }
 
 /// Bottleneck residual block (reference §1.2).
@@ -587,40 +577,48 @@ impl Res {
     fn forward(&self, isa: Isa, x: &[f32], nb: &Nbhd<'_>, downsample: bool, ws: &mut Workspace) -> Vec<f32> {
         let Nbhd { src, support, idx, k } = *nb;
         let nsrc = src.len();
-        let mut h0 = dense_par(isa, &self.cv0, x, nsrc);
-        relu_in_place(&mut h0);
-        let mut h = self.conv.forward(isa, &h0, nb, ws);
+        // The ReLUs run inside the kernels (the same `max`, on the same values) and the
+        // shortcut below in parallel chunks: run alone on one thread, these element loops left
+        // the second core idle for a sixth of a forward pass (`examples/bench_encoder`).
+        let h0 = dense_par(isa, &self.cv0, x, nsrc, true);
+        let h = self.conv.forward(isa, &h0, nb, ws);
         // Freed as soon as they are read: at level 0 of a block's pass each is megabytes.
         drop(h0);
-        relu_in_place(&mut h);
-        let mut out = dense_par(isa, &self.cv2, &h, support.len());
+        let mut out = dense_par(isa, &self.cv2, &h, support.len(), false);
         drop(h);
         let cout = self.cv2.dims().1;
         let projected;
         let s: &[f32] = match &self.short {
             Some(d) => {
-                projected = dense_par(isa, d, x, nsrc);
+                projected = dense_par(isa, d, x, nsrc, false);
                 &projected
             }
             None => x,
         };
+        let rows = CHUNK * cout;
         if downsample {
-            for (i, o) in out.chunks_exact_mut(cout).enumerate() {
-                let mut mx = vec![f32::NEG_INFINITY; cout];
-                for j in 0..k {
-                    let r = &s[idx[i * k + j] as usize * cout..][..cout];
-                    for (m, &v) in mx.iter_mut().zip(r) {
-                        *m = m.max(v);
+            out.par_chunks_mut(rows).enumerate().for_each_init(Vec::new, |mx, (ci, oc)| {
+                for (r, o) in oc.chunks_exact_mut(cout).enumerate() {
+                    let i = ci * CHUNK + r;
+                    mx.clear();
+                    mx.resize(cout, f32::NEG_INFINITY);
+                    for j in 0..k {
+                        let r = &s[idx[i * k + j] as usize * cout..][..cout];
+                        for (m, &v) in mx.iter_mut().zip(r) {
+                            *m = m.max(v);
+                        }
+                    }
+                    for (v, &m) in o.iter_mut().zip(mx.iter()) {
+                        *v = (*v + m).max(0.0);
                     }
                 }
-                for (v, m) in o.iter_mut().zip(mx) {
-                    *v = (*v + m).max(0.0);
-                }
-            }
+            });
         } else {
-            for (v, sv) in out.iter_mut().zip(s) {
-                *v = (*v + sv).max(0.0);
-            }
+            out.par_chunks_mut(rows).zip(s.par_chunks(rows)).for_each(|(oc, sc)| {
+                for (v, sv) in oc.iter_mut().zip(sc) {
+                    *v = (*v + sv).max(0.0);
+                }
+            });
         }
         out
     }
@@ -686,8 +684,7 @@ impl FusedEncoder {
         let p0 = &lv[0];
         let ones = vec![1f32; p0.len() * 3];
         let same = |l: usize| Nbhd { src: &lv[l], support: &lv[l], idx: &prep.same[l], k: k(l) };
-        let mut x0 = self.cv0.forward(isa, &ones, &same(0), ws);
-        relu_in_place(&mut x0);
+        let x0 = self.cv0.forward(isa, &ones, &same(0), ws);
         let mut skips = vec![self.res_same0.forward(isa, &x0, &same(0), false, ws)];
         drop((x0, ones));
         for l in 1..lv.len() {
@@ -712,7 +709,7 @@ impl FusedEncoder {
         });
         drop(top);
         if lv.len() == 1 {
-            let out = dense_par(isa, &self.fcout, &x, p0.len());
+            let out = dense_par(isa, &self.fcout, &x, p0.len(), false);
             sink(0, &out);
             return;
         }

@@ -35,19 +35,42 @@ pub struct Knn {
     /// Bounds of the occupied cells.
     lo: [i32; 3],
     hi: [i32; 3],
-    /// kiddo's tree over `pts`, for queries far from every point.
-    tree: ImmutableKdTree<f32, 3>,
+    /// kiddo's tree over `pts`, for queries far from every point, built by the first such
+    /// query: the encoder's self-queries and most tiles never need it, and its build ran on one
+    /// thread while the other core waited.
+    tree: std::sync::OnceLock<ImmutableKdTree<f32, 3>>,
 }
 
 /// Cells looked up (plus ring columns) before a query goes to the k-d tree: the 5 × 5 × 5
 /// cells around the query and a little more.
 const FAR_LOOKUPS: usize = 160;
 
-/// Queries per parallel chunk of [`Knn::knn`]'s cell-ordered search.
+/// Queries per parallel chunk of [`Knn::knn`]'s cell-ordered search (at most).
 const SEARCH_CHUNK: usize = 256;
 
-/// Queries whose results [`Knn::knn`] holds before copying them to their rows.
-const SEARCH_SLAB: usize = 16_384;
+/// Queries per parallel chunk of [`Knn::knn`] at the least (small batches).
+const MIN_SEARCH_CHUNK: usize = 16;
+
+/// The `[q, k]` result rows of [`Knn::knn`], written from the parallel search: each query
+/// index occurs once in its search order, so no two writes meet.
+struct Rows(*mut u32);
+
+// SAFETY: the pointer is only written through `put`, at rows no other thread writes (above),
+// while the `Vec` it points into is borrowed mutably by `Knn::knn` and not resized.
+#[allow(unsafe_code)]
+unsafe impl Sync for Rows {}
+
+impl Rows {
+    /// Writes `row` (`k` values) as row `qi`.
+    #[inline]
+    #[allow(unsafe_code)]
+    fn put(&self, qi: usize, row: &[u32]) {
+        let k = row.len();
+        // SAFETY: `qi < q` and the buffer holds `q · k` values (`Knn::knn` sized it); row `qi`
+        // is written by this call only (`Rows`).
+        unsafe { std::ptr::copy_nonoverlapping(row.as_ptr(), self.0.add(qi * k), k) };
+    }
+}
 
 /// [`Knn::cell_key`] of a query outside the occupied cells.
 const FAR_KEY: u64 = u64::MAX;
@@ -125,9 +148,10 @@ impl Knn {
         // A single point or coincident points: any cell works.
         let cell = if span > 0.0 { cell.max(span / 1e6) } else { 1.0 };
         let inv = 1.0 / cell;
+        // Parallel: the keys are distinct (the index is in them), so the order is the same.
         let mut order: Vec<([i32; 3], u32)> =
-            points.iter().enumerate().map(|(i, p)| (cell_of(p, origin, inv).map(|v| v as i32), i as u32)).collect();
-        order.sort_unstable();
+            points.par_iter().enumerate().map(|(i, p)| (cell_of(p, origin, inv).map(|v| v as i32), i as u32)).collect();
+        order.par_sort_unstable();
         let mut cells: FxHashMap<[i32; 3], (u32, u32)> = FxHashMap::default();
         let (mut clo, mut chi) = ([i32::MAX; 3], [i32::MIN; 3]);
         let mut i = 0;
@@ -144,13 +168,22 @@ impl Knn {
             }
             i = j;
         }
-        let pts: Vec<[f32; 3]> = order.iter().map(|&(_, i)| points[i as usize]).collect();
-        let ids = order.iter().map(|&(_, i)| i).collect();
-        // Over the points in cell order (its items index `pts`). An empty slice cannot build a
-        // tree; callers never search an empty cloud.
-        let tree = if pts.is_empty() { ImmutableKdTree::new_from_slice(&[[0.0f32; 3]]) } else { ImmutableKdTree::new_from_slice(&pts) };
-        let tree = tree.expect("k-d tree construction from finite points");
-        Knn { pts, ids, cells, origin, cell, inv, lo: clo, hi: chi, tree }
+        let pts: Vec<[f32; 3]> = order.par_iter().map(|&(_, i)| points[i as usize]).collect();
+        let ids = order.par_iter().map(|&(_, i)| i).collect();
+        Knn { pts, ids, cells, origin, cell, inv, lo: clo, hi: chi, tree: std::sync::OnceLock::new() }
+    }
+
+    /// kiddo's tree over the points in cell order (its items index `pts`). An empty slice
+    /// cannot build a tree; callers never search an empty cloud.
+    fn tree(&self) -> &ImmutableKdTree<f32, 3> {
+        self.tree.get_or_init(|| {
+            let tree = if self.pts.is_empty() {
+                ImmutableKdTree::new_from_slice(&[[0.0f32; 3]])
+            } else {
+                ImmutableKdTree::new_from_slice(&self.pts)
+            };
+            tree.expect("k-d tree construction from finite points")
+        })
     }
 
     /// The `k` nearest points of each query (nearest first, ties by index), `k` clamped to the
@@ -175,15 +208,22 @@ impl Knn {
         // nearest of 94 % of lattice queries (bench_knn); 5 × 5 × 5 cells cost more than the
         // ring searches they save.
         let reach_cells = 1;
-        let mut order: Vec<(u64, u32)> = queries.iter().enumerate().map(|(i, q)| (self.cell_key(q), i as u32)).collect();
-        order.sort_unstable();
-        // Results in cell order a slab at a time, then copied to their rows: a slab's buffer,
-        // not a second `[q, k]` array (the encoder's level-0 search is 12.8 MB of rows).
-        let mut slab = vec![0u32; SEARCH_SLAB.min(queries.len()) * k];
-        for part in order.chunks(SEARCH_SLAB) {
-            let rows = &mut slab[..part.len() * k];
-            rows.par_chunks_mut(SEARCH_CHUNK * k).zip(part.par_chunks(SEARCH_CHUNK)).for_each_init(Block::default, |b, (rows, ord)| {
-                for (row, &(key, qi)) in rows.chunks_exact_mut(k).zip(ord) {
+        // Parallel: the keys are distinct (the index is in them), so the order is the same.
+        let mut order: Vec<(u64, u32)> = queries.par_iter().enumerate().map(|(i, q)| (self.cell_key(q), i as u32)).collect();
+        order.par_sort_unstable();
+        // Each result goes straight to its query's row. A slab of results in cell order,
+        // copied to the rows afterwards, ran the copy on one thread (a quarter of the calling
+        // thread's time in a tile's searches, while the other core waited).
+        let rows = Rows(out.as_mut_ptr());
+        let rows = &rows;
+        // Smaller chunks for small batches, so that every thread gets some: a tile's growth
+        // waves are mostly batches of 64-512 queries (a fifth of its queries on the 1M block),
+        // which ran as one or two chunks of 256. The chunks change no result.
+        let chunk = (queries.len() / (8 * rayon::current_num_threads().max(1))).clamp(MIN_SEARCH_CHUNK, SEARCH_CHUNK);
+        order.par_chunks(chunk).for_each_init(
+            || (Block::default(), vec![0u32; k]),
+            |(b, row), ord| {
+                for &(key, qi) in ord {
                     let q = &queries[qi as usize];
                     if key == FAR_KEY || !self.search_block(q, kk, reach_cells, b) {
                         self.nearest(q, kk, &mut b.best);
@@ -195,13 +235,10 @@ impl Knn {
                     for v in row.iter_mut().skip(kk) {
                         *v = last;
                     }
+                    rows.put(qi as usize, row);
                 }
-            });
-            for (row, &(_, qi)) in rows.chunks_exact(k).zip(part) {
-                let qi = qi as usize;
-                out[qi * k..(qi + 1) * k].copy_from_slice(row);
-            }
-        }
+            },
+        );
     }
 
     /// The sort key of a query's cell, or [`FAR_KEY`] outside the occupied cells' box (grown by
@@ -332,7 +369,7 @@ impl Knn {
     fn nearest_far(&self, q: &[f32; 3], k: usize, best: &mut Vec<(f32, u32)>) {
         best.clear();
         let extra = (k + 16).min(self.pts.len());
-        let res = self.tree.query(q).nearest_n::<SquaredEuclidean<f32>>(NonZero::new(extra).expect("k > 0")).execute();
+        let res = self.tree().query(q).nearest_n::<SquaredEuclidean<f32>>(NonZero::new(extra).expect("k > 0")).execute();
         let mut c: Vec<(f32, u32)> = res.iter().map(|r| (dist2(&self.pts[r.item as usize], q), self.ids[r.item as usize])).collect();
         c.sort_unstable_by(order);
         let complete = extra == self.pts.len() || f64::from(c[extra - 1].0) > f64::from(c[k - 1].0) * (1.0 + 1e-5) + 1e-30;
@@ -431,7 +468,16 @@ fn cell_of(p: &[f32; 3], origin: [f64; 3], inv: f64) -> [i64; 3] {
 
 /// Distinct cells of edge `cell` holding `points` (cells anchored at `origin`).
 fn count_cells(points: &[[f32; 3]], origin: [f64; 3], cell: f64) -> usize {
-    let seen: rustc_hash::FxHashSet<[i64; 3]> = points.iter().map(|p| cell_of(p, origin, 1.0 / cell)).collect();
+    // One set per parallel piece, merged: one set filled on the calling thread ran while the
+    // other core waited (a tenth of the encoder's preparation). Sets, not a sorted array of
+    // every point's cell, which took 24 bytes a point at the stitch's peak.
+    type Set = rustc_hash::FxHashSet<[i64; 3]>;
+    let inv = 1.0 / cell;
+    let seen = points.par_chunks(4096).map(|c| c.iter().map(|p| cell_of(p, origin, inv)).collect::<Set>()).reduce(Set::default, |a, b| {
+        let (mut big, small) = if a.len() >= b.len() { (a, b) } else { (b, a) };
+        big.extend(small);
+        big
+    });
     seen.len()
 }
 

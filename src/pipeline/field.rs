@@ -5,6 +5,7 @@
 //! tile point are outside without evaluation (growth stops there; DESIGN.md §2).
 
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use rayon::prelude::*;
 
 use super::plan::{Plan, TileId};
 use crate::error::{Error, MeshError};
@@ -106,12 +107,22 @@ pub struct Capped<'a> {
     idx: Vec<usize>,
     sub: Vec<[f64; 3]>,
     vals: Vec<f32>,
+    within: Vec<bool>,
 }
 
 impl<'a> Capped<'a> {
     /// The capped field.
     pub fn new(inner: Box<dyn Occupancy + 'a>, points: &[[f64; 3]], max_distance: f64) -> Capped<'a> {
-        Capped { inner, near: Nearest::new(points), max_distance, capped: 0, idx: Vec::new(), sub: Vec::new(), vals: Vec::new() }
+        Capped {
+            inner,
+            near: Nearest::new(points),
+            max_distance,
+            capped: 0,
+            idx: Vec::new(),
+            sub: Vec::new(),
+            vals: Vec::new(),
+            within: Vec::new(),
+        }
     }
 
     /// How far from `q` the points lie that its value depends on: the inner field's
@@ -128,8 +139,13 @@ impl Occupancy for Capped<'_> {
         out.resize(points.len(), OUTSIDE);
         self.idx.clear();
         self.sub.clear();
-        for (i, p) in points.iter().enumerate() {
-            if self.near.distance(*p) <= self.max_distance {
+        // The distances in parallel: on the calling thread they ran while the other core
+        // waited for the batch (the tile's query phase runs alone while the other worker waits
+        // to encode).
+        let (near, cap) = (&self.near, self.max_distance);
+        points.par_iter().map(|p| near.distance(*p) <= cap).collect_into_vec(&mut self.within);
+        for (i, (p, &w)) in points.iter().zip(&self.within).enumerate() {
+            if w {
                 self.idx.push(i);
                 self.sub.push(*p);
             }
