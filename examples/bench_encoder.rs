@@ -14,12 +14,14 @@ use ppsurf_stream::model::fused_encoder::{FusedEncoder, Workspace};
 use ppsurf_stream::model::knn::Rng;
 use ppsurf_stream::model::net::{NetConfig, PpsurfNet};
 
-fn median(mut v: Vec<f64>) -> f64 {
+fn median(v: &[f64]) -> f64 {
+    let mut v = v.to_vec();
     v.sort_by(f64::total_cmp);
     v[v.len() / 2]
 }
 
-/// This process's user + system CPU seconds (from `/proc/self/stat`; 0 where it is missing).
+/// This process's user + system CPU seconds (from `/proc/self/stat`, in the kernel's fixed
+/// user-visible ticks of 1/100 s; 0 where it is missing).
 fn cpu_secs() -> f64 {
     let s = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
     // Fields after the command name (which may hold spaces): utime and stime are the 12th and 13th.
@@ -69,10 +71,10 @@ fn main() {
         fused_cpu += cpu_secs() - c1;
         assert_eq!(v.len(), points * cfg.latent);
     }
-    let fused_ms = median(fused_s.clone()) * 1e3;
+    let fused_ms = median(&fused_s) * 1e3;
     println!(
         "fused: prepare {:.1} ms, forward {fused_ms:.1} ms / pass (medians of {reps}); {:.0} points/s through the forward",
-        median(prep_s.clone()) * 1e3,
+        median(&prep_s) * 1e3,
         points as f64 / (fused_ms * 1e-3)
     );
     println!(
@@ -96,10 +98,10 @@ fn main() {
             let _v: Vec<f32> = lat.into_data().try_to_vec::<f32>().unwrap_or_default();
             fwd_s.push(t.elapsed().as_secs_f64() / b as f64);
         }
-        let burn_ms = median(fwd_s) * 1e3;
+        let burn_ms = median(&fwd_s) * 1e3;
         println!(
             "burn, {b} per forward: prepare {:.1} ms / pass, forward {burn_ms:.1} ms / pass (medians of 5), fused {:.1}× faster",
-            median(prep_s.clone()) * 1e3,
+            median(&prep_s) * 1e3,
             burn_ms / fused_ms
         );
     }

@@ -578,8 +578,9 @@ impl Res {
         let Nbhd { src, support, idx, k } = *nb;
         let nsrc = src.len();
         // The ReLUs run inside the kernels (the same `max`, on the same values) and the
-        // shortcut below in parallel chunks: run alone on one thread, these element loops left
-        // the second core idle for a sixth of a forward pass (`examples/bench_encoder`).
+        // shortcut below in parallel chunks: on the calling thread these element loops ran
+        // with the other core idle (370 of the 1M block's 32,219 two-core 2 ms bins, `perf
+        // record -a`, session 31).
         let h0 = dense_par(isa, &self.cv0, x, nsrc, true);
         let h = self.conv.forward(isa, &h0, nb, ws);
         // Freed as soon as they are read: at level 0 of a block's pass each is megabytes.
@@ -595,16 +596,16 @@ impl Res {
             }
             None => x,
         };
-        let rows = CHUNK * cout;
+        let chunk = CHUNK * cout;
         if downsample {
-            out.par_chunks_mut(rows).enumerate().for_each_init(Vec::new, |mx, (ci, oc)| {
+            out.par_chunks_mut(chunk).enumerate().for_each_init(Vec::new, |mx, (ci, oc)| {
                 for (r, o) in oc.chunks_exact_mut(cout).enumerate() {
                     let i = ci * CHUNK + r;
                     mx.clear();
                     mx.resize(cout, f32::NEG_INFINITY);
                     for j in 0..k {
-                        let r = &s[idx[i * k + j] as usize * cout..][..cout];
-                        for (m, &v) in mx.iter_mut().zip(r) {
+                        let row = &s[idx[i * k + j] as usize * cout..][..cout];
+                        for (m, &v) in mx.iter_mut().zip(row) {
                             *m = m.max(v);
                         }
                     }
@@ -614,7 +615,7 @@ impl Res {
                 }
             });
         } else {
-            out.par_chunks_mut(rows).zip(s.par_chunks(rows)).for_each(|(oc, sc)| {
+            out.par_chunks_mut(chunk).zip(s.par_chunks(chunk)).for_each(|(oc, sc)| {
                 for (v, sv) in oc.iter_mut().zip(sc) {
                     *v = (*v + sv).max(0.0);
                 }

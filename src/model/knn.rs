@@ -36,8 +36,8 @@ pub struct Knn {
     lo: [i32; 3],
     hi: [i32; 3],
     /// kiddo's tree over `pts`, for queries far from every point, built by the first such
-    /// query: the encoder's self-queries and most tiles never need it, and its build ran on one
-    /// thread while the other core waited.
+    /// query: built with the grid, it ran on one thread while the other core waited, also for
+    /// searches that never go that far.
     tree: std::sync::OnceLock<ImmutableKdTree<f32, 3>>,
 }
 
@@ -53,7 +53,10 @@ const MIN_SEARCH_CHUNK: usize = 16;
 
 /// The `[q, k]` result rows of [`Knn::knn`], written from the parallel search: each query
 /// index occurs once in its search order, so no two writes meet.
-struct Rows(*mut u32);
+struct Rows {
+    ptr: *mut u32,
+    len: usize,
+}
 
 // SAFETY: the pointer is only written through `put`, at rows no other thread writes (above),
 // while the `Vec` it points into is borrowed mutably by `Knn::knn` and not resized.
@@ -61,14 +64,19 @@ struct Rows(*mut u32);
 unsafe impl Sync for Rows {}
 
 impl Rows {
+    /// The rows of `out`, which the caller does not touch until the writes are done.
+    fn new(out: &mut [u32]) -> Rows {
+        Rows { ptr: out.as_mut_ptr(), len: out.len() }
+    }
+
     /// Writes `row` (`k` values) as row `qi`.
     #[inline]
     #[allow(unsafe_code)]
     fn put(&self, qi: usize, row: &[u32]) {
         let k = row.len();
-        // SAFETY: `qi < q` and the buffer holds `q · k` values (`Knn::knn` sized it); row `qi`
-        // is written by this call only (`Rows`).
-        unsafe { std::ptr::copy_nonoverlapping(row.as_ptr(), self.0.add(qi * k), k) };
+        assert!((qi + 1) * k <= self.len, "result row out of range");
+        // SAFETY: in bounds (above); row `qi` is written by this call only (`Rows`).
+        unsafe { std::ptr::copy_nonoverlapping(row.as_ptr(), self.ptr.add(qi * k), k) };
     }
 }
 
@@ -212,14 +220,14 @@ impl Knn {
         let mut order: Vec<(u64, u32)> = queries.par_iter().enumerate().map(|(i, q)| (self.cell_key(q), i as u32)).collect();
         order.par_sort_unstable();
         // Each result goes straight to its query's row. A slab of results in cell order,
-        // copied to the rows afterwards, ran the copy on one thread (a quarter of the calling
-        // thread's time in a tile's searches, while the other core waited).
-        let rows = Rows(out.as_mut_ptr());
+        // copied to the rows afterwards, ran the copy on the calling thread (with the ordering:
+        // 711 of the 1M block's 22,097 samples, 275 of them with the other core idle; session 31).
+        let rows = Rows::new(out);
         let rows = &rows;
         // Smaller chunks for small batches, so that every thread gets some: a tile's growth
         // waves are mostly batches of 64-512 queries (a fifth of its queries on the 1M block),
         // which ran as one or two chunks of 256. The chunks change no result.
-        let chunk = (queries.len() / (8 * rayon::current_num_threads().max(1))).clamp(MIN_SEARCH_CHUNK, SEARCH_CHUNK);
+        let chunk = (queries.len() / (8 * rayon::current_num_threads())).clamp(MIN_SEARCH_CHUNK, SEARCH_CHUNK);
         order.par_chunks(chunk).for_each_init(
             || (Block::default(), vec![0u32; k]),
             |(b, row), ord| {
@@ -469,8 +477,9 @@ fn cell_of(p: &[f32; 3], origin: [f64; 3], inv: f64) -> [i64; 3] {
 /// Distinct cells of edge `cell` holding `points` (cells anchored at `origin`).
 fn count_cells(points: &[[f32; 3]], origin: [f64; 3], cell: f64) -> usize {
     // One set per parallel piece, merged: one set filled on the calling thread ran while the
-    // other core waited (a tenth of the encoder's preparation). Sets, not a sorted array of
-    // every point's cell, which took 24 bytes a point at the stitch's peak.
+    // other core waited (with the rest of `Knn::new`: 393 of the 1M block's 22,097 samples,
+    // 334 of them alone; session 31). Sets rather than a sorted array of every point's cell
+    // (24 bytes a point).
     type Set = rustc_hash::FxHashSet<[i64; 3]>;
     let inv = 1.0 / cell;
     let seen = points.par_chunks(4096).map(|c| c.iter().map(|p| cell_of(p, origin, inv)).collect::<Set>()).reduce(Set::default, |a, b| {
