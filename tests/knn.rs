@@ -41,7 +41,10 @@ fn knn_equals_brute_force() {
         // Queries over the box and up to its size beyond it, plus the points themselves and
         // lattice nodes (ties).
         let mut qs: Vec<[f32; 3]> = (0..150).map(|_| [0, 1, 2].map(|a| lo[a] + (hi[a] - lo[a] + 1.0) * (3.0 * r() - 1.0))).collect();
-        qs.extend(pts.iter().take(40));
+        // Many queries per grid cell (the encoder's self-queries, lattice points near the
+        // surface): the block search bounds each by the previous query of its cell.
+        qs.extend(pts.iter().take(400));
+        qs.extend(pts.iter().take(200).map(|p| p.map(|c| c + 0.02 * (r() - 0.5))));
         qs.extend((0..20).map(|i| [0.125 * i as f32, 0.5, 0.25]));
         let tree = Knn::new(pts);
         for k in [1usize, 3, 16, 32, 50, 64] {

@@ -384,22 +384,25 @@ fn offsets_weights_body(isa: Isa, conv: &Conv, c: &Nbhd<'_>, wc: &mut [f32], ac:
     let n = c.support.len();
     let mut local = zeros(n * k * 3);
     for (i, s) in c.support.iter().enumerate() {
-        let mut wsum = 0f32;
-        for j in 0..k {
+        let wi = &mut wc[i * k..(i + 1) * k];
+        for (j, wv) in wi.iter_mut().enumerate() {
             let p = c.src[c.idx[i * k + j] as usize];
             let d = [p[0] - s[0], p[1] - s[1], p[2] - s[2]];
-            let dist = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
             let l = &mut local[(i * k + j) * 3..(i * k + j) * 3 + 3];
             // Division, not multiplication by the inverse: what burn computes.
             l[0] = d[0] / conv.radius;
             l[1] = d[1] / conv.radius;
             l[2] = d[2] / conv.radius;
-            let wv = sigmoid(-dist * conv.alpha + conv.beta);
-            wc[i * k + j] = wv;
-            wsum += wv;
+            *wv = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
         }
+        // The sigmoids in a loop of their own, which vectorises (inside the gather loop above
+        // they ran one exponential at a time); the sum still adds them in neighbour order.
+        for wv in wi.iter_mut() {
+            *wv = sigmoid(-*wv * conv.alpha + conv.beta);
+        }
+        let wsum = wi.iter().fold(0f32, |acc, &v| acc + v);
         let zero = if wsum == 0.0 { 1.0 } else { 0.0 };
-        for v in &mut wc[i * k..(i + 1) * k] {
+        for v in wi.iter_mut() {
             *v = *v / (wsum + zero + 1e-6) * k as f32;
         }
     }
@@ -411,6 +414,16 @@ fn offsets_weights_body(isa: Isa, conv: &Conv, c: &Nbhd<'_>, wc: &mut [f32], ac:
 /// support points of `k` neighbour rows each.
 #[inline(always)]
 fn activate_and_mix_body(isa: Isa, mix: &Mix<'_>, a: &mut [f32], w: &[f32], n: usize, out: &mut [f32]) {
+    if mix.ks == 16 {
+        activate_and_mix_fixed::<16>(isa, mix, a, w, n, out);
+    } else {
+        activate_and_mix_general(isa, mix, a, w, n, out);
+    }
+}
+
+/// [`activate_and_mix_body`] for any number of kernel points.
+#[inline(always)]
+fn activate_and_mix_general(isa: Isa, mix: &Mix<'_>, a: &mut [f32], w: &[f32], n: usize, out: &mut [f32]) {
     let (k, ks) = (mix.k, mix.ks);
     for row in a.chunks_exact_mut(ks) {
         for ((v, &sc), &sh) in row.iter_mut().zip(mix.scale).zip(mix.shift) {
@@ -437,6 +450,54 @@ fn activate_and_mix_body(isa: Isa, mix: &Mix<'_>, a: &mut [f32], w: &[f32], n: u
     }
 }
 
+/// `max(g, p)` as `f32::max` gives it for non-NaN operands (`p` when it is greater, else `g`),
+/// written as a compare so that it compiles to one `vmaxps`: `f32::max`'s NaN handling added a
+/// compare and a blend per vector.
+#[inline(always)]
+fn max_no_nan(g: f32, p: f32) -> f32 {
+    if p > g { p } else { g }
+}
+
+/// [`activate_and_mix_body`] for `C` kernel points (16 in both profiles): with the row width
+/// fixed, each row's element loops are whole vectors (the general loops ran 128-bit with NaN
+/// handling, `perf annotate`, session 32). The same operations in the same order, so the same
+/// bits for finite inputs.
+#[inline(always)]
+fn activate_and_mix_fixed<const C: usize>(isa: Isa, mix: &Mix<'_>, a: &mut [f32], w: &[f32], n: usize, out: &mut [f32]) {
+    let k = mix.k;
+    let scale: &[f32; C] = mix.scale.try_into().expect("C scales");
+    let shift: &[f32; C] = mix.shift.try_into().expect("C shifts");
+    for row in a.chunks_exact_mut(C) {
+        let row: &mut [f32; C] = row.try_into().expect("row of C");
+        for c in 0..C {
+            row[c] = silu(row[c] * scale[c] + shift[c]);
+        }
+    }
+    let mut g = vec![0f32; n * C];
+    for ((gi, ai), wi) in g.chunks_exact_mut(C).zip(a.chunks_exact(k * C)).zip(w.chunks_exact(k)) {
+        let mut m = [f32::NEG_INFINITY; C];
+        for (row, &wr) in ai.chunks_exact(C).zip(wi) {
+            let row: &[f32; C] = row.try_into().expect("row of C");
+            for c in 0..C {
+                m[c] = max_no_nan(m[c], row[c] * wr);
+            }
+        }
+        gi.copy_from_slice(&m);
+    }
+    isa.dense(mix.wa, a, n * k, false, out);
+    let mut gw = zeros(n * C);
+    isa.dense(mix.wg, &g, n, false, &mut gw);
+    for (oi, gwi) in out.chunks_exact_mut(k * C).zip(gw.chunks_exact(C)) {
+        let gwi: &[f32; C] = gwi.try_into().expect("row of C");
+        for row in oi.chunks_exact_mut(C) {
+            let row: &mut [f32; C] = row.try_into().expect("row of C");
+            for c in 0..C {
+                row[c] += gwi[c];
+            }
+        }
+    }
+}
+
 /// `kern = silu(mix(b))·w`, then `agg_i[c·ks + s] = Σ_j x[idx_ij][c] · kern_ij[s]`.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
@@ -445,9 +506,18 @@ fn kernel_and_aggregate_body(isa: Isa, mix: &Mix<'_>, c: &Nbhd<'_>, b: &mut [f32
     let n = c.support.len();
     let mut kern = zeros(n * k * ks);
     activate_and_mix_body(isa, mix, b, w, n, &mut kern);
-    for (v, &wr) in kern.chunks_exact_mut(ks).zip(w) {
-        for e in v {
-            *e = silu(*e) * wr;
+    if ks == 16 {
+        for (v, &wr) in kern.chunks_exact_mut(16).zip(w) {
+            let v: &mut [f32; 16] = v.try_into().expect("row of 16");
+            for e in v {
+                *e = silu(*e) * wr;
+            }
+        }
+    } else {
+        for (v, &wr) in kern.chunks_exact_mut(ks).zip(w) {
+            for e in v {
+                *e = silu(*e) * wr;
+            }
         }
     }
     // Channel-outer, so each output row accumulates in registers over the k neighbours.
@@ -781,6 +851,29 @@ mod tests {
             let got = moments(Isa::detect(), &v, 16);
             assert_eq!(want.len(), got.len());
             assert!(want.iter().zip(&got).all(|(a, b)| a.to_bits() == b.to_bits()), "{rows} rows");
+        }
+    }
+
+    #[test]
+    fn sixteen_point_mix_is_the_general_loops_bits() {
+        let mut r = super::super::knn::Rng(7);
+        let mut v = |n: usize, s: f64| -> Vec<f32> { (0..n).map(|_| (r.normal() * s) as f32).collect() };
+        let (wa, wg) = (Dense::new(16, 16, v(256, 0.3), v(16, 0.1)), Dense::new(16, 16, v(256, 0.3), v(16, 0.1)));
+        let (scale, shift) = (v(16, 1.0), v(16, 0.5));
+        for (n, k) in [(1usize, 1usize), (3, 16), (64, 16), (5, 7)] {
+            let a = v(n * k * 16, 2.0);
+            // Weights ≥ 0 as the distance weights are, with exact zeros and ties among them.
+            let w: Vec<f32> = v(n * k, 1.0).iter().map(|x| (x.abs() * 4.0).floor() / 4.0).collect();
+            let mix = Mix { k, ks: 16, scale: &scale, shift: &shift, wa: &wa, wg: &wg };
+            for isa in [Isa::detect(), Isa::Portable] {
+                let (mut a1, mut a2) = (a.clone(), a.clone());
+                let (mut o1, mut o2) = (vec![0f32; n * k * 16], vec![0f32; n * k * 16]);
+                activate_and_mix(isa, &mix, &mut a1, &w, n, &mut o1);
+                activate_and_mix_general(isa, &mix, &mut a2, &w, n, &mut o2);
+                let bits = |x: &[f32]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(&a1), bits(&a2), "{n} x {k}: activations");
+                assert_eq!(bits(&o1), bits(&o2), "{n} x {k}: mixed rows");
+            }
         }
     }
 }

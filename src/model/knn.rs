@@ -96,12 +96,16 @@ struct Block {
     d: Vec<f32>,
     keys: Vec<u64>,
     best: Vec<(f32, u32)>,
+    /// The last query answered from this block and the squared distance of its k-th
+    /// neighbour (see [`Knn::search_block`]).
+    last: Option<([f32; 3], f32)>,
 }
 
 impl Block {
     /// The points of the occupied cells within `r` cells of `c`.
     fn gather(&mut self, knn: &Knn, c: [i64; 3], r: i64) {
         self.cell = Some(c);
+        self.last = None;
         self.xs.clear();
         self.ys.clear();
         self.zs.clear();
@@ -308,10 +312,25 @@ impl Knn {
         for (((di, &x), &y), &z) in d.iter_mut().zip(xs).zip(ys).zip(zs) {
             *di = (x - q[0]).powi(2) + (y - q[1]).powi(2) + (z - q[2]).powi(2);
         }
-        let mut w = 0;
-        for (&di, &id) in d.iter().zip(ids) {
-            keys[w] = (u64::from(di.to_bits()) << 32) | u64::from(id);
-            w += usize::from(f64::from(di) < limit);
+        let keep = |bound: f64, keys: &mut [u64]| keep_below(d, ids, f32_above(bound), keys);
+        // The previous query of this block had its k nearest within √last of it, so this one
+        // has k points within √last + |q - q_last| (the factor covers the f32 rounding of the
+        // distances): selecting among the points inside that bound instead of the whole block
+        // cut the candidates of a self-query from ~270 to a few dozen. When at least k
+        // candidates are within both bounds, the k nearest of the block under `limit` are all
+        // among them (they are no farther than the k-th of the subset), so the answer is the
+        // same; otherwise the block's candidates are taken as before.
+        let tight = b.last.map(|(p, d2)| {
+            let step = ((q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2) + (q[2] - p[2]).powi(2)).sqrt();
+            let r = f64::from(d2).sqrt() + f64::from(step);
+            (r * r * (1.0 + 1e-4) + 1e-30).min(limit)
+        });
+        let mut w = match tight {
+            Some(t) => keep(t, keys),
+            None => 0,
+        };
+        if w < k {
+            w = keep(limit, keys);
         }
         if w < k {
             return false;
@@ -323,6 +342,7 @@ impl Knn {
         keys.sort_unstable();
         b.best.clear();
         b.best.extend(keys.iter().map(|&key| (f32::from_bits((key >> 32) as u32), key as u32)));
+        b.last = Some((*q, b.best[k - 1].0));
         true
     }
 
@@ -437,6 +457,42 @@ impl Knn {
     }
 }
 
+/// The smallest f32 not below `b` (≥ 0): for every f32 `d`, `d < f32_above(b)` exactly when
+/// `f64::from(d) < b`, so the candidate filter can compare in f32.
+fn f32_above(b: f64) -> f32 {
+    let c = b as f32;
+    if f64::from(c) < b { f32::from_bits(c.to_bits() + 1) } else { c }
+}
+
+/// Writes the `(distance bits, index)` keys of the candidates nearer than `bound` to `keys`
+/// (in order) and returns how many. Eight comparisons make a mask and only its set bits are
+/// written: under the tight bound of [`Knn::search_block`] most candidates fail, and writing
+/// every key with a conditional advance cost a store and an add per candidate (14 % of
+/// `bench_knn`'s instructions, callgrind).
+#[inline(always)]
+fn keep_below(d: &[f32], ids: &[u32], bound: f32, keys: &mut [u64]) -> usize {
+    let key = |i: usize| (u64::from(d[i].to_bits()) << 32) | u64::from(ids[i]);
+    let mut w = 0;
+    let full = d.len() / 8 * 8;
+    for base in (0..full).step_by(8) {
+        let c: &[f32; 8] = d[base..base + 8].try_into().expect("eight distances");
+        let mut m = 0u32;
+        for (i, &v) in c.iter().enumerate() {
+            m |= u32::from(v < bound) << i;
+        }
+        while m != 0 {
+            keys[w] = key(base + m.trailing_zeros() as usize);
+            w += 1;
+            m &= m - 1;
+        }
+    }
+    for i in full..d.len() {
+        keys[w] = key(i);
+        w += usize::from(d[i] < bound);
+    }
+    w
+}
+
 /// Nearest first, ties by index: the order of [`knn_brute`] (distances are finite and never
 /// -0, so `total_cmp` is the numeric order).
 #[inline(always)]
@@ -471,7 +527,16 @@ fn push(best: &mut Vec<(f32, u32)>, k: usize, c: (f32, u32)) {
 /// i64 for queries at any distance.
 #[inline]
 fn cell_of(p: &[f32; 3], origin: [f64; 3], inv: f64) -> [i64; 3] {
-    [0, 1, 2].map(|a| ((f64::from(p[a]) - origin[a]) * inv).floor().clamp(-1e9, 1e9) as i64)
+    [0, 1, 2].map(|a| floor_i64(((f64::from(p[a]) - origin[a]) * inv).clamp(-1e9, 1e9)))
+}
+
+/// `x.floor() as i64` for |x| ≤ 10⁹ (and 0 for NaN, as the cast gives): truncation corrected
+/// for negative fractions. The baseline x86-64 target has no rounding instruction, so `floor`
+/// was a libm call per axis per query (5 % of `bench_knn`'s instructions, callgrind).
+#[inline(always)]
+fn floor_i64(x: f64) -> i64 {
+    let t = x as i64;
+    t - i64::from(x < t as f64)
 }
 
 /// Distinct cells of edge `cell` holding `points` (cells anchored at `origin`).
@@ -596,4 +661,49 @@ pub fn grid_subsample(points: &[[f32; 3]], target: usize, rng: &mut Rng) -> Vec<
     }
     chosen.sort_unstable();
     chosen
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn f32_above_compares_as_f64() {
+        let mut rng = Rng(11);
+        for _ in 0..20_000 {
+            let b = rng.f64() * 10f64.powi(rng.below(12) as i32 - 6);
+            let c = f32_above(b);
+            // The f32 values around the bound decide; all of them agree.
+            for d in [c, f32::from_bits(c.to_bits().saturating_sub(1)), f32::from_bits(c.to_bits() + 1), b as f32] {
+                assert_eq!(d < c, f64::from(d) < b, "bound {b:e}, d {d:e}");
+            }
+        }
+        assert_eq!(f32_above(f64::INFINITY), f32::INFINITY);
+        assert_eq!(f32_above(0.0), 0.0);
+    }
+
+    #[test]
+    fn floor_i64_is_floor() {
+        let mut rng = Rng(5);
+        for _ in 0..20_000 {
+            let x = (rng.f64() - 0.5) * 10f64.powi(rng.below(10) as i32);
+            assert_eq!(floor_i64(x), x.floor() as i64, "{x}");
+        }
+        for x in [0.0, -0.0, -1.0, -0.5, 1.0, 1e9, -1e9, -1e9 + 0.5, f64::NAN] {
+            assert_eq!(floor_i64(x), x.floor() as i64, "{x}");
+        }
+    }
+
+    #[test]
+    fn keep_below_keeps_in_order() {
+        let mut rng = Rng(2);
+        for n in [0usize, 1, 7, 8, 9, 31, 100] {
+            let d: Vec<f32> = (0..n).map(|_| rng.f64() as f32).collect();
+            let ids: Vec<u32> = (0..n as u32).map(|i| 3 * i).collect();
+            let mut keys = vec![0u64; n];
+            let w = keep_below(&d, &ids, 0.5, &mut keys);
+            let want: Vec<u64> = (0..n).filter(|&i| d[i] < 0.5).map(|i| (u64::from(d[i].to_bits()) << 32) | u64::from(ids[i])).collect();
+            assert_eq!(&keys[..w], &want[..]);
+        }
+    }
 }
