@@ -13,7 +13,7 @@ use burn::module::Module;
 use rayon::prelude::*;
 
 use super::batch::EncoderPrep;
-use super::fused::{Dense, Isa, sized_fresh, vec1, zeros, zeros_par};
+use super::fused::{Dense, Isa, sized, sized_fresh, vec1, zeros, zeros_par};
 use super::net::{Encoder, FkaConv, InstanceNorm, NetConfig, PpsurfNet, ResBlock};
 
 /// Support points per parallel chunk.
@@ -252,11 +252,11 @@ impl Conv {
             .par_chunks_mut(CHUNK * k * ks)
             .zip(w[..n * k].par_chunks_mut(CHUNK * k))
             .enumerate()
-            .map(|(ci, (ac, wc))| {
+            .map_init(Vec::new, |local, (ci, (ac, wc))| {
                 let m0 = s + ci * CHUNK;
                 let n = wc.len() / k;
                 let c = Nbhd { src, support: &support[m0..m0 + n], idx: &idx[m0 * k..(m0 + n) * k], k };
-                offsets_weights(isa, self, &c, wc, ac)
+                offsets_weights(isa, self, &c, wc, ac, local)
             })
             .collect()
     }
@@ -269,12 +269,13 @@ impl Conv {
         a[..n * k * ks]
             .par_chunks_mut(CHUNK * k * ks)
             .zip(w[..n * k].par_chunks(CHUNK * k))
-            .map_init(Vec::new, |tmp, (ac, wc)| {
+            .map_init(Scratch::default, |sc_, (ac, wc)| {
                 let n = wc.len() / k;
+                let Scratch { tmp, mix: ms, .. } = sc_;
                 tmp.clear();
                 tmp.extend_from_slice(ac);
                 let mix = Mix { k, ks, scale: sc, shift: sh, wa: &self.fc2_a, wg: &self.fc2_g };
-                activate_and_mix(isa, &mix, &mut tmp[..], wc, n, ac);
+                activate_and_mix(isa, &mix, &mut tmp[..], wc, n, ac, ms);
                 moments(isa, ac, ks)
             })
             .collect()
@@ -304,15 +305,16 @@ impl Conv {
             .zip(a[..n * k * ks].par_chunks_mut(CHUNK * k * ks))
             .zip(w[..n * k].par_chunks(CHUNK * k))
             .enumerate()
-            .for_each_init(Vec::new, |agg, (ci, ((yc, bc), wc))| {
+            .for_each_init(Scratch::default, |scratch, (ci, ((yc, bc), wc))| {
                 let m0 = s + ci * CHUNK;
                 let n = wc.len() / k;
-                agg.clear();
-                agg.resize(n * cin * ks, 0.0);
+                let mut agg = std::mem::take(&mut scratch.agg);
+                let rows = sized(&mut agg, n * cin * ks);
                 let mix = Mix { k, ks, scale: sc, shift: sh, wa: &self.fc3_a, wg: &self.fc3_g };
                 let c = Nbhd { src, support: &support[m0..m0 + n], idx: &idx[m0 * k..(m0 + n) * k], k };
-                kernel_and_aggregate(isa, &mix, &c, bc, wc, x, cin, agg);
-                isa.dense(&self.cv, agg, n, true, yc);
+                kernel_and_aggregate(isa, &mix, &c, bc, wc, x, cin, rows, scratch);
+                isa.dense(&self.cv, rows, n, true, yc);
+                scratch.agg = agg;
             });
     }
 }
@@ -334,6 +336,25 @@ struct Mix<'a> {
     shift: &'a [f32],
     wa: &'a Dense,
     wg: &'a Dense,
+}
+
+/// Buffers of one chunk's passes, kept by each rayon job across its chunks: allocating and
+/// zero-filling them per chunk (64 support points) was 7 % of `bench_encoder`'s instructions
+/// (`memset`, callgrind, session 32). Every value a pass reads it has written first.
+#[derive(Default)]
+struct Scratch {
+    mix: MixScratch,
+    kern: Vec<f32>,
+    xs: Vec<f32>,
+    agg: Vec<f32>,
+    tmp: Vec<f32>,
+}
+
+/// The per-support-point buffers of [`activate_and_mix`].
+#[derive(Default)]
+struct MixScratch {
+    g: Vec<f32>,
+    gw: Vec<f32>,
 }
 
 /// Generates the run-time dispatch of a chunk function to copies compiled with AVX-512 or
@@ -370,19 +391,19 @@ macro_rules! dispatched {
 
 dispatched!(moments, moments_body, moments_avx512, moments_avx2, (v: &[f32], c: usize) -> Vec<f64>);
 dispatched!(offsets_weights, offsets_weights_body, offsets_weights_avx512, offsets_weights_avx2,
-    (conv: &Conv, c: &Nbhd<'_>, wc: &mut [f32], ac: &mut [f32]) -> Vec<f64>);
+    (conv: &Conv, c: &Nbhd<'_>, wc: &mut [f32], ac: &mut [f32], local: &mut Vec<f32>) -> Vec<f64>);
 dispatched!(activate_and_mix, activate_and_mix_body, activate_and_mix_avx512, activate_and_mix_avx2,
-    (mix: &Mix<'_>, a: &mut [f32], w: &[f32], n: usize, out: &mut [f32]) -> ());
+    (mix: &Mix<'_>, a: &mut [f32], w: &[f32], n: usize, out: &mut [f32], s: &mut MixScratch) -> ());
 dispatched!(kernel_and_aggregate, kernel_and_aggregate_body, kernel_and_aggregate_avx512, kernel_and_aggregate_avx2,
-    (mix: &Mix<'_>, c: &Nbhd<'_>, b: &mut [f32], w: &[f32], x: &[f32], cin: usize, agg: &mut [f32]) -> ());
+    (mix: &Mix<'_>, c: &Nbhd<'_>, b: &mut [f32], w: &[f32], x: &[f32], cin: usize, agg: &mut [f32], s: &mut Scratch) -> ());
 
 /// Normalised offsets and distance weights of a chunk's neighbour rows, then `fc1`; returns
 /// the chunk's moments of the `fc1` output.
 #[inline(always)]
-fn offsets_weights_body(isa: Isa, conv: &Conv, c: &Nbhd<'_>, wc: &mut [f32], ac: &mut [f32]) -> Vec<f64> {
+fn offsets_weights_body(isa: Isa, conv: &Conv, c: &Nbhd<'_>, wc: &mut [f32], ac: &mut [f32], local: &mut Vec<f32>) -> Vec<f64> {
     let k = c.k;
     let n = c.support.len();
-    let mut local = zeros(n * k * 3);
+    let local = sized(local, n * k * 3);
     for (i, s) in c.support.iter().enumerate() {
         let wi = &mut wc[i * k..(i + 1) * k];
         for (j, wv) in wi.iter_mut().enumerate() {
@@ -406,16 +427,16 @@ fn offsets_weights_body(isa: Isa, conv: &Conv, c: &Nbhd<'_>, wc: &mut [f32], ac:
             *v = *v / (wsum + zero + 1e-6) * k as f32;
         }
     }
-    isa.dense(&conv.fc1, &local, n * k, false, ac);
+    isa.dense(&conv.fc1, local, n * k, false, ac);
     moments(isa, ac, conv.ks)
 }
 
 /// `a ← silu(a·scale + shift)`; `g_i = max_j a_ij·w_ij`; `out_ij = a_ij·Wa + g_i·Wg` for `n`
 /// support points of `k` neighbour rows each.
 #[inline(always)]
-fn activate_and_mix_body(isa: Isa, mix: &Mix<'_>, a: &mut [f32], w: &[f32], n: usize, out: &mut [f32]) {
+fn activate_and_mix_body(isa: Isa, mix: &Mix<'_>, a: &mut [f32], w: &[f32], n: usize, out: &mut [f32], s: &mut MixScratch) {
     if mix.ks == 16 {
-        activate_and_mix_fixed::<16>(isa, mix, a, w, n, out);
+        activate_and_mix_fixed::<16>(isa, mix, a, w, n, out, s);
     } else {
         activate_and_mix_general(isa, mix, a, w, n, out);
     }
@@ -463,7 +484,15 @@ fn max_no_nan(g: f32, p: f32) -> f32 {
 /// handling, `perf annotate`, session 32). The same operations in the same order, so the same
 /// bits for finite inputs.
 #[inline(always)]
-fn activate_and_mix_fixed<const C: usize>(isa: Isa, mix: &Mix<'_>, a: &mut [f32], w: &[f32], n: usize, out: &mut [f32]) {
+fn activate_and_mix_fixed<const C: usize>(
+    isa: Isa,
+    mix: &Mix<'_>,
+    a: &mut [f32],
+    w: &[f32],
+    n: usize,
+    out: &mut [f32],
+    s: &mut MixScratch,
+) {
     let k = mix.k;
     let scale: &[f32; C] = mix.scale.try_into().expect("C scales");
     let shift: &[f32; C] = mix.shift.try_into().expect("C shifts");
@@ -473,7 +502,7 @@ fn activate_and_mix_fixed<const C: usize>(isa: Isa, mix: &Mix<'_>, a: &mut [f32]
             row[c] = silu(row[c] * scale[c] + shift[c]);
         }
     }
-    let mut g = vec![0f32; n * C];
+    let g = sized(&mut s.g, n * C);
     for ((gi, ai), wi) in g.chunks_exact_mut(C).zip(a.chunks_exact(k * C)).zip(w.chunks_exact(k)) {
         let mut m = [f32::NEG_INFINITY; C];
         for (row, &wr) in ai.chunks_exact(C).zip(wi) {
@@ -485,8 +514,8 @@ fn activate_and_mix_fixed<const C: usize>(isa: Isa, mix: &Mix<'_>, a: &mut [f32]
         gi.copy_from_slice(&m);
     }
     isa.dense(mix.wa, a, n * k, false, out);
-    let mut gw = zeros(n * C);
-    isa.dense(mix.wg, &g, n, false, &mut gw);
+    let gw = sized(&mut s.gw, n * C);
+    isa.dense(mix.wg, g, n, false, gw);
     for (oi, gwi) in out.chunks_exact_mut(k * C).zip(gw.chunks_exact(C)) {
         let gwi: &[f32; C] = gwi.try_into().expect("row of C");
         for row in oi.chunks_exact_mut(C) {
@@ -501,11 +530,21 @@ fn activate_and_mix_fixed<const C: usize>(isa: Isa, mix: &Mix<'_>, a: &mut [f32]
 /// `kern = silu(mix(b))·w`, then `agg_i[c·ks + s] = Σ_j x[idx_ij][c] · kern_ij[s]`.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn kernel_and_aggregate_body(isa: Isa, mix: &Mix<'_>, c: &Nbhd<'_>, b: &mut [f32], w: &[f32], x: &[f32], cin: usize, agg: &mut [f32]) {
+fn kernel_and_aggregate_body(
+    isa: Isa,
+    mix: &Mix<'_>,
+    c: &Nbhd<'_>,
+    b: &mut [f32],
+    w: &[f32],
+    x: &[f32],
+    cin: usize,
+    agg: &mut [f32],
+    s: &mut Scratch,
+) {
     let (k, ks) = (mix.k, mix.ks);
     let n = c.support.len();
-    let mut kern = zeros(n * k * ks);
-    activate_and_mix_body(isa, mix, b, w, n, &mut kern);
+    let kern = sized(&mut s.kern, n * k * ks);
+    activate_and_mix_body(isa, mix, b, w, n, kern, &mut s.mix);
     if ks == 16 {
         for (v, &wr) in kern.chunks_exact_mut(16).zip(w) {
             let v: &mut [f32; 16] = v.try_into().expect("row of 16");
@@ -521,7 +560,7 @@ fn kernel_and_aggregate_body(isa: Isa, mix: &Mix<'_>, c: &Nbhd<'_>, b: &mut [f32
         }
     }
     // Channel-outer, so each output row accumulates in registers over the k neighbours.
-    let mut xs = zeros(k * cin);
+    let xs = sized(&mut s.xs, k * cin);
     for (i, out) in agg.chunks_exact_mut(cin * ks).enumerate() {
         for (j, xj) in xs.chunks_exact_mut(cin).enumerate() {
             xj.copy_from_slice(&x[c.idx[i * k + j] as usize * cin..][..cin]);
@@ -561,6 +600,8 @@ fn kernel_and_aggregate_body(isa: Isa, mix: &Mix<'_>, c: &Nbhd<'_>, b: &mut [f32
                 oc.copy_from_slice(&acc);
             }
         } else {
+            // These loops add onto the row (the buffer comes from the chunk's scratch).
+            out.fill(0.0);
             for (ch, oc) in out.chunks_exact_mut(ks).enumerate() {
                 for (j, kr) in ki.chunks_exact(ks).enumerate() {
                     let xv = xs[j * cin + ch];
@@ -860,7 +901,9 @@ mod tests {
         let mut v = |n: usize, s: f64| -> Vec<f32> { (0..n).map(|_| (r.normal() * s) as f32).collect() };
         let (wa, wg) = (Dense::new(16, 16, v(256, 0.3), v(16, 0.1)), Dense::new(16, 16, v(256, 0.3), v(16, 0.1)));
         let (scale, shift) = (v(16, 1.0), v(16, 0.5));
-        for (n, k) in [(1usize, 1usize), (3, 16), (64, 16), (5, 7)] {
+        // One scratch for all the cases, larger ones first: stale values must not leak in.
+        let mut scratch = MixScratch::default();
+        for (n, k) in [(64usize, 16usize), (1, 1), (3, 16), (5, 7)] {
             let a = v(n * k * 16, 2.0);
             // Weights ≥ 0 as the distance weights are, with exact zeros and ties among them.
             let w: Vec<f32> = v(n * k, 1.0).iter().map(|x| (x.abs() * 4.0).floor() / 4.0).collect();
@@ -868,7 +911,7 @@ mod tests {
             for isa in [Isa::detect(), Isa::Portable] {
                 let (mut a1, mut a2) = (a.clone(), a.clone());
                 let (mut o1, mut o2) = (vec![0f32; n * k * 16], vec![0f32; n * k * 16]);
-                activate_and_mix(isa, &mix, &mut a1, &w, n, &mut o1);
+                activate_and_mix(isa, &mix, &mut a1, &w, n, &mut o1, &mut scratch);
                 activate_and_mix_general(isa, &mix, &mut a2, &w, n, &mut o2);
                 let bits = |x: &[f32]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
                 assert_eq!(bits(&a1), bits(&a2), "{n} x {k}: activations");
