@@ -117,11 +117,12 @@ impl Block {
                 for z in range(2) {
                     if let Some(&(s, e)) = knn.cells.get(&[x as i32, y as i32, z as i32]) {
                         let (s, e) = (s as usize, e as usize);
-                        for p in &knn.pts[s..e] {
-                            self.xs.push(p[0]);
-                            self.ys.push(p[1]);
-                            self.zs.push(p[2]);
-                        }
+                        let cell = &knn.pts[s..e];
+                        // One `extend` per column: pushing point by point checked the
+                        // capacity of three vectors per point.
+                        self.xs.extend(cell.iter().map(|p| p[0]));
+                        self.ys.extend(cell.iter().map(|p| p[1]));
+                        self.zs.extend(cell.iter().map(|p| p[2]));
                         self.ids.extend_from_slice(&knn.ids[s..e]);
                     }
                 }
