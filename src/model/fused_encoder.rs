@@ -308,13 +308,10 @@ impl Conv {
             .for_each_init(Scratch::default, |scratch, (ci, ((yc, bc), wc))| {
                 let m0 = s + ci * CHUNK;
                 let n = wc.len() / k;
-                let mut agg = std::mem::take(&mut scratch.agg);
-                let rows = sized(&mut agg, n * cin * ks);
                 let mix = Mix { k, ks, scale: sc, shift: sh, wa: &self.fc3_a, wg: &self.fc3_g };
                 let c = Nbhd { src, support: &support[m0..m0 + n], idx: &idx[m0 * k..(m0 + n) * k], k };
-                kernel_and_aggregate(isa, &mix, &c, bc, wc, x, cin, rows, scratch);
-                isa.dense(&self.cv, rows, n, true, yc);
-                scratch.agg = agg;
+                kernel_and_aggregate(isa, &mix, &c, bc, wc, x, cin, scratch);
+                isa.dense(&self.cv, &scratch.agg[..n * cin * ks], n, true, yc);
             });
     }
 }
@@ -395,7 +392,7 @@ dispatched!(offsets_weights, offsets_weights_body, offsets_weights_avx512, offse
 dispatched!(activate_and_mix, activate_and_mix_body, activate_and_mix_avx512, activate_and_mix_avx2,
     (mix: &Mix<'_>, a: &mut [f32], w: &[f32], n: usize, out: &mut [f32], s: &mut MixScratch) -> ());
 dispatched!(kernel_and_aggregate, kernel_and_aggregate_body, kernel_and_aggregate_avx512, kernel_and_aggregate_avx2,
-    (mix: &Mix<'_>, c: &Nbhd<'_>, b: &mut [f32], w: &[f32], x: &[f32], cin: usize, agg: &mut [f32], s: &mut Scratch) -> ());
+    (mix: &Mix<'_>, c: &Nbhd<'_>, b: &mut [f32], w: &[f32], x: &[f32], cin: usize, s: &mut Scratch) -> ());
 
 /// Normalised offsets and distance weights of a chunk's neighbour rows, then `fc1`; returns
 /// the chunk's moments of the `fc1` output.
@@ -416,8 +413,8 @@ fn offsets_weights_body(isa: Isa, conv: &Conv, c: &Nbhd<'_>, wc: &mut [f32], ac:
             l[2] = d[2] / conv.radius;
             *wv = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
         }
-        // The sigmoids in a loop of their own, which vectorises (inside the gather loop above
-        // they ran one exponential at a time); the sum still adds them in neighbour order.
+        // The sigmoids in a loop of their own, away from the gather, so that it can vectorise;
+        // the sum still adds them in neighbour order.
         for wv in wi.iter_mut() {
             *wv = sigmoid(-*wv * conv.alpha + conv.beta);
         }
@@ -527,23 +524,15 @@ fn activate_and_mix_fixed<const C: usize>(
     }
 }
 
-/// `kern = silu(mix(b))·w`, then `agg_i[c·ks + s] = Σ_j x[idx_ij][c] · kern_ij[s]`.
+/// `kern = silu(mix(b))·w`, then `agg_i[c·ks + s] = Σ_j x[idx_ij][c] · kern_ij[s]` into the
+/// first `n · cin · ks` values of `s.agg`.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn kernel_and_aggregate_body(
-    isa: Isa,
-    mix: &Mix<'_>,
-    c: &Nbhd<'_>,
-    b: &mut [f32],
-    w: &[f32],
-    x: &[f32],
-    cin: usize,
-    agg: &mut [f32],
-    s: &mut Scratch,
-) {
+fn kernel_and_aggregate_body(isa: Isa, mix: &Mix<'_>, c: &Nbhd<'_>, b: &mut [f32], w: &[f32], x: &[f32], cin: usize, s: &mut Scratch) {
     let (k, ks) = (mix.k, mix.ks);
     let n = c.support.len();
     let kern = sized(&mut s.kern, n * k * ks);
+    let agg = sized(&mut s.agg, n * cin * ks);
     activate_and_mix_body(isa, mix, b, w, n, kern, &mut s.mix);
     if ks == 16 {
         for (v, &wr) in kern.chunks_exact_mut(16).zip(w) {

@@ -316,11 +316,11 @@ impl Knn {
         let keep = |bound: f64, keys: &mut [u64]| keep_below(d, ids, f32_above(bound), keys);
         // The previous query of this block had its k nearest within √last of it, so this one
         // has k points within √last + |q - q_last| (the factor covers the f32 rounding of the
-        // distances): selecting among the points inside that bound instead of the whole block
-        // cut the candidates of a self-query from ~270 to a few dozen. When at least k
-        // candidates are within both bounds, the k nearest of the block under `limit` are all
-        // among them (they are no farther than the k-th of the subset), so the answer is the
-        // same; otherwise the block's candidates are taken as before.
+        // distances), and the selection and sort below work on the points inside that bound
+        // instead of the whole block. When at least k candidates are within both bounds, the k
+        // nearest of the block under `limit` are all among them (they are no farther than the
+        // k-th of the subset), so the answer is the same; otherwise the block's candidates are
+        // taken as before.
         let tight = b.last.map(|(p, d2)| {
             let step = ((q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2) + (q[2] - p[2]).powi(2)).sqrt();
             let r = f64::from(d2).sqrt() + f64::from(step);
