@@ -95,3 +95,43 @@ fn query_inputs_equal_two_searches() {
         assert_eq!(q.patches, pat, "patches, kd {kd} kp {kp}");
     }
 }
+
+/// The encoder's down and up neighbours, read off the same-level rows, equal the searched
+/// ones on clouds with ties (a lattice, duplicated points), fewer points than `k` at the top
+/// levels, and a sphere shell; for both profiles' `k`.
+#[test]
+fn encoder_neighbours_read_off_equal_the_searched_ones() {
+    use ppsurf_stream::model::batch::{prepare_encoder, prepare_encoder_searched};
+    use ppsurf_stream::model::net::NetConfig;
+    let mut rng = Rng(19);
+    let mut r = move || rng.f64() as f32;
+    let mut clouds: Vec<(&str, Vec<[f32; 3]>)> = Vec::new();
+    clouds.push((
+        "sphere",
+        (0..6000)
+            .map(|_| {
+                let v = [r() - 0.5, r() - 0.5, r() - 0.5];
+                let l = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt().max(1e-6);
+                v.map(|c| 0.4 * c / l)
+            })
+            .collect(),
+    ));
+    clouds.push(("lattice", (0..4096).map(|i| [(i % 16) as f32, ((i / 16) % 16) as f32, (i / 256) as f32].map(|c| c * 0.05)).collect()));
+    clouds.push(("duplicates", (0..700).map(|_| [r(), r(), r() * 0.1]).flat_map(|p| [p; 3]).collect()));
+    clouds.push(("small", (0..40).map(|_| [r(), r(), r()]).collect()));
+    let mut rows_checked = 0usize;
+    for cfg in [NetConfig::cpu(), NetConfig::paper()] {
+        for (name, pts) in &clouds {
+            for seed in [1u64, 2] {
+                let a = prepare_encoder(pts.clone(), &cfg, &mut Rng(seed));
+                let b = prepare_encoder_searched(pts.clone(), &cfg, &mut Rng(seed));
+                assert_eq!(a.levels, b.levels, "{name}: levels");
+                assert_eq!(a.same, b.same, "{name}: same-level neighbours");
+                assert_eq!(a.down, b.down, "{name}: down neighbours");
+                assert_eq!(a.up, b.up, "{name}: up neighbours");
+                rows_checked += a.up.iter().map(Vec::len).sum::<usize>();
+            }
+        }
+    }
+    assert!(rows_checked > 10_000, "{rows_checked} up rows");
+}

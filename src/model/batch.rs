@@ -46,14 +46,85 @@ pub fn subsample_exact(points: &[[f32; 3]], n: usize, rng: &mut Rng) -> Vec<u32>
 }
 
 /// Builds the level hierarchy and neighbour sets for one encoder input of `sub` points.
+///
+/// Each level is a subset of the one below it (`grid_subsample` picks indices, ascending), and
+/// a search's answer depends only on the tree and the query's position (the `k` nearest by
+/// (squared distance, index)), so two of the three searches per level are read off the
+/// same-level neighbours below instead of searched (they were 37 % of the preparation of a
+/// 65k-point pass, `bench_encoder`):
+/// - down: the `k` nearest in level l-1 of a level-l point are that point's own row of level
+///   l-1's same-level neighbours (the same query on the same tree);
+/// - up: the nearest level-l point of a level-(l-1) point is the first level-l member of its
+///   same-level row (any nearer level-l point, or one as near with a smaller index, would be
+///   a level-(l-1) point ahead of it in that row); a row without one (rare: a quarter of the
+///   points are members) is searched as before.
+///
+/// The result is the same as searching each set ([`prepare_encoder_searched`], compared in
+/// the tests).
 pub fn prepare_encoder(sub: Vec<[f32; 3]>, cfg: &NetConfig, rng: &mut Rng) -> EncoderPrep {
+    let (levels, picks) = encoder_levels(sub, cfg, rng);
+    let trees: Vec<Knn> = levels.iter().map(|l| Knn::new(l)).collect();
+    let k = cfg.k_conv;
+    let mut same = Vec::with_capacity(levels.len());
+    let mut down = Vec::with_capacity(levels.len().saturating_sub(1));
+    let mut up = Vec::with_capacity(levels.len().saturating_sub(1));
+    for l in 0..levels.len() {
+        let mut v = Vec::new();
+        trees[l].knn(&levels[l], k, &mut v);
+        same.push(v);
+        if l > 0 {
+            let below: &[u32] = &same[l - 1];
+            let pick = &picks[l - 1];
+            let row = |i: u32| &below[i as usize * k..(i as usize + 1) * k];
+            let mut d = Vec::with_capacity(pick.len() * k);
+            for &i in pick {
+                d.extend_from_slice(row(i));
+            }
+            down.push(d);
+            // Rank in level l of each level-(l-1) point (u32::MAX: not a member).
+            let mut rank = vec![u32::MAX; levels[l - 1].len()];
+            for (r, &i) in pick.iter().enumerate() {
+                rank[i as usize] = r as u32;
+            }
+            let mut u: Vec<u32> = if k == 0 {
+                vec![u32::MAX; levels[l - 1].len()]
+            } else {
+                below.par_chunks(k).map(|r| r.iter().map(|&j| rank[j as usize]).find(|&r| r != u32::MAX).unwrap_or(u32::MAX)).collect()
+            };
+            let missing: Vec<usize> = (0..u.len()).filter(|&i| u[i] == u32::MAX).collect();
+            if !missing.is_empty() {
+                let q: Vec<[f32; 3]> = missing.iter().map(|&i| levels[l - 1][i]).collect();
+                let mut found = Vec::new();
+                trees[l].knn(&q, 1, &mut found);
+                for (&i, &f) in missing.iter().zip(&found) {
+                    u[i] = f;
+                }
+            }
+            up.push(u);
+        }
+    }
+    EncoderPrep { levels, same, down, up }
+}
+
+/// The levels of [`prepare_encoder`] and, per level above 0, the indices into the level below
+/// of its points (ascending).
+fn encoder_levels(sub: Vec<[f32; 3]>, cfg: &NetConfig, rng: &mut Rng) -> (Vec<Vec<[f32; 3]>>, Vec<Vec<u32>>) {
     let sizes = cfg.level_sizes(sub.len());
     let mut levels = vec![sub];
+    let mut picks = Vec::with_capacity(sizes.len().saturating_sub(1));
     for &s in &sizes[1..] {
         let prev = levels.last().expect("level 0 exists");
         let idx = grid_subsample(prev, s, rng);
         levels.push(idx.iter().map(|&i| prev[i as usize]).collect());
+        picks.push(idx);
     }
+    (levels, picks)
+}
+
+/// [`prepare_encoder`] with every neighbour set searched (the definition it is tested against).
+#[doc(hidden)]
+pub fn prepare_encoder_searched(sub: Vec<[f32; 3]>, cfg: &NetConfig, rng: &mut Rng) -> EncoderPrep {
+    let (levels, _) = encoder_levels(sub, cfg, rng);
     let trees: Vec<Knn> = levels.iter().map(|l| Knn::new(l)).collect();
     let k = cfg.k_conv;
     let mut same = Vec::new();

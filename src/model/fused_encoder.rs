@@ -216,27 +216,29 @@ impl Conv {
         let Workspace { w, a, .. } = ws;
         let w = sized_fresh(w, group * k);
         let a = sized_fresh(a, group * k * ks);
-        // Sweep 1: moments of fc1 (the last group's output stays in the buffers).
+        // A recomputed pass computes only what the later passes read (`Want`).
+        let (again, last) = (Want { weights: true, moments: false }, groups.len() - 1);
+        // Sweep 1: moments of fc1 (the last group's output and weights stay in the buffers).
         let mut p1 = Vec::with_capacity(m.div_ceil(CHUNK));
-        for &g in &groups {
-            p1.extend(self.offsets_pass(isa, nb, g, w, a));
+        for (gi, &g) in groups.iter().enumerate() {
+            p1.extend(self.offsets_pass(isa, nb, g, w, a, Want { weights: gi == last, moments: true }));
         }
         let (sc1, sh1) = self.in1.affine(&p1, rows);
         // Sweep 2, last group first (its fc1 output is still there): moments of fc2.
         let mut p2: Vec<Vec<Vec<f64>>> = vec![Vec::new(); groups.len()];
         for (gi, &g) in groups.iter().enumerate().rev() {
-            if gi + 1 != groups.len() {
-                self.offsets_pass(isa, nb, g, w, a);
+            if gi != last {
+                self.offsets_pass(isa, nb, g, w, a, again);
             }
-            p2[gi] = self.mix_pass(isa, k, g, (&sc1, &sh1), w, a);
+            p2[gi] = self.mix_pass(isa, k, g, (&sc1, &sh1), w, a, true);
         }
         let p2: Vec<Vec<f64>> = p2.into_iter().flatten().collect();
         let (sc2, sh2) = self.in2.affine(&p2, rows);
         // Sweep 3, first group first (its fc2 output is still there): kernel, aggregate, cv.
         for (gi, &g) in groups.iter().enumerate() {
             if gi != 0 {
-                self.offsets_pass(isa, nb, g, w, a);
-                self.mix_pass(isa, k, g, (&sc1, &sh1), w, a);
+                self.offsets_pass(isa, nb, g, w, a, again);
+                self.mix_pass(isa, k, g, (&sc1, &sh1), w, a, false);
             }
             self.kernel_pass(isa, x, nb, g, (&sc2, &sh2), w, a, &mut y);
         }
@@ -244,8 +246,9 @@ impl Conv {
     }
 
     /// Pass 1 on support points `s..e`: normalised offsets, distance weights and fc1 into the
-    /// group buffers; the chunks' moments for the first norm.
-    fn offsets_pass(&self, isa: Isa, nb: &Nbhd<'_>, (s, e): (usize, usize), w: &mut [f32], a: &mut [f32]) -> Vec<Vec<f64>> {
+    /// group buffers; the chunks' moments for the first norm (each of these as `want` says).
+    #[allow(clippy::too_many_arguments)]
+    fn offsets_pass(&self, isa: Isa, nb: &Nbhd<'_>, (s, e): (usize, usize), w: &mut [f32], a: &mut [f32], want: Want) -> Vec<Vec<f64>> {
         let Nbhd { src, support, idx, k } = *nb;
         let (ks, n) = (self.ks, e - s);
         a[..n * k * ks]
@@ -256,15 +259,27 @@ impl Conv {
                 let m0 = s + ci * CHUNK;
                 let n = wc.len() / k;
                 let c = Nbhd { src, support: &support[m0..m0 + n], idx: &idx[m0 * k..(m0 + n) * k], k };
-                offsets_weights(isa, self, &c, wc, ac, local)
+                offsets_weights(isa, self, &c, wc, ac, local, want)
             })
+            .filter(|m| !m.is_empty())
             .collect()
     }
 
     /// Pass 2 on a group: silu(norm), max over the weighted neighbours, fc2 on cat(a, g). Its
     /// output replaces `a` chunk by chunk (each chunk reads only its own rows), so the conv
-    /// holds one rows × ks buffer, not two. Returns the chunks' moments for the second norm.
-    fn mix_pass(&self, isa: Isa, k: usize, (s, e): (usize, usize), (sc, sh): (&[f32], &[f32]), w: &[f32], a: &mut [f32]) -> Vec<Vec<f64>> {
+    /// holds one rows × ks buffer, not two. Returns the chunks' moments for the second norm
+    /// (none unless `moments`).
+    #[allow(clippy::too_many_arguments)]
+    fn mix_pass(
+        &self,
+        isa: Isa,
+        k: usize,
+        (s, e): (usize, usize),
+        (sc, sh): (&[f32], &[f32]),
+        w: &[f32],
+        a: &mut [f32],
+        moments_too: bool,
+    ) -> Vec<Vec<f64>> {
         let (ks, n) = (self.ks, e - s);
         a[..n * k * ks]
             .par_chunks_mut(CHUNK * k * ks)
@@ -276,8 +291,9 @@ impl Conv {
                 tmp.extend_from_slice(ac);
                 let mix = Mix { k, ks, scale: sc, shift: sh, wa: &self.fc2_a, wg: &self.fc2_g };
                 activate_and_mix(isa, &mix, &mut tmp[..], wc, n, ac, ms);
-                moments(isa, ac, ks)
+                if moments_too { moments(isa, ac, ks) } else { Vec::new() }
             })
+            .filter(|m| !m.is_empty())
             .collect()
     }
 
@@ -388,16 +404,27 @@ macro_rules! dispatched {
 
 dispatched!(moments, moments_body, moments_avx512, moments_avx2, (v: &[f32], c: usize) -> Vec<f64>);
 dispatched!(offsets_weights, offsets_weights_body, offsets_weights_avx512, offsets_weights_avx2,
-    (conv: &Conv, c: &Nbhd<'_>, wc: &mut [f32], ac: &mut [f32], local: &mut Vec<f32>) -> Vec<f64>);
+    (conv: &Conv, c: &Nbhd<'_>, wc: &mut [f32], ac: &mut [f32], local: &mut Vec<f32>, want: Want) -> Vec<f64>);
 dispatched!(activate_and_mix, activate_and_mix_body, activate_and_mix_avx512, activate_and_mix_avx2,
     (mix: &Mix<'_>, a: &mut [f32], w: &[f32], n: usize, out: &mut [f32], s: &mut MixScratch) -> ());
 dispatched!(kernel_and_aggregate, kernel_and_aggregate_body, kernel_and_aggregate_avx512, kernel_and_aggregate_avx2,
     (mix: &Mix<'_>, c: &Nbhd<'_>, b: &mut [f32], w: &[f32], x: &[f32], cin: usize, s: &mut Scratch) -> ());
 
-/// Normalised offsets and distance weights of a chunk's neighbour rows, then `fc1`; returns
-/// the chunk's moments of the `fc1` output.
+/// What a pass over a group computes beyond its rows: a conv whose rows exceed the workspace
+/// recomputes earlier passes of a group (see `Conv::forward`), and a recomputation needs
+/// neither the moments (taken in the first sweep) nor, in the first sweep, the distance
+/// weights of groups whose buffers the next sweep overwrites.
+#[derive(Clone, Copy)]
+struct Want {
+    weights: bool,
+    moments: bool,
+}
+
+/// Normalised offsets and (when `want.weights`) distance weights of a chunk's neighbour
+/// rows, then `fc1`; returns the chunk's moments of the `fc1` output (empty unless
+/// `want.moments`).
 #[inline(always)]
-fn offsets_weights_body(isa: Isa, conv: &Conv, c: &Nbhd<'_>, wc: &mut [f32], ac: &mut [f32], local: &mut Vec<f32>) -> Vec<f64> {
+fn offsets_weights_body(isa: Isa, conv: &Conv, c: &Nbhd<'_>, wc: &mut [f32], ac: &mut [f32], local: &mut Vec<f32>, want: Want) -> Vec<f64> {
     let k = c.k;
     let n = c.support.len();
     let local = sized(local, n * k * 3);
@@ -413,6 +440,9 @@ fn offsets_weights_body(isa: Isa, conv: &Conv, c: &Nbhd<'_>, wc: &mut [f32], ac:
             l[2] = d[2] / conv.radius;
             *wv = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
         }
+        if !want.weights {
+            continue;
+        }
         // The sigmoids in a loop of their own, away from the gather, so that it can vectorise;
         // the sum still adds them in neighbour order.
         for wv in wi.iter_mut() {
@@ -425,7 +455,7 @@ fn offsets_weights_body(isa: Isa, conv: &Conv, c: &Nbhd<'_>, wc: &mut [f32], ac:
         }
     }
     isa.dense(&conv.fc1, local, n * k, false, ac);
-    moments(isa, ac, conv.ks)
+    if want.moments { moments(isa, ac, conv.ks) } else { Vec::new() }
 }
 
 /// `a ← silu(a·scale + shift)`; `g_i = max_j a_ij·w_ij`; `out_ij = a_ij·Wa + g_i·Wg` for `n`
