@@ -578,19 +578,18 @@ fn orient(a: V3, b: V3, c: V3, d: V3) -> f64 {
     dot(sub(b, a), cross(sub(c, a), sub(d, a)))
 }
 
-/// Segment (p, q) properly crosses triangle (a, b, c): its ends strictly on opposite sides of
-/// the plane and the crossing strictly inside the triangle. Orientation tests with a tolerance
+/// Segment (p, q) properly crosses triangle `t`, given the orientations `sp`, `sq` of its ends
+/// against `t`'s plane (`orient(t₀, t₁, t₂, ·)`): its ends strictly on opposite sides of the
+/// plane and the crossing strictly inside the triangle. Orientation tests with a tolerance
 /// relative to the size cubed; coplanar and touching configurations are not counted (they are
 /// degenerate cases the other checks catch, or contacts at shared vertices and edges).
-fn segment_hits(p: V3, q: V3, a: V3, b: V3, c: V3, tol: f64) -> bool {
-    let sp = orient(a, b, c, p);
-    let sq = orient(a, b, c, q);
+fn segment_crosses(p: V3, q: V3, (sp, sq): (f64, f64), t: &[V3; 3], tol: f64) -> bool {
     if !((sp > tol && sq < -tol) || (sp < -tol && sq > tol)) {
         return false;
     }
-    let s1 = orient(p, q, a, b);
-    let s2 = orient(p, q, b, c);
-    let s3 = orient(p, q, c, a);
+    let s1 = orient(p, q, t[0], t[1]);
+    let s2 = orient(p, q, t[1], t[2]);
+    let s3 = orient(p, q, t[2], t[0]);
     (s1 > tol && s2 > tol && s3 > tol) || (s1 < -tol && s2 < -tol && s3 < -tol)
 }
 
@@ -607,11 +606,19 @@ pub fn triangles_cross(pf: &[V3; 3], pg: &[V3; 3]) -> bool {
     }
     let size = (0..3).map(|a| hi[a] - lo[a]).fold(0.0, f64::max);
     let tol = 1e-9 * size * size * size;
+    // Each vertex's side of the other triangle's plane, once: every edge test starts with its
+    // two ends' sides, and most candidate pairs of the validator stop there (each end was
+    // computed twice, once per edge it bounds).
+    let side_f = pf.map(|p| orient(pg[0], pg[1], pg[2], p));
+    let side_g = pg.map(|p| orient(pf[0], pf[1], pf[2], p));
     (0..3).any(|k| {
-        segment_hits(pf[k], pf[(k + 1) % 3], pg[0], pg[1], pg[2], tol) || segment_hits(pg[k], pg[(k + 1) % 3], pf[0], pf[1], pf[2], tol)
+        let n = (k + 1) % 3;
+        segment_crosses(pf[k], pf[n], (side_f[k], side_f[n]), pg, tol) || segment_crosses(pg[k], pg[n], (side_g[k], side_g[n]), pf, tol)
     })
 }
 
+/// Faces `f` and `g` properly cross; faces sharing an edge never do (see [`triangles_cross`]
+/// for contacts at a shared vertex).
 fn faces_intersect(mesh: &TriMesh, f: u32, g: u32) -> bool {
     let tf = mesh.triangles[f as usize];
     let tg = mesh.triangles[g as usize];
@@ -619,27 +626,9 @@ fn faces_intersect(mesh: &TriMesh, f: u32, g: u32) -> bool {
     if shared >= 2 {
         return false;
     }
-    let pf = tf.map(|v| mesh.positions[v as usize]);
-    let pg = tg.map(|v| mesh.positions[v as usize]);
-    // Edges of one triangle through the other; edges touching a shared vertex only count if
-    // they cross the other triangle away from that vertex, which the open-interval test does.
-    let mut lo = [f64::INFINITY; 3];
-    let mut hi = [f64::NEG_INFINITY; 3];
-    for p in pf.iter().chain(&pg) {
-        for a in 0..3 {
-            lo[a] = lo[a].min(p[a]);
-            hi[a] = hi[a].max(p[a]);
-        }
-    }
-    let size = (0..3).map(|a| hi[a] - lo[a]).fold(0.0, f64::max);
-    let tol = 1e-9 * size * size * size;
-    for k in 0..3 {
-        if segment_hits(pf[k], pf[(k + 1) % 3], pg[0], pg[1], pg[2], tol) || segment_hits(pg[k], pg[(k + 1) % 3], pf[0], pf[1], pf[2], tol)
-        {
-            return true;
-        }
-    }
-    false
+    // Edges touching a shared vertex only count if they cross the other triangle away from
+    // that vertex, which the open-interval test does.
+    triangles_cross(&tf.map(|v| mesh.positions[v as usize]), &tg.map(|v| mesh.positions[v as usize]))
 }
 
 fn self_intersections(mesh: &TriMesh, is_core: &(dyn Fn(usize) -> bool + Sync)) -> Vec<[u32; 2]> {
@@ -781,6 +770,54 @@ impl<'a> InsideTester<'a> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The per-edge test as it was before the sides were shared (each edge computing its ends'
+    /// sides itself): the reference of `shared_sides_give_the_per_edge_answers`.
+    fn segment_hits(p: V3, q: V3, a: V3, b: V3, c: V3, tol: f64) -> bool {
+        let sp = orient(a, b, c, p);
+        let sq = orient(a, b, c, q);
+        if !((sp > tol && sq < -tol) || (sp < -tol && sq > tol)) {
+            return false;
+        }
+        let s1 = orient(p, q, a, b);
+        let s2 = orient(p, q, b, c);
+        let s3 = orient(p, q, c, a);
+        (s1 > tol && s2 > tol && s3 > tol) || (s1 < -tol && s2 < -tol && s3 < -tol)
+    }
+
+    fn cross_per_edge(pf: &[V3; 3], pg: &[V3; 3]) -> bool {
+        let all: Vec<V3> = pf.iter().chain(pg).copied().collect();
+        let size = (0..3)
+            .map(|a| all.iter().map(|p| p[a]).fold(f64::NEG_INFINITY, f64::max) - all.iter().map(|p| p[a]).fold(f64::INFINITY, f64::min))
+            .fold(0.0, f64::max);
+        let tol = 1e-9 * size * size * size;
+        (0..3).any(|k| {
+            segment_hits(pf[k], pf[(k + 1) % 3], pg[0], pg[1], pg[2], tol) || segment_hits(pg[k], pg[(k + 1) % 3], pf[0], pf[1], pf[2], tol)
+        })
+    }
+
+    #[test]
+    fn shared_sides_give_the_per_edge_answers() {
+        let mut rng = crate::model::knn::Rng(5);
+        let mut r = move || rng.f64();
+        let (mut crossing, mut total) = (0, 0);
+        for case in 0..60_000 {
+            let f: [V3; 3] = std::array::from_fn(|_| [r(), r(), r()]);
+            let mut g: [V3; 3] = std::array::from_fn(|_| [r(), r(), r()]);
+            match case % 4 {
+                // A shared vertex, a vertex on f's plane, a nearly coplanar triangle.
+                1 => g[0] = f[1],
+                2 => g[1] = [0.5 * (f[0][0] + f[2][0]), 0.5 * (f[0][1] + f[2][1]), 0.5 * (f[0][2] + f[2][2])],
+                3 => g = std::array::from_fn(|i| f[i].map(|c| c + 1e-7 * (r() - 0.5))),
+                _ => {}
+            }
+            let want = cross_per_edge(&f, &g);
+            assert_eq!(triangles_cross(&f, &g), want, "case {case}: {f:?} {g:?}");
+            crossing += usize::from(want);
+            total += 1;
+        }
+        assert!(crossing > 1000 && crossing < total - 1000, "{crossing} of {total} cross");
+    }
 
     /// A closed, outward tetrahedron at `o` with edge `s`.
     fn tetra(o: V3, s: f64) -> TriMesh {
