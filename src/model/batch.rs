@@ -50,7 +50,7 @@ pub fn subsample_exact(points: &[[f32; 3]], n: usize, rng: &mut Rng) -> Vec<u32>
 /// Each level is a subset of the one below it (`grid_subsample` picks indices, ascending), and
 /// a search's answer depends only on the tree and the query's position (the `k` nearest by
 /// (squared distance, index)), so two of the three searches per level are read off the
-/// same-level neighbours below instead of searched (they were 37 % of the preparation of a
+/// same-level neighbours below instead of searched (they were 35–40 % of the preparation of a
 /// 65k-point pass, `bench_encoder`):
 /// - down: the `k` nearest in level l-1 of a level-l point are that point's own row of level
 ///   l-1's same-level neighbours (the same query on the same tree);
