@@ -101,7 +101,7 @@ fn query_inputs_equal_two_searches() {
 /// levels, and a sphere shell; for both profiles' `k`.
 #[test]
 fn encoder_neighbours_read_off_equal_the_searched_ones() {
-    use ppsurf_stream::model::batch::{prepare_encoder, prepare_encoder_searched};
+    use ppsurf_stream::model::batch::prepare_encoder;
     use ppsurf_stream::model::net::NetConfig;
     let mut rng = Rng(19);
     let mut r = move || rng.f64() as f32;
@@ -124,11 +124,20 @@ fn encoder_neighbours_read_off_equal_the_searched_ones() {
         for (name, pts) in &clouds {
             for seed in [1u64, 2] {
                 let a = prepare_encoder(pts.clone(), &cfg, &mut Rng(seed));
-                let b = prepare_encoder_searched(pts.clone(), &cfg, &mut Rng(seed));
-                assert_eq!(a.levels, b.levels, "{name}: levels");
-                assert_eq!(a.same, b.same, "{name}: same-level neighbours");
-                assert_eq!(a.down, b.down, "{name}: down neighbours");
-                assert_eq!(a.up, b.up, "{name}: up neighbours");
+                // Every set searched on the same levels: the definition.
+                let trees: Vec<Knn> = a.levels.iter().map(|l| Knn::new(l)).collect();
+                let search = |l: usize, q: &[[f32; 3]], k: usize| {
+                    let mut v = Vec::new();
+                    trees[l].knn(q, k, &mut v);
+                    v
+                };
+                for l in 0..a.levels.len() {
+                    assert_eq!(a.same[l], search(l, &a.levels[l], cfg.k_conv), "{name}: same-level neighbours, level {l}");
+                    if l > 0 {
+                        assert_eq!(a.down[l - 1], search(l - 1, &a.levels[l], cfg.k_conv), "{name}: down neighbours, level {l}");
+                        assert_eq!(a.up[l - 1], search(l, &a.levels[l - 1], 1), "{name}: up neighbours, level {l}");
+                    }
+                }
                 rows_checked += a.up.iter().map(Vec::len).sum::<usize>();
             }
         }

@@ -59,38 +59,41 @@ pub fn subsample_exact(points: &[[f32; 3]], n: usize, rng: &mut Rng) -> Vec<u32>
 ///   a level-(l-1) point ahead of it in that row); a row without one (rare: a quarter of the
 ///   points are members) is searched as before.
 ///
-/// The result is the same as searching each set ([`prepare_encoder_searched`], compared in
-/// the tests).
+/// The result is the same as searching each set (`tests/knn.rs` compares them).
 pub fn prepare_encoder(sub: Vec<[f32; 3]>, cfg: &NetConfig, rng: &mut Rng) -> EncoderPrep {
-    let (levels, picks) = encoder_levels(sub, cfg, rng);
+    let sizes = cfg.level_sizes(sub.len());
+    let mut levels = vec![sub];
+    // Per level above 0: the indices into the level below of its points (ascending).
+    let mut picks = Vec::with_capacity(sizes.len().saturating_sub(1));
+    for &s in &sizes[1..] {
+        let prev = levels.last().expect("level 0 exists");
+        let idx = grid_subsample(prev, s, rng);
+        levels.push(idx.iter().map(|&i| prev[i as usize]).collect());
+        picks.push(idx);
+    }
     let trees: Vec<Knn> = levels.iter().map(|l| Knn::new(l)).collect();
     let k = cfg.k_conv;
     let mut same = Vec::with_capacity(levels.len());
-    let mut down = Vec::with_capacity(levels.len().saturating_sub(1));
-    let mut up = Vec::with_capacity(levels.len().saturating_sub(1));
+    let mut down = Vec::with_capacity(picks.len());
+    let mut up = Vec::with_capacity(picks.len());
     for l in 0..levels.len() {
         let mut v = Vec::new();
         trees[l].knn(&levels[l], k, &mut v);
         same.push(v);
         if l > 0 {
             let below: &[u32] = &same[l - 1];
+            let row = |i: usize| &below[i * k..(i + 1) * k];
             let pick = &picks[l - 1];
-            let row = |i: u32| &below[i as usize * k..(i as usize + 1) * k];
-            let mut d = Vec::with_capacity(pick.len() * k);
-            for &i in pick {
-                d.extend_from_slice(row(i));
-            }
-            down.push(d);
+            down.push(pick.iter().flat_map(|&i| row(i as usize)).copied().collect());
             // Rank in level l of each level-(l-1) point (u32::MAX: not a member).
             let mut rank = vec![u32::MAX; levels[l - 1].len()];
             for (r, &i) in pick.iter().enumerate() {
                 rank[i as usize] = r as u32;
             }
-            let mut u: Vec<u32> = if k == 0 {
-                vec![u32::MAX; levels[l - 1].len()]
-            } else {
-                below.par_chunks(k).map(|r| r.iter().map(|&j| rank[j as usize]).find(|&r| r != u32::MAX).unwrap_or(u32::MAX)).collect()
-            };
+            let mut u: Vec<u32> = (0..rank.len())
+                .into_par_iter()
+                .map(|i| row(i).iter().map(|&j| rank[j as usize]).find(|&r| r != u32::MAX).unwrap_or(u32::MAX))
+                .collect();
             let missing: Vec<usize> = (0..u.len()).filter(|&i| u[i] == u32::MAX).collect();
             if !missing.is_empty() {
                 let q: Vec<[f32; 3]> = missing.iter().map(|&i| levels[l - 1][i]).collect();
@@ -100,46 +103,6 @@ pub fn prepare_encoder(sub: Vec<[f32; 3]>, cfg: &NetConfig, rng: &mut Rng) -> En
                     u[i] = f;
                 }
             }
-            up.push(u);
-        }
-    }
-    EncoderPrep { levels, same, down, up }
-}
-
-/// The levels of [`prepare_encoder`] and, per level above 0, the indices into the level below
-/// of its points (ascending).
-fn encoder_levels(sub: Vec<[f32; 3]>, cfg: &NetConfig, rng: &mut Rng) -> (Vec<Vec<[f32; 3]>>, Vec<Vec<u32>>) {
-    let sizes = cfg.level_sizes(sub.len());
-    let mut levels = vec![sub];
-    let mut picks = Vec::with_capacity(sizes.len().saturating_sub(1));
-    for &s in &sizes[1..] {
-        let prev = levels.last().expect("level 0 exists");
-        let idx = grid_subsample(prev, s, rng);
-        levels.push(idx.iter().map(|&i| prev[i as usize]).collect());
-        picks.push(idx);
-    }
-    (levels, picks)
-}
-
-/// [`prepare_encoder`] with every neighbour set searched (the definition it is tested against).
-#[doc(hidden)]
-pub fn prepare_encoder_searched(sub: Vec<[f32; 3]>, cfg: &NetConfig, rng: &mut Rng) -> EncoderPrep {
-    let (levels, _) = encoder_levels(sub, cfg, rng);
-    let trees: Vec<Knn> = levels.iter().map(|l| Knn::new(l)).collect();
-    let k = cfg.k_conv;
-    let mut same = Vec::new();
-    let mut down = Vec::new();
-    let mut up = Vec::new();
-    for l in 0..levels.len() {
-        let mut v = Vec::new();
-        trees[l].knn(&levels[l], k, &mut v);
-        same.push(v);
-        if l > 0 {
-            let mut d = Vec::new();
-            trees[l - 1].knn(&levels[l], k, &mut d);
-            down.push(d);
-            let mut u = Vec::new();
-            trees[l].knn(&levels[l - 1], 1, &mut u);
             up.push(u);
         }
     }

@@ -246,7 +246,8 @@ impl Conv {
     }
 
     /// Pass 1 on support points `s..e`: normalised offsets, distance weights and fc1 into the
-    /// group buffers; the chunks' moments for the first norm (each of these as `want` says).
+    /// group buffers; the chunks' moments for the first norm (each of these as `want` says;
+    /// without moments, each chunk's are empty).
     #[allow(clippy::too_many_arguments)]
     fn offsets_pass(&self, isa: Isa, nb: &Nbhd<'_>, (s, e): (usize, usize), w: &mut [f32], a: &mut [f32], want: Want) -> Vec<Vec<f64>> {
         let Nbhd { src, support, idx, k } = *nb;
@@ -261,14 +262,13 @@ impl Conv {
                 let c = Nbhd { src, support: &support[m0..m0 + n], idx: &idx[m0 * k..(m0 + n) * k], k };
                 offsets_weights(isa, self, &c, wc, ac, local, want)
             })
-            .filter(|m| !m.is_empty())
             .collect()
     }
 
     /// Pass 2 on a group: silu(norm), max over the weighted neighbours, fc2 on cat(a, g). Its
     /// output replaces `a` chunk by chunk (each chunk reads only its own rows), so the conv
     /// holds one rows × ks buffer, not two. Returns the chunks' moments for the second norm
-    /// (none unless `moments`).
+    /// (empty ones unless `moments_too`).
     #[allow(clippy::too_many_arguments)]
     fn mix_pass(
         &self,
@@ -293,7 +293,6 @@ impl Conv {
                 activate_and_mix(isa, &mix, &mut tmp[..], wc, n, ac, ms);
                 if moments_too { moments(isa, ac, ks) } else { Vec::new() }
             })
-            .filter(|m| !m.is_empty())
             .collect()
     }
 
