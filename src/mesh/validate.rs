@@ -553,19 +553,29 @@ impl Bvh {
         id
     }
 
-    fn query(&self, lo: V3, hi: V3, out: &mut Vec<u32>) {
+    /// The faces whose own box (in `boxes`, the ones the hierarchy was built from) meets the
+    /// closed box `[lo, hi]`. Testing each leaf face's box, not only the leaf's, drops most
+    /// candidates before the pair test: a leaf holds 8 faces, and the query box of a mesh face
+    /// meets a dozen leaves around it (the self-intersection test was a third of the stitch's
+    /// CPU time at 10M, most of it on pairs whose boxes were apart). `stack` is scratch.
+    fn query(&self, boxes: &[(V3, V3)], lo: V3, hi: V3, out: &mut Vec<u32>, stack: &mut Vec<u32>) {
         out.clear();
+        stack.clear();
         if self.nodes.is_empty() {
             return;
         }
-        let mut stack = vec![0u32];
+        let apart = |l: &V3, h: &V3| (0..3).any(|a| h[a] < lo[a] || l[a] > hi[a]);
+        stack.push(0);
         while let Some(i) = stack.pop() {
             let n = &self.nodes[i as usize];
-            if (0..3).any(|a| n.hi[a] < lo[a] || n.lo[a] > hi[a]) {
+            if apart(&n.lo, &n.hi) {
                 continue;
             }
             if n.leaf {
-                out.extend_from_slice(&self.order[n.a as usize..(n.a + n.b) as usize]);
+                out.extend(self.order[n.a as usize..(n.a + n.b) as usize].iter().filter(|&&f| {
+                    let (l, h) = &boxes[f as usize];
+                    !apart(l, h)
+                }));
             } else {
                 stack.push(n.a);
                 stack.push(n.b);
@@ -610,7 +620,17 @@ pub fn triangles_cross(pf: &[V3; 3], pg: &[V3; 3]) -> bool {
     // two ends' sides, and most candidate pairs of the validator stop there (each end was
     // computed twice, once per edge it bounds).
     let side_f = pf.map(|p| orient(pg[0], pg[1], pg[2], p));
+    // A triangle strictly on one side of the other's plane crosses nothing: none of its edges
+    // meets that plane, and an edge of the other would meet it at a point of the plane. Most
+    // candidate pairs end here, before the second triangle's sides.
+    let one_side = |s: &[f64; 3]| s.iter().all(|&x| x > tol) || s.iter().all(|&x| x < -tol);
+    if one_side(&side_f) {
+        return false;
+    }
     let side_g = pg.map(|p| orient(pf[0], pf[1], pf[2], p));
+    if one_side(&side_g) {
+        return false;
+    }
     (0..3).any(|k| {
         let n = (k + 1) % 3;
         segment_crosses(pf[k], pf[n], (side_f[k], side_f[n]), pg, tol) || segment_crosses(pg[k], pg[n], (side_g[k], side_g[n]), pf, tol)
@@ -638,15 +658,18 @@ fn self_intersections(mesh: &TriMesh, is_core: &(dyn Fn(usize) -> bool + Sync)) 
     let mut found: Vec<[u32; 2]> = (0..mesh.triangles.len() as u32)
         .into_par_iter()
         .filter(|&f| is_core(f as usize))
-        .map_init(Vec::new, |cand, f| {
-            let (lo, hi) = boxes[f as usize];
-            bvh.query(lo, hi, cand);
-            cand.iter()
-                .filter(|&&g| g != f && (g > f || !is_core(g as usize)) && faces_intersect(mesh, f, g))
-                .map(|&g| [f.min(g), f.max(g)])
-                .take(MAX_LISTED)
-                .collect::<Vec<_>>()
-        })
+        .map_init(
+            || (Vec::new(), Vec::new()),
+            |(cand, stack), f| {
+                let (lo, hi) = boxes[f as usize];
+                bvh.query(&boxes, lo, hi, cand, stack);
+                cand.iter()
+                    .filter(|&&g| g != f && (g > f || !is_core(g as usize)) && faces_intersect(mesh, f, g))
+                    .map(|&g| [f.min(g), f.max(g)])
+                    .take(MAX_LISTED)
+                    .collect::<Vec<_>>()
+            },
+        )
         .flatten()
         .collect();
     found.sort_unstable();
@@ -794,6 +817,41 @@ mod tests {
         (0..3).any(|k| {
             segment_hits(pf[k], pf[(k + 1) % 3], pg[0], pg[1], pg[2], tol) || segment_hits(pg[k], pg[(k + 1) % 3], pf[0], pf[1], pf[2], tol)
         })
+    }
+
+    #[test]
+    fn a_box_query_returns_exactly_the_faces_whose_boxes_meet_it() {
+        let mut rng = crate::model::knn::Rng(11);
+        let mut r = move || rng.f64();
+        // A soup of small triangles, some touching the query boxes only at a face of the box.
+        let mut mesh = TriMesh::default();
+        for i in 0..3000u32 {
+            let c = [r(), r(), r()];
+            for _ in 0..3 {
+                mesh.positions.push(c.map(|x| x + 0.03 * r()));
+            }
+            mesh.triangles.push([3 * i, 3 * i + 1, 3 * i + 2]);
+        }
+        let boxes: Vec<(V3, V3)> = (0..mesh.triangles.len() as u32).map(|f| tri_box(&mesh, f)).collect();
+        let bvh = Bvh::build(&mesh, &boxes);
+        let (mut out, mut stack, mut met) = (Vec::new(), Vec::new(), 0);
+        for q in 0..400 {
+            let (lo, hi) = if q % 2 == 0 {
+                let c = [r(), r(), r()];
+                (c, c.map(|x| x + 0.2 * r()))
+            } else {
+                // Exactly a face's box: its own box meets it on every side.
+                boxes[q * 7]
+            };
+            bvh.query(&boxes, lo, hi, &mut out, &mut stack);
+            out.sort_unstable();
+            let want: Vec<u32> = (0..boxes.len() as u32)
+                .filter(|&f| (0..3).all(|a| boxes[f as usize].1[a] >= lo[a] && boxes[f as usize].0[a] <= hi[a]))
+                .collect();
+            assert_eq!(out, want, "query {q}");
+            met += want.len();
+        }
+        assert!(met > 400, "{met} faces met");
     }
 
     #[test]
