@@ -196,6 +196,11 @@ impl<V> Lru<V> {
         })
     }
 
+    /// Whether `t` is cached (its recency unchanged).
+    fn contains(&self, t: TileId) -> bool {
+        self.map.contains_key(&t)
+    }
+
     fn insert(&mut self, t: TileId, v: Arc<V>, bytes: u64) {
         self.clock += 1;
         self.bytes += bytes;
@@ -283,7 +288,7 @@ fn in_box<'v, T: Copy>(v: &'v [T], key: impl Fn(&T) -> [i64; 3] + 'v, lo: [i64; 
 /// plus what the stitch added (repairs, refined edges).
 struct View<'a> {
     plan: &'a Plan,
-    load: &'a dyn Fn(TileId) -> Result<TileResult, Error>,
+    load: &'a (dyn Fn(TileId) -> Result<TileResult, Error> + Sync),
     done: &'a BTreeSet<TileId>,
     /// Cells a core holds beyond the tile's own on every side.
     ext: i64,
@@ -296,7 +301,6 @@ struct View<'a> {
     added: AddedStore,
     file_reads: u64,
     core_builds: u64,
-    nb: Vec<TileId>,
 }
 
 impl<'a> View<'a> {
@@ -346,44 +350,140 @@ impl<'a> View<'a> {
         Ok(c)
     }
 
-    fn build_core(&mut self, t: TileId) -> Result<Core, Error> {
+    /// The box of lattice points tile `t`'s core holds, and the tiles whose entries or margin
+    /// values reach into it (sorted).
+    fn core_box(&self, t: TileId) -> ([i64; 3], [i64; 3], Vec<TileId>) {
         let (clo, chi) = self.plan.core(t);
         let (lo, hi) = (clo.map(|v| v - self.ext), chi.map(|v| v + self.ext));
-        // Tiles whose entries or margin values reach into the box.
         let m = self.plan.margin_cells + 1;
-        let mut nb = std::mem::take(&mut self.nb);
+        let mut nb = Vec::new();
         self.plan.tiles_in_box(lo.map(|v| v - m), hi.map(|v| v + m), &mut nb);
         nb.sort_unstable();
-        let mut core = Core { lo, hi, ..Default::default() };
+        (lo, hi, nb)
+    }
+
+    fn build_core(&mut self, t: TileId) -> Result<Core, Error> {
+        let (lo, hi, nb) = self.core_box(t);
         let own = self.result(t)?.map(Arc::new);
-        // Margin values fill what no owner evaluated, the first tile in id order winning (the
-        // order tiles finished in must not matter).
-        let mut fill = Vec::new();
+        let mut parts = Vec::with_capacity(nb.len());
         for &u in &nb {
             let r = if u == t { own.clone() } else { self.shell(u)? };
-            let Some(r) = r else { continue };
-            for (p, v) in in_box(&r.values, |e| e.0, lo, hi) {
-                core.field.set(p, v);
+            if let Some(r) = r {
+                parts.push(r);
             }
-            for c in in_box(&r.cells, |c| *c, lo, hi) {
-                core.cells.insert(c);
-            }
-            core.edges.extend(in_box(&r.edges, |e| e.0.0, lo, hi));
-            fill.extend(in_box(&r.margin_values, |e| e.0, lo, hi));
         }
-        self.nb = nb;
-        let in_core = |p: &[i64; 3]| (0..3).all(|a| p[a] >= clo[a] && p[a] <= chi[a]);
-        core.points = own.as_ref().map_or(0, |r| r.values.len() as u64);
-        for (p, v) in fill {
-            if core.field.get(p).is_none() {
-                core.field.set(p, v);
-                if in_core(&p) {
-                    core.filled += 1;
-                    core.points += 1;
+        Ok(core_from(self.plan, t, lo, hi, own.as_deref(), &parts))
+    }
+
+    /// The cores of `ts`, those not cached built in parallel: the tile files they need are
+    /// read and decoded in parallel, then the cores filled in parallel (the same cores as
+    /// [`View::core`] builds one at a time; the 10M block's stitch built 651 cores from 4,142
+    /// file reads one after another while the other thread waited).
+    fn cores(&mut self, ts: &[TileId]) -> Result<Vec<Arc<Core>>, Error> {
+        let mut build: Vec<TileId> = Vec::new();
+        for &t in ts {
+            let last = self.last.as_ref().is_some_and(|l| l.0 == t);
+            if !last && !self.cores.contains(t) && !build.contains(&t) {
+                build.push(t);
+            }
+        }
+        // One per thread at a time: each holds its whole own result while it builds.
+        let mut fresh: FxHashMap<TileId, Arc<Core>> = FxHashMap::default();
+        for build in build.chunks(rayon::current_num_threads().max(1)) {
+            for (t, c) in self.build_cores(build)? {
+                fresh.insert(t, c);
+            }
+        }
+        // The cache may not hold the whole batch: the new cores are handed out directly.
+        ts.iter().map(|&t| fresh.get(&t).cloned().map_or_else(|| self.core(t), Ok)).collect()
+    }
+
+    /// Reads the shells of `ts` that are not cached, in parallel (the files are decoded on the
+    /// threads; each keeps one whole result at a time).
+    fn prefetch_shells(&mut self, ts: &[TileId]) -> Result<(), Error> {
+        let mut missing: Vec<TileId> = ts.iter().copied().filter(|&u| self.done.contains(&u) && !self.shells.contains(u)).collect();
+        missing.sort_unstable();
+        missing.dedup();
+        let (plan, width, load) = (self.plan, self.shell_width, self.load);
+        let loaded: Vec<Result<TileResult, Error>> = missing.par_iter().map(|&u| Ok(shell_of(&load(u)?, plan.core(u), width))).collect();
+        for (&u, s) in missing.iter().zip(loaded) {
+            let s = s?;
+            self.file_reads += 1;
+            let n = result_bytes(&s);
+            self.shells.insert(u, Arc::new(s), n);
+        }
+        Ok(())
+    }
+
+    /// Builds the cores of `build` (none cached), in parallel.
+    fn build_cores(&mut self, build: &[TileId]) -> Result<Vec<(TileId, Arc<Core>)>, Error> {
+        let boxes: Vec<([i64; 3], [i64; 3], Vec<TileId>)> = build.iter().map(|&t| self.core_box(t)).collect();
+        // Files to read: the own results of the cores to build and the shells not cached.
+        let mut reads: BTreeSet<TileId> = build.iter().copied().filter(|t| self.done.contains(t)).collect();
+        let mut shells: FxHashMap<TileId, Arc<TileResult>> = FxHashMap::default();
+        for (t, (_, _, nb)) in build.iter().zip(&boxes) {
+            for &u in nb {
+                if u == *t || !self.done.contains(&u) || shells.contains_key(&u) {
+                    continue;
+                }
+                match self.shells.get(u) {
+                    Some(s) => {
+                        shells.insert(u, s);
+                    }
+                    None => {
+                        reads.insert(u);
+                    }
                 }
             }
         }
-        Ok(core)
+        let reads: Vec<TileId> = reads.into_iter().collect();
+        let (plan, width, load) = (self.plan, self.shell_width, self.load);
+        // Only the cores' own results are kept whole; the others are dropped for their shells
+        // as they are decoded.
+        let loaded: Vec<Result<(Option<TileResult>, TileResult), Error>> = reads
+            .par_iter()
+            .map(|&u| {
+                let r = load(u)?;
+                let s = shell_of(&r, plan.core(u), width);
+                Ok((build.contains(&u).then_some(r), s))
+            })
+            .collect();
+        let mut own: FxHashMap<TileId, Arc<TileResult>> = FxHashMap::default();
+        for (&u, l) in reads.iter().zip(loaded) {
+            let (r, s) = l?;
+            self.file_reads += 1;
+            let s = Arc::new(s);
+            if !self.shells.contains(u) {
+                let n = result_bytes(&s);
+                self.shells.insert(u, s.clone(), n);
+            }
+            shells.insert(u, s);
+            if let Some(r) = r {
+                own.insert(u, Arc::new(r));
+            }
+        }
+        let built: Vec<Core> = build
+            .par_iter()
+            .zip(&boxes)
+            .map(|(&t, (lo, hi, nb))| {
+                let parts: Vec<Arc<TileResult>> =
+                    nb.iter().filter_map(|&u| if u == t { own.get(&u) } else { shells.get(&u) }.cloned()).collect();
+                core_from(plan, t, *lo, *hi, own.get(&t).map(|r| &**r), &parts)
+            })
+            .collect();
+        let mut out = Vec::with_capacity(build.len());
+        for (&t, c) in build.iter().zip(built) {
+            let c = Arc::new(c);
+            self.core_builds += 1;
+            self.cores.insert(t, c.clone(), c.bytes());
+            out.push((t, c));
+        }
+        Ok(out)
+    }
+
+    /// Makes `core` (tile `t`'s) the current one.
+    fn set_current(&mut self, t: TileId, core: Arc<Core>) {
+        self.last = Some((t, core));
     }
 
     /// The core owning lattice point `p`, made the current one (no reference count traffic
@@ -423,12 +523,94 @@ impl<'a> View<'a> {
         }
         Ok(v)
     }
+}
 
-    /// The cells the tiles grew whose lower corner tile `t` owns, sorted.
-    fn owned_cells(&mut self, t: TileId) -> Result<Vec<[i64; 3]>, Error> {
-        let (lo, hi) = self.plan.core(t);
-        Ok(self.core(t)?.cells.in_box(lo, hi))
+/// Tile `t`'s core over the box `[lo, hi]` from `parts`: its own result and its neighbours'
+/// shells, in tile order (what any cache supplied them from, the same core).
+fn core_from(plan: &Plan, t: TileId, lo: [i64; 3], hi: [i64; 3], own: Option<&TileResult>, parts: &[Arc<TileResult>]) -> Core {
+    let (clo, chi) = plan.core(t);
+    let mut core = Core { lo, hi, ..Default::default() };
+    // Margin values fill what no owner evaluated, the first tile in id order winning (the
+    // order tiles finished in must not matter).
+    let mut fill = Vec::new();
+    for r in parts {
+        for (p, v) in in_box(&r.values, |e| e.0, lo, hi) {
+            core.field.set(p, v);
+        }
+        for c in in_box(&r.cells, |c| *c, lo, hi) {
+            core.cells.insert(c);
+        }
+        core.edges.extend(in_box(&r.edges, |e| e.0.0, lo, hi));
+        fill.extend(in_box(&r.margin_values, |e| e.0, lo, hi));
     }
+    let in_core = |p: &[i64; 3]| (0..3).all(|a| p[a] >= clo[a] && p[a] <= chi[a]);
+    core.points = own.map_or(0, |r| r.values.len() as u64);
+    for (p, v) in fill {
+        if core.field.get(p).is_none() {
+            core.field.set(p, v);
+            if in_core(&p) {
+                core.filled += 1;
+                core.points += 1;
+            }
+        }
+    }
+    core
+}
+
+/// A grown cell the first repair wave asks the view about.
+enum Open {
+    /// A cell with a corner the core has no value for: the whole cell goes to the view.
+    Corners([i64; 3]),
+    /// A cell with all corners: the neighbours around its sign-changing edges the core does
+    /// not hold as grown, then its sign-changing edges the core does not hold as refined, in
+    /// the order [`grow_edges`] and [`unrefined`] visit them.
+    Asks { cells: Vec<[i64; 3]>, edges: Vec<EdgeKey> },
+}
+
+/// What the first repair wave must still ask the view about grown `cells` after checking them
+/// against a core holding them (read only, so pieces run in parallel): the core's answers are
+/// the view's for every point it holds (any core holding a point has the same value, cell and
+/// edge there), and only the rest is left to ask, in cell order.
+fn scan_cells(core: &Core, cells: &[[i64; 3]]) -> Vec<Open> {
+    let mut open = Vec::new();
+    for &c in cells {
+        let mut v = [0f32; 8];
+        let mut complete = true;
+        for (k, slot) in v.iter_mut().enumerate() {
+            match core.field.get(add(c, corner_offset(k as u8))) {
+                Some(x) => *slot = x,
+                None => complete = false,
+            }
+        }
+        if !complete {
+            open.push(Open::Corners(c));
+            continue;
+        }
+        let (mut cells, mut edges) = (Vec::new(), Vec::new());
+        for (e, &(a, b)) in EDGE_CORNERS.iter().enumerate() {
+            if (v[a as usize] < 0.0) == (v[b as usize] < 0.0) {
+                continue;
+            }
+            for n in cells_around_edge(add(c, corner_offset(a)), edge_axis(e)) {
+                if !(core.holds(n) && core.cells.contains(n)) {
+                    cells.push(n);
+                }
+            }
+        }
+        for (e, &(a, b)) in EDGE_CORNERS.iter().enumerate() {
+            if (v[a as usize] < 0.0) == (v[b as usize] < 0.0) {
+                continue;
+            }
+            let key = (add(c, corner_offset(a)), edge_axis(e) as u8);
+            if !(core.holds(key.0) && core.edges.contains_key(&key)) {
+                edges.push(key);
+            }
+        }
+        if !cells.is_empty() || !edges.is_empty() {
+            open.push(Open::Asks { cells, edges });
+        }
+    }
+    open
 }
 
 /// Adds the four cells around every sign-changing edge of cell `c` that are not grown yet.
@@ -595,7 +777,7 @@ pub fn stitch(
     spill: &Spill,
     field: &dyn TileField,
     ids: &[TileId],
-    load_result: &dyn Fn(TileId) -> Result<TileResult, Error>,
+    load_result: &(dyn Fn(TileId) -> Result<TileResult, Error> + Sync),
     cfg: &StitchConfig,
     state_of: &dyn Fn(TileId) -> Option<std::path::PathBuf>,
     sink: &mut dyn MeshSink,
@@ -619,7 +801,6 @@ pub fn stitch(
         added: AddedStore::new(cfg.added_dir.clone(), cfg.added_bytes),
         file_reads: 0,
         core_builds: 0,
-        nb: Vec::new(),
     };
     let mut st = StitchStats::default();
     let mut totals = TileStats::default();
@@ -633,7 +814,13 @@ pub fn stitch(
     let mut sweep: BTreeSet<TileId> = BTreeSet::new();
     // Tiles holding values: every tile that ran, and the owners of margin values.
     let mut holders: BTreeSet<TileId> = done.clone();
-    for t in strip_order(plan, done.iter().copied()) {
+    let threads = rayon::current_num_threads().max(1);
+    let tiles = strip_order(plan, done.iter().copied());
+    for (i, &t) in tiles.iter().enumerate() {
+        if i % threads == 0 {
+            // The next tiles' shells, read in parallel (the pass below asks for them one by one).
+            view.prefetch_shells(&tiles[i..(i + threads).min(tiles.len())])?;
+        }
         // The shell holds every margin value and the counters.
         let r = view.shell(t)?.expect("done tile");
         let s = &r.stats;
@@ -699,26 +886,52 @@ pub fn stitch(
         let mut rp = Repairs { owners: &mut owners, plan, cfg, waves: 0, visits: 0, evaluations: 0, capped: 0, failed_points: 0 };
         let (mut pending, mut deferred, mut next) = (Vec::new(), Vec::new(), Vec::new());
         holders.extend(sweep.iter().copied());
-        for t in strip_order(plan, holders.iter().copied()) {
+        let tiles = strip_order(plan, holders.iter().copied());
+        for &t in &tiles {
             crate::signal::check()?;
-            // Counted per owner (the repairs below are the points no tile stored).
-            let core = view.core(t)?;
-            st.margin_filled += core.filled;
-            st.lattice_points += core.points;
-            let own = view.owned_cells(t)?;
-            st.cells += own.len() as u64;
-            for c in own {
-                let v = view.corners(c)?;
-                if v.iter().all(Option::is_some) {
-                    grow_edges(&mut view, c, &v, &mut next)?;
-                    unrefined(&mut view, c, &v, &cfg.failed)?;
-                } else {
-                    for (k, x) in v.iter().enumerate() {
-                        if x.is_none() {
-                            pending.push(add(c, corner_offset(k as u8)));
+            // One core at a time (a core is the stitch's largest buffer); its files are read in
+            // parallel, and its cells are checked against it in parallel: what the core does not
+            // settle is asked of the view below, in the order the cells come.
+            let core = view.cores(&[t])?.pop().expect("one core");
+            let own = core.cells.in_box(plan.core(t).0, plan.core(t).1);
+            let piece = (own.len() / (4 * rayon::current_num_threads().max(1))).max(1024);
+            let open: Vec<Vec<Open>> = own.par_chunks(piece).map(|cells| scan_cells(&core, cells)).collect();
+            {
+                // Counted per owner (the repairs below are the points no tile stored).
+                st.margin_filled += core.filled;
+                st.lattice_points += core.points;
+                st.cells += own.len() as u64;
+                view.set_current(t, core);
+                for item in open.into_iter().flatten() {
+                    match item {
+                        Open::Corners(c) => {
+                            let v = view.corners(c)?;
+                            if v.iter().all(Option::is_some) {
+                                grow_edges(&mut view, c, &v, &mut next)?;
+                                unrefined(&mut view, c, &v, &cfg.failed)?;
+                            } else {
+                                for (k, x) in v.iter().enumerate() {
+                                    if x.is_none() {
+                                        pending.push(add(c, corner_offset(k as u8)));
+                                    }
+                                }
+                                deferred.push(c);
+                            }
+                        }
+                        Open::Asks { cells, edges } => {
+                            for n in cells {
+                                if !view.is_cell(n)? && view.added.insert_cell(plan.owner(n), n)? {
+                                    next.push(n);
+                                }
+                            }
+                            for key in edges {
+                                let o = plan.owner(key.0);
+                                if view.edge(&key)?.is_none() && !cfg.failed.contains(&o) {
+                                    view.added.push_todo(o, key)?;
+                                }
+                            }
                         }
                     }
-                    deferred.push(c);
                 }
             }
         }
@@ -842,6 +1055,11 @@ pub fn stitch(
     // Meshing, tile by tile: windows from their cores alone, a few in parallel, then written in
     // tile order (vertices at first use, forgotten once every cell around their edge is out).
     let frozen = Frozen { plan, spill, cfg, rim };
+    // Meshing builds each core once, for its window: the cores cached for the repairs go (up to
+    // a quarter of the stitch's cache), and the cache keeps only the latest from here on, which
+    // leaves room for the two cores built at once below.
+    view.cores = Lru::new(0);
+    view.last = None;
     let mut nb = Vec::new();
     let mut frontier: FxHashMap<EdgeKey, u32> = FxHashMap::default();
     let order = strip_order(plan, sweep.iter().copied());
@@ -851,10 +1069,13 @@ pub fn stitch(
     let mut checks = Checks::default();
     let (mut vertices, mut faces) = (0u64, 0u64);
     let mut clock = [0f64; 4];
-    for chunk in order.chunks(2 * rayon::current_num_threads().max(1)) {
+    // Windows one per thread at a time: their cores are built in parallel too, so each holds
+    // its whole own result while it builds (a chunk of 2 per thread was no faster at 10M and
+    // peaked 21 MB higher).
+    for chunk in order.chunks(rayon::current_num_threads().max(1)) {
         // SIGTERM / Ctrl-C stop a long stitch between windows (nothing is at the output yet).
         crate::signal::check()?;
-        let cores = chunk.iter().map(|&t| view.core(t)).collect::<Result<Vec<_>, _>>()?;
+        let cores = view.cores(chunk)?;
         let added = chunk
             .iter()
             .map(|&t| {
