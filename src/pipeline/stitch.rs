@@ -893,42 +893,41 @@ pub fn stitch(
             // parallel, and its cells are checked against it in parallel: what the core does not
             // settle is asked of the view below, in the order the cells come.
             let core = view.cores(&[t])?.pop().expect("one core");
-            let own = core.cells.in_box(plan.core(t).0, plan.core(t).1);
+            let (lo, hi) = plan.core(t);
+            let own = core.cells.in_box(lo, hi);
             let piece = (own.len() / (4 * rayon::current_num_threads().max(1))).max(1024);
             let open: Vec<Vec<Open>> = own.par_chunks(piece).map(|cells| scan_cells(&core, cells)).collect();
-            {
-                // Counted per owner (the repairs below are the points no tile stored).
-                st.margin_filled += core.filled;
-                st.lattice_points += core.points;
-                st.cells += own.len() as u64;
-                view.set_current(t, core);
-                for item in open.into_iter().flatten() {
-                    match item {
-                        Open::Corners(c) => {
-                            let v = view.corners(c)?;
-                            if v.iter().all(Option::is_some) {
-                                grow_edges(&mut view, c, &v, &mut next)?;
-                                unrefined(&mut view, c, &v, &cfg.failed)?;
-                            } else {
-                                for (k, x) in v.iter().enumerate() {
-                                    if x.is_none() {
-                                        pending.push(add(c, corner_offset(k as u8)));
-                                    }
+            // Counted per owner (the repairs below are the points no tile stored).
+            st.margin_filled += core.filled;
+            st.lattice_points += core.points;
+            st.cells += own.len() as u64;
+            view.set_current(t, core);
+            for item in open.into_iter().flatten() {
+                match item {
+                    Open::Corners(c) => {
+                        let v = view.corners(c)?;
+                        if v.iter().all(Option::is_some) {
+                            grow_edges(&mut view, c, &v, &mut next)?;
+                            unrefined(&mut view, c, &v, &cfg.failed)?;
+                        } else {
+                            for (k, x) in v.iter().enumerate() {
+                                if x.is_none() {
+                                    pending.push(add(c, corner_offset(k as u8)));
                                 }
-                                deferred.push(c);
+                            }
+                            deferred.push(c);
+                        }
+                    }
+                    Open::Asks { cells, edges } => {
+                        for n in cells {
+                            if !view.is_cell(n)? && view.added.insert_cell(plan.owner(n), n)? {
+                                next.push(n);
                             }
                         }
-                        Open::Asks { cells, edges } => {
-                            for n in cells {
-                                if !view.is_cell(n)? && view.added.insert_cell(plan.owner(n), n)? {
-                                    next.push(n);
-                                }
-                            }
-                            for key in edges {
-                                let o = plan.owner(key.0);
-                                if view.edge(&key)?.is_none() && !cfg.failed.contains(&o) {
-                                    view.added.push_todo(o, key)?;
-                                }
+                        for key in edges {
+                            let o = plan.owner(key.0);
+                            if view.edge(&key)?.is_none() && !cfg.failed.contains(&o) {
+                                view.added.push_todo(o, key)?;
                             }
                         }
                     }
@@ -1057,7 +1056,7 @@ pub fn stitch(
     let frozen = Frozen { plan, spill, cfg, rim };
     // Meshing builds each core once, for its window: the cores cached for the repairs go (up to
     // a quarter of the stitch's cache), and the cache keeps only the latest from here on, which
-    // leaves room for the two cores built at once below.
+    // leaves room for the cores built at once below (one per thread).
     view.cores = Lru::new(0);
     view.last = None;
     let mut nb = Vec::new();
