@@ -554,10 +554,10 @@ impl Bvh {
     }
 
     /// The faces whose own box (in `boxes`, the ones the hierarchy was built from) meets the
-    /// closed box `[lo, hi]`. Testing each leaf face's box, not only the leaf's, drops most
-    /// candidates before the pair test: a leaf holds 8 faces, and the query box of a mesh face
-    /// meets a dozen leaves around it (the self-intersection test was a third of the stitch's
-    /// CPU time at 10M, most of it on pairs whose boxes were apart). `stack` is scratch.
+    /// closed box `[lo, hi]`. Testing each leaf face's box, not only the leaf's, drops
+    /// candidates before the pair test (a leaf holds up to 8 faces; the self-intersection test
+    /// was 30 % of the stitch's CPU samples at 10M, and the window checks of the 1M mesh took
+    /// 0.74× the time with this, `bench_validate`). `stack` is scratch.
     fn query(&self, boxes: &[(V3, V3)], lo: V3, hi: V3, out: &mut Vec<u32>, stack: &mut Vec<u32>) {
         out.clear();
         stack.clear();
@@ -621,8 +621,8 @@ pub fn triangles_cross(pf: &[V3; 3], pg: &[V3; 3]) -> bool {
     // computed twice, once per edge it bounds).
     let side_f = pf.map(|p| orient(pg[0], pg[1], pg[2], p));
     // A triangle strictly on one side of the other's plane crosses nothing: none of its edges
-    // meets that plane, and an edge of the other would meet it at a point of the plane. Most
-    // candidate pairs end here, before the second triangle's sides.
+    // meets that plane, and an edge of the other would meet it at a point of the plane. Such a
+    // pair ends here, before the second triangle's sides.
     let one_side = |s: &[f64; 3]| s.iter().all(|&x| x > tol) || s.iter().all(|&x| x < -tol);
     if one_side(&side_f) {
         return false;

@@ -284,6 +284,9 @@ fn in_box<'v, T: Copy>(v: &'v [T], key: impl Fn(&T) -> [i64; 3] + 'v, lo: [i64; 
     })
 }
 
+/// A tile read by [`View::read_tiles`]: its id, its shell and, when asked for, its whole result.
+type Read = (TileId, Arc<TileResult>, Option<TileResult>);
+
 /// Random access to the stitched field through bounded caches of tile files and tile cores,
 /// plus what the stitch added (repairs, refined edges).
 struct View<'a> {
@@ -304,19 +307,32 @@ struct View<'a> {
 }
 
 impl<'a> View<'a> {
-    /// A tile's whole result, read from its file (not kept).
-    fn result(&mut self, t: TileId) -> Result<Option<TileResult>, Error> {
-        if !self.done.contains(&t) {
-            return Ok(None);
+    /// Reads the files of the done tiles `reads` in parallel, caching each shell that is not
+    /// cached; returns each tile's shell and, for the tiles in `whole`, its whole result. The
+    /// other results are dropped for their shells as they are decoded, so a thread holds one
+    /// whole result at a time besides those.
+    fn read_tiles(&mut self, reads: &[TileId], whole: &[TileId]) -> Result<Vec<Read>, Error> {
+        let (plan, width, load) = (self.plan, self.shell_width, self.load);
+        let loaded: Vec<Result<(Option<TileResult>, TileResult), Error>> = reads
+            .par_iter()
+            .map(|&u| {
+                let r = load(u)?;
+                let s = shell_of(&r, plan.core(u), width);
+                Ok((whole.contains(&u).then_some(r), s))
+            })
+            .collect();
+        let mut out = Vec::with_capacity(reads.len());
+        for (&u, l) in reads.iter().zip(loaded) {
+            let (r, s) = l?;
+            self.file_reads += 1;
+            let s = Arc::new(s);
+            if !self.shells.contains(u) {
+                let n = result_bytes(&s);
+                self.shells.insert(u, s.clone(), n);
+            }
+            out.push((u, s, r));
         }
-        let r = (self.load)(t)?;
-        self.file_reads += 1;
-        if self.shells.get(t).is_none() {
-            let s = shell_of(&r, self.plan.core(t), self.shell_width);
-            let n = result_bytes(&s);
-            self.shells.insert(t, Arc::new(s), n);
-        }
-        Ok(Some(r))
+        Ok(out)
     }
 
     /// The shell of a tile's result (cached).
@@ -327,8 +343,7 @@ impl<'a> View<'a> {
         if let Some(r) = self.shells.get(t) {
             return Ok(Some(r));
         }
-        self.result(t)?;
-        Ok(self.shells.get(t))
+        Ok(self.read_tiles(&[t], &[])?.pop().map(|e| e.1))
     }
 
     fn core(&mut self, t: TileId) -> Result<Arc<Core>, Error> {
@@ -362,23 +377,24 @@ impl<'a> View<'a> {
         (lo, hi, nb)
     }
 
+    /// Tile `t`'s core, its files read one at a time: the repairs' cores come and go in no
+    /// order, and building them through [`View::build_cores`] (all missing shells decoded at
+    /// once) took the 10M stitch's peak from 184 to 223 MB.
     fn build_core(&mut self, t: TileId) -> Result<Core, Error> {
         let (lo, hi, nb) = self.core_box(t);
-        let own = self.result(t)?.map(Arc::new);
+        let own = if self.done.contains(&t) { self.read_tiles(&[t], &[t])?.pop().and_then(|e| e.2).map(Arc::new) } else { None };
         let mut parts = Vec::with_capacity(nb.len());
         for &u in &nb {
             let r = if u == t { own.clone() } else { self.shell(u)? };
-            if let Some(r) = r {
-                parts.push(r);
-            }
+            parts.extend(r);
         }
         Ok(core_from(self.plan, t, lo, hi, own.as_deref(), &parts))
     }
 
     /// The cores of `ts`, those not cached built in parallel: the tile files they need are
     /// read and decoded in parallel, then the cores filled in parallel (the same cores as
-    /// [`View::core`] builds one at a time; the 10M block's stitch built 651 cores from 4,142
-    /// file reads one after another while the other thread waited).
+    /// [`View::build_core`] builds; the 10M block's stitch built 651 cores from 4,142 file
+    /// reads one after another while the other thread waited).
     fn cores(&mut self, ts: &[TileId]) -> Result<Vec<Arc<Core>>, Error> {
         let mut build: Vec<TileId> = Vec::new();
         for &t in ts {
@@ -398,20 +414,12 @@ impl<'a> View<'a> {
         ts.iter().map(|&t| fresh.get(&t).cloned().map_or_else(|| self.core(t), Ok)).collect()
     }
 
-    /// Reads the shells of `ts` that are not cached, in parallel (the files are decoded on the
-    /// threads; each keeps one whole result at a time).
+    /// Reads the shells of `ts` that are not cached, in parallel.
     fn prefetch_shells(&mut self, ts: &[TileId]) -> Result<(), Error> {
         let mut missing: Vec<TileId> = ts.iter().copied().filter(|&u| self.done.contains(&u) && !self.shells.contains(u)).collect();
         missing.sort_unstable();
         missing.dedup();
-        let (plan, width, load) = (self.plan, self.shell_width, self.load);
-        let loaded: Vec<Result<TileResult, Error>> = missing.par_iter().map(|&u| Ok(shell_of(&load(u)?, plan.core(u), width))).collect();
-        for (&u, s) in missing.iter().zip(loaded) {
-            let s = s?;
-            self.file_reads += 1;
-            let n = result_bytes(&s);
-            self.shells.insert(u, Arc::new(s), n);
-        }
+        self.read_tiles(&missing, &[])?;
         Ok(())
     }
 
@@ -437,31 +445,14 @@ impl<'a> View<'a> {
             }
         }
         let reads: Vec<TileId> = reads.into_iter().collect();
-        let (plan, width, load) = (self.plan, self.shell_width, self.load);
-        // Only the cores' own results are kept whole; the others are dropped for their shells
-        // as they are decoded.
-        let loaded: Vec<Result<(Option<TileResult>, TileResult), Error>> = reads
-            .par_iter()
-            .map(|&u| {
-                let r = load(u)?;
-                let s = shell_of(&r, plan.core(u), width);
-                Ok((build.contains(&u).then_some(r), s))
-            })
-            .collect();
         let mut own: FxHashMap<TileId, Arc<TileResult>> = FxHashMap::default();
-        for (&u, l) in reads.iter().zip(loaded) {
-            let (r, s) = l?;
-            self.file_reads += 1;
-            let s = Arc::new(s);
-            if !self.shells.contains(u) {
-                let n = result_bytes(&s);
-                self.shells.insert(u, s.clone(), n);
-            }
+        for (u, s, r) in self.read_tiles(&reads, build)? {
             shells.insert(u, s);
             if let Some(r) = r {
                 own.insert(u, Arc::new(r));
             }
         }
+        let plan = self.plan;
         let built: Vec<Core> = build
             .par_iter()
             .zip(&boxes)
@@ -574,38 +565,17 @@ enum Open {
 fn scan_cells(core: &Core, cells: &[[i64; 3]]) -> Vec<Open> {
     let mut open = Vec::new();
     for &c in cells {
-        let mut v = [0f32; 8];
-        let mut complete = true;
-        for (k, slot) in v.iter_mut().enumerate() {
-            match core.field.get(add(c, corner_offset(k as u8))) {
-                Some(x) => *slot = x,
-                None => complete = false,
-            }
-        }
-        if !complete {
+        let v: [Option<f32>; 8] = std::array::from_fn(|k| core.field.get(add(c, corner_offset(k as u8))));
+        if v.iter().any(Option::is_none) {
             open.push(Open::Corners(c));
             continue;
         }
-        let (mut cells, mut edges) = (Vec::new(), Vec::new());
-        for (e, &(a, b)) in EDGE_CORNERS.iter().enumerate() {
-            if (v[a as usize] < 0.0) == (v[b as usize] < 0.0) {
-                continue;
-            }
-            for n in cells_around_edge(add(c, corner_offset(a)), edge_axis(e)) {
-                if !(core.holds(n) && core.cells.contains(n)) {
-                    cells.push(n);
-                }
-            }
-        }
-        for (e, &(a, b)) in EDGE_CORNERS.iter().enumerate() {
-            if (v[a as usize] < 0.0) == (v[b as usize] < 0.0) {
-                continue;
-            }
-            let key = (add(c, corner_offset(a)), edge_axis(e) as u8);
-            if !(core.holds(key.0) && core.edges.contains_key(&key)) {
-                edges.push(key);
-            }
-        }
+        let cells: Vec<[i64; 3]> = crossings(c, &v)
+            .flat_map(|(p, axis)| cells_around_edge(p, axis))
+            .filter(|&n| !(core.holds(n) && core.cells.contains(n)))
+            .collect();
+        let edges: Vec<EdgeKey> =
+            crossings(c, &v).map(|(p, axis)| (p, axis as u8)).filter(|key| !(core.holds(key.0) && core.edges.contains_key(key))).collect();
         if !cells.is_empty() || !edges.is_empty() {
             open.push(Open::Asks { cells, edges });
         }
@@ -613,14 +583,19 @@ fn scan_cells(core: &Core, cells: &[[i64; 3]]) -> Vec<Open> {
     open
 }
 
+/// The sign-changing edges of cell `c` with corner values `v`, in [`EDGE_CORNERS`] order, as
+/// (lower end, axis); edges with an unknown end are skipped.
+fn crossings(c: [i64; 3], v: &[Option<f32>; 8]) -> impl Iterator<Item = ([i64; 3], usize)> + '_ {
+    EDGE_CORNERS.iter().enumerate().filter_map(move |(e, &(a, b))| match (v[a as usize], v[b as usize]) {
+        (Some(x), Some(y)) if (x < 0.0) != (y < 0.0) => Some((add(c, corner_offset(a)), edge_axis(e))),
+        _ => None,
+    })
+}
+
 /// Adds the four cells around every sign-changing edge of cell `c` that are not grown yet.
 fn grow_edges(view: &mut View<'_>, c: [i64; 3], v: &[Option<f32>; 8], next: &mut Vec<[i64; 3]>) -> Result<(), Error> {
-    for (e, &(a, b)) in EDGE_CORNERS.iter().enumerate() {
-        match (v[a as usize], v[b as usize]) {
-            (Some(x), Some(y)) if (x < 0.0) != (y < 0.0) => {}
-            _ => continue,
-        }
-        for n in cells_around_edge(add(c, corner_offset(a)), edge_axis(e)) {
+    for (p, axis) in crossings(c, v) {
+        for n in cells_around_edge(p, axis) {
             if !view.is_cell(n)? && view.added.insert_cell(view.plan.owner(n), n)? {
                 next.push(n);
             }
@@ -632,14 +607,11 @@ fn grow_edges(view: &mut View<'_>, c: [i64; 3], v: &[Option<f32>; 8], next: &mut
 /// Lists the sign-changing edges of cell `c` (all corners known) that no owner refined, by the
 /// owner of their lower end (failed owners' edges stay linear).
 fn unrefined(view: &mut View<'_>, c: [i64; 3], v: &[Option<f32>; 8], failed: &BTreeSet<TileId>) -> Result<(), Error> {
-    for (e, &(a, b)) in EDGE_CORNERS.iter().enumerate() {
-        let (Some(x), Some(y)) = (v[a as usize], v[b as usize]) else {
-            return Err(MeshError::Occupancy(format!("closure violated: a corner of grown cell {c:?} was never evaluated")).into());
-        };
-        if (x < 0.0) == (y < 0.0) {
-            continue;
-        }
-        let key = (add(c, corner_offset(a)), edge_axis(e) as u8);
+    if v.iter().any(Option::is_none) {
+        return Err(MeshError::Occupancy(format!("closure violated: a corner of grown cell {c:?} was never evaluated")).into());
+    }
+    for (p, axis) in crossings(c, v) {
+        let key = (p, axis as u8);
         let o = view.plan.owner(key.0);
         if view.edge(&key)?.is_none() && !failed.contains(&o) {
             view.added.push_todo(o, key)?;
