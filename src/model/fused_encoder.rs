@@ -287,10 +287,8 @@ impl Conv {
             .map_init(Scratch::default, |sc_, (ac, wc)| {
                 let n = wc.len() / k;
                 let Scratch { tmp, mix: ms, .. } = sc_;
-                tmp.clear();
-                tmp.extend_from_slice(ac);
                 let mix = Mix { k, ks, scale: sc, shift: sh, wa: &self.fc2_a, wg: &self.fc2_g };
-                activate_and_mix(isa, &mix, &mut tmp[..], wc, n, ac, ms);
+                activate_and_mix_over(isa, &mix, ac, tmp, wc, n, ms);
                 if moments_too { moments(isa, ac, ks) } else { Vec::new() }
             })
             .collect()
@@ -404,8 +402,12 @@ macro_rules! dispatched {
 dispatched!(moments, moments_body, moments_avx512, moments_avx2, (v: &[f32], c: usize) -> Vec<f64>);
 dispatched!(offsets_weights, offsets_weights_body, offsets_weights_avx512, offsets_weights_avx2,
     (conv: &Conv, c: &Nbhd<'_>, wc: &mut [f32], ac: &mut [f32], local: &mut Vec<f32>, want: Want) -> Vec<f64>);
+// The tests call the in-place mix alone; the encoder reaches it through the aggregation.
+#[cfg(test)]
 dispatched!(activate_and_mix, activate_and_mix_body, activate_and_mix_avx512, activate_and_mix_avx2,
     (mix: &Mix<'_>, a: &mut [f32], w: &[f32], n: usize, out: &mut [f32], s: &mut MixScratch) -> ());
+dispatched!(activate_and_mix_over, activate_and_mix_over_body, activate_and_mix_over_avx512, activate_and_mix_over_avx2,
+    (mix: &Mix<'_>, a: &mut [f32], tmp: &mut Vec<f32>, w: &[f32], n: usize, s: &mut MixScratch) -> ());
 dispatched!(kernel_and_aggregate, kernel_and_aggregate_body, kernel_and_aggregate_avx512, kernel_and_aggregate_avx2,
     (mix: &Mix<'_>, c: &Nbhd<'_>, b: &mut [f32], w: &[f32], x: &[f32], cin: usize, s: &mut Scratch) -> ());
 
@@ -462,9 +464,26 @@ fn offsets_weights_body(isa: Isa, conv: &Conv, c: &Nbhd<'_>, wc: &mut [f32], ac:
 #[inline(always)]
 fn activate_and_mix_body(isa: Isa, mix: &Mix<'_>, a: &mut [f32], w: &[f32], n: usize, out: &mut [f32], s: &mut MixScratch) {
     if mix.ks == 16 {
-        activate_and_mix_fixed::<16>(isa, mix, a, w, n, out, s);
+        activate_fixed::<16>(mix, a);
+        mix_fixed::<16>(isa, mix, a, w, n, out, s);
     } else {
         activate_and_mix_general(isa, mix, a, w, n, out);
+    }
+}
+
+/// [`activate_and_mix_body`] with the output written over its input `a`: the activations go
+/// to `tmp` on their way (one pass over the rows; copying the rows to `tmp` first and
+/// activating them there was a second one: the encoder's `memmove`, 7 % of a one-thread
+/// `bench_encoder` pass, with the aggregation's gathers).
+#[inline(always)]
+fn activate_and_mix_over_body(isa: Isa, mix: &Mix<'_>, a: &mut [f32], tmp: &mut Vec<f32>, w: &[f32], n: usize, s: &mut MixScratch) {
+    let t = sized(tmp, a.len());
+    if mix.ks == 16 {
+        activate_from_fixed::<16>(mix, a, t);
+        mix_fixed::<16>(isa, mix, t, w, n, a, s);
+    } else {
+        t.copy_from_slice(a);
+        activate_and_mix_general(isa, mix, t, w, n, a);
     }
 }
 
@@ -505,21 +524,12 @@ fn max_no_nan(g: f32, p: f32) -> f32 {
     if p > g { p } else { g }
 }
 
-/// [`activate_and_mix_body`] for `C` kernel points (16 in both profiles): with the row width
-/// fixed, each row's element loops are whole vectors (the general loops ran 128-bit with NaN
-/// handling, `perf annotate`, session 32). The same operations in the same order, so the same
-/// bits for finite inputs.
+/// `a ← silu(a·scale + shift)` on rows of `C` (the activation of [`activate_and_mix_body`]
+/// for `C` kernel points, 16 in both profiles): with the row width fixed, each row's element
+/// loops are whole vectors (the general loops ran 128-bit with NaN handling, `perf annotate`,
+/// session 32). The same operations in the same order, so the same bits for finite inputs.
 #[inline(always)]
-fn activate_and_mix_fixed<const C: usize>(
-    isa: Isa,
-    mix: &Mix<'_>,
-    a: &mut [f32],
-    w: &[f32],
-    n: usize,
-    out: &mut [f32],
-    s: &mut MixScratch,
-) {
-    let k = mix.k;
+fn activate_fixed<const C: usize>(mix: &Mix<'_>, a: &mut [f32]) {
     let scale: &[f32; C] = mix.scale.try_into().expect("C scales");
     let shift: &[f32; C] = mix.shift.try_into().expect("C shifts");
     for row in a.chunks_exact_mut(C) {
@@ -528,6 +538,27 @@ fn activate_and_mix_fixed<const C: usize>(
             row[c] = silu(row[c] * scale[c] + shift[c]);
         }
     }
+}
+
+/// [`activate_fixed`] of `src` into `dst` (the same values).
+#[inline(always)]
+fn activate_from_fixed<const C: usize>(mix: &Mix<'_>, src: &[f32], dst: &mut [f32]) {
+    let scale: &[f32; C] = mix.scale.try_into().expect("C scales");
+    let shift: &[f32; C] = mix.shift.try_into().expect("C shifts");
+    for (d, r) in dst.chunks_exact_mut(C).zip(src.chunks_exact(C)) {
+        let d: &mut [f32; C] = d.try_into().expect("row of C");
+        let r: &[f32; C] = r.try_into().expect("row of C");
+        for c in 0..C {
+            d[c] = silu(r[c] * scale[c] + shift[c]);
+        }
+    }
+}
+
+/// The mix of [`activate_and_mix_body`] on activated rows `a` of `C` kernel points: `g_i`,
+/// then `out = a·Wa + g·Wg`, in the general loops' order.
+#[inline(always)]
+fn mix_fixed<const C: usize>(isa: Isa, mix: &Mix<'_>, a: &[f32], w: &[f32], n: usize, out: &mut [f32], s: &mut MixScratch) {
+    let k = mix.k;
     let g = sized(&mut s.g, n * C);
     for ((gi, ai), wi) in g.chunks_exact_mut(C).zip(a.chunks_exact(k * C)).zip(w.chunks_exact(k)) {
         let mut m = [f32::NEG_INFINITY; C];
@@ -578,13 +609,17 @@ fn kernel_and_aggregate_body(isa: Isa, mix: &Mix<'_>, c: &Nbhd<'_>, b: &mut [f32
         }
     }
     // Channel-outer, so each output row accumulates in registers over the k neighbours.
-    let xs = sized(&mut s.xs, k * cin);
     for (i, out) in agg.chunks_exact_mut(cin * ks).enumerate() {
-        for (j, xj) in xs.chunks_exact_mut(cin).enumerate() {
-            xj.copy_from_slice(&x[c.idx[i * k + j] as usize * cin..][..cin]);
-        }
+        let ids = &c.idx[i * k..(i + 1) * k];
         let ki = &kern[i * k * ks..(i + 1) * k * ks];
-        if ks == 16 {
+        if ks == 16 && k <= MAX_GATHER {
+            // The neighbours' feature rows read where they are: copying each into a
+            // contiguous block first was a `memcpy` call per neighbour (`perf`, session 35).
+            let mut rows: [&[f32]; MAX_GATHER] = [&[]; MAX_GATHER];
+            for (r, &id) in rows.iter_mut().zip(ids) {
+                *r = &x[id as usize * cin..][..cin];
+            }
+            let rows = &rows[..k];
             // Four channels at a time: eight independent accumulator registers per kernel row
             // loaded once, where one channel's two were a chain of dependent adds (latency
             // bound). Each output still adds its products in neighbour order, so the bits are
@@ -593,8 +628,8 @@ fn kernel_and_aggregate_body(isa: Isa, mix: &Mix<'_>, c: &Nbhd<'_>, b: &mut [f32
             for (q, oq) in (&mut quads).enumerate() {
                 let ch = 4 * q;
                 let mut acc = [[0f32; 16]; 4];
-                for (j, kr) in ki.chunks_exact(16).enumerate() {
-                    let xr = &xs[j * cin + ch..j * cin + ch + 4];
+                for (kr, xrow) in ki.chunks_exact(16).zip(rows) {
+                    let xr: &[f32; 4] = xrow[ch..ch + 4].try_into().expect("four channels");
                     for (ac, &xv) in acc.iter_mut().zip(xr) {
                         for (a, &kv) in ac.iter_mut().zip(kr) {
                             *a += xv * kv;
@@ -609,8 +644,8 @@ fn kernel_and_aggregate_body(isa: Isa, mix: &Mix<'_>, c: &Nbhd<'_>, b: &mut [f32
             for (r, oc) in quads.into_remainder().chunks_exact_mut(16).enumerate() {
                 let ch = done + r;
                 let mut acc = [0f32; 16];
-                for (j, kr) in ki.chunks_exact(16).enumerate() {
-                    let xv = xs[j * cin + ch];
+                for (kr, xrow) in ki.chunks_exact(16).zip(rows) {
+                    let xv = xrow[ch];
                     for (a, &kv) in acc.iter_mut().zip(kr) {
                         *a += xv * kv;
                     }
@@ -618,6 +653,10 @@ fn kernel_and_aggregate_body(isa: Isa, mix: &Mix<'_>, c: &Nbhd<'_>, b: &mut [f32
                 oc.copy_from_slice(&acc);
             }
         } else {
+            let xs = sized(&mut s.xs, k * cin);
+            for (xj, &id) in xs.chunks_exact_mut(cin).zip(ids) {
+                xj.copy_from_slice(&x[id as usize * cin..][..cin]);
+            }
             // These loops add onto the row (the buffer comes from the chunk's scratch).
             out.fill(0.0);
             for (ch, oc) in out.chunks_exact_mut(ks).enumerate() {
@@ -631,6 +670,10 @@ fn kernel_and_aggregate_body(isa: Isa, mix: &Mix<'_>, c: &Nbhd<'_>, b: &mut [f32
         }
     }
 }
+
+/// Most neighbours per support point whose feature rows [`kernel_and_aggregate`] reads in
+/// place (16 in both profiles); more go through a copy.
+const MAX_GATHER: usize = 32;
 
 /// `y = x·W + b` over `rows` rows (then `max(·, 0)` when `relu`), parallel over row chunks.
 fn dense_par(isa: Isa, d: &Dense, x: &[f32], rows: usize, relu: bool) -> Vec<f32> {
@@ -921,6 +964,7 @@ mod tests {
         let (scale, shift) = (v(16, 1.0), v(16, 0.5));
         // One scratch for all the cases, larger ones first: stale values must not leak in.
         let mut scratch = MixScratch::default();
+        let mut tmp = Vec::new();
         for (n, k) in [(64usize, 16usize), (1, 1), (3, 16), (5, 7)] {
             let a = v(n * k * 16, 2.0);
             // Weights ≥ 0 as the distance weights are, with exact zeros and ties among them.
@@ -931,9 +975,13 @@ mod tests {
                 let (mut o1, mut o2) = (vec![0f32; n * k * 16], vec![0f32; n * k * 16]);
                 activate_and_mix(isa, &mix, &mut a1, &w, n, &mut o1, &mut scratch);
                 activate_and_mix_general(isa, &mix, &mut a2, &w, n, &mut o2);
+                // Written over its input, through a scratch that held larger rows before.
+                let mut a3 = a.clone();
+                activate_and_mix_over(isa, &mix, &mut a3, &mut tmp, &w, n, &mut scratch);
                 let bits = |x: &[f32]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
                 assert_eq!(bits(&a1), bits(&a2), "{n} x {k}: activations");
                 assert_eq!(bits(&o1), bits(&o2), "{n} x {k}: mixed rows");
+                assert_eq!(bits(&a3), bits(&o1), "{n} x {k}: mixed rows over their input");
             }
         }
     }
