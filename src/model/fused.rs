@@ -476,7 +476,7 @@ fn dense_avx2(d: &Dense, x: &[f32], rows: usize, relu: bool, y: &mut [f32]) {
 }
 
 #[inline(always)]
-fn madd<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
+pub(crate) fn madd<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
     if FMA { a.mul_add(b, c) } else { a * b + c }
 }
 

@@ -13,7 +13,7 @@ use burn::module::Module;
 use rayon::prelude::*;
 
 use super::batch::EncoderPrep;
-use super::fused::{Dense, Isa, sized, sized_fresh, vec1, zeros, zeros_par};
+use super::fused::{Dense, Isa, madd, sized, sized_fresh, vec1, zeros, zeros_par};
 use super::net::{Encoder, FkaConv, InstanceNorm, NetConfig, PpsurfNet, ResBlock};
 
 /// Support points per parallel chunk.
@@ -25,34 +25,41 @@ const SLAB: usize = 64 * 256;
 
 /// `eˣ` to ~2e-7 relative error without a libm call, so that loops over it vectorise:
 /// `2ⁿ·2ᶠ` with `n` rounded by the 1.5·2²³ trick and a degree-6 Taylor polynomial of `2ᶠ` on
-/// `|f| ≤ ½`. The exponent comes from the rounded sum's own bits and the clamp is a max/min:
+/// `|f| ≤ ½`, evaluated by Horner's rule in fused multiply-adds where the CPU has them (`FMA`;
+/// separate multiplies and adds ran the SiLU loops 27 % slower, a micro-benchmark of the loop,
+/// session 35). The exponent comes from the rounded sum's own bits and the clamp is a max/min:
 /// `clamp` (NaN-preserving) and the saturating `as i32` compiled to scalar compares and
 /// `cvttss2si` per element (`perf annotate`), which kept the encoder's SiLU loops scalar. For
-/// every non-NaN input the result has the same bits.
+/// every non-NaN input the result has the same bits as the clamped formula.
 #[inline(always)]
 #[allow(clippy::manual_clamp)] // `clamp` is what kept the loops scalar (see above).
-fn exp_fast(x: f32) -> f32 {
+fn exp_fast<const FMA: bool>(x: f32) -> f32 {
     const MAGIC: f32 = 12_582_912.0;
     let t = x.max(-87.0).min(88.0) * std::f32::consts::LOG2_E;
     let r = t + MAGIC;
     let n = r - MAGIC;
     let f = t - n;
-    let p = 1.0
-        + f * (std::f32::consts::LN_2
-            + f * (0.240_226_5 + f * (0.055_504_11 + f * (0.009_618_129 + f * (0.001_333_355_8 + f * 0.000_154_035_3)))));
+    let p = madd::<FMA>(f, 0.000_154_035_3, 0.001_333_355_8);
+    let p = madd::<FMA>(f, p, 0.009_618_129);
+    let p = madd::<FMA>(f, p, 0.055_504_11);
+    let p = madd::<FMA>(f, p, 0.240_226_5);
+    let p = madd::<FMA>(f, p, std::f32::consts::LN_2);
+    let p = madd::<FMA>(f, p, 1.0);
     // `r` = 1.5·2²³ + n exactly (|n| ≤ 127), so its low mantissa bits hold n.
     let n_int = (r.to_bits() as i32).wrapping_sub(0x4B40_0000);
     p * f32::from_bits(((n_int + 127) << 23) as u32)
 }
 
 #[inline(always)]
-fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + exp_fast(-x))
+fn sigmoid<const FMA: bool>(x: f32) -> f32 {
+    1.0 / (1.0 + exp_fast::<FMA>(-x))
 }
 
+/// `x·σ(x)` as `x / (1 + e⁻ˣ)`: one rounding fewer than the product with the sigmoid, and one
+/// multiply less per element.
 #[inline(always)]
-fn silu(x: f32) -> f32 {
-    x * sigmoid(x)
+fn silu<const FMA: bool>(x: f32) -> f32 {
+    x / (1.0 + exp_fast::<FMA>(-x))
 }
 
 /// Affine instance norm parameters.
@@ -91,7 +98,7 @@ impl Norm {
 
 /// `(Σx, Σx²)` per channel of `rows × c` values, in f64.
 #[inline(always)]
-fn moments_body(_isa: Isa, v: &[f32], c: usize) -> Vec<f64> {
+fn moments_body<const FMA: bool>(_isa: Isa, v: &[f32], c: usize) -> Vec<f64> {
     if c == 16 { moments_fixed::<16>(v) } else { moments_general(v, c) }
 }
 
@@ -381,20 +388,20 @@ macro_rules! dispatched {
                 // SAFETY: as above.
                 #[cfg(target_arch = "x86_64")]
                 Isa::Avx2 => unsafe { $avx2(isa, $($arg),*) },
-                Isa::Portable => $body(isa, $($arg),*),
+                Isa::Portable => $body::<false>(isa, $($arg),*),
             }
         }
         #[cfg(target_arch = "x86_64")]
         #[target_feature(enable = "avx512f,avx2,fma")]
         #[allow(clippy::too_many_arguments)]
         fn $avx512(isa: Isa, $($arg: $ty),*) -> $ret {
-            $body(isa, $($arg),*)
+            $body::<true>(isa, $($arg),*)
         }
         #[cfg(target_arch = "x86_64")]
         #[target_feature(enable = "avx2,fma")]
         #[allow(clippy::too_many_arguments)]
         fn $avx2(isa: Isa, $($arg: $ty),*) -> $ret {
-            $body(isa, $($arg),*)
+            $body::<true>(isa, $($arg),*)
         }
     };
 }
@@ -425,7 +432,15 @@ struct Want {
 /// rows, then `fc1`; returns the chunk's moments of the `fc1` output (empty unless
 /// `want.moments`).
 #[inline(always)]
-fn offsets_weights_body(isa: Isa, conv: &Conv, c: &Nbhd<'_>, wc: &mut [f32], ac: &mut [f32], local: &mut Vec<f32>, want: Want) -> Vec<f64> {
+fn offsets_weights_body<const FMA: bool>(
+    isa: Isa,
+    conv: &Conv,
+    c: &Nbhd<'_>,
+    wc: &mut [f32],
+    ac: &mut [f32],
+    local: &mut Vec<f32>,
+    want: Want,
+) -> Vec<f64> {
     let k = c.k;
     let n = c.support.len();
     let local = sized(local, n * k * 3);
@@ -447,7 +462,7 @@ fn offsets_weights_body(isa: Isa, conv: &Conv, c: &Nbhd<'_>, wc: &mut [f32], ac:
         // The sigmoids in a loop of their own, away from the gather, so that it can vectorise;
         // the sum still adds them in neighbour order.
         for wv in wi.iter_mut() {
-            *wv = sigmoid(-*wv * conv.alpha + conv.beta);
+            *wv = sigmoid::<FMA>(madd::<FMA>(-*wv, conv.alpha, conv.beta));
         }
         let wsum = wi.iter().fold(0f32, |acc, &v| acc + v);
         let zero = if wsum == 0.0 { 1.0 } else { 0.0 };
@@ -462,12 +477,20 @@ fn offsets_weights_body(isa: Isa, conv: &Conv, c: &Nbhd<'_>, wc: &mut [f32], ac:
 /// `a ← silu(a·scale + shift)`; `g_i = max_j a_ij·w_ij`; `out_ij = a_ij·Wa + g_i·Wg` for `n`
 /// support points of `k` neighbour rows each.
 #[inline(always)]
-fn activate_and_mix_body(isa: Isa, mix: &Mix<'_>, a: &mut [f32], w: &[f32], n: usize, out: &mut [f32], s: &mut MixScratch) {
+fn activate_and_mix_body<const FMA: bool>(
+    isa: Isa,
+    mix: &Mix<'_>,
+    a: &mut [f32],
+    w: &[f32],
+    n: usize,
+    out: &mut [f32],
+    s: &mut MixScratch,
+) {
     if mix.ks == 16 {
-        activate_fixed::<16>(mix, a);
+        activate_fixed::<16, FMA>(mix, a);
         mix_fixed::<16>(isa, mix, a, w, n, out, s);
     } else {
-        activate_and_mix_general(isa, mix, a, w, n, out);
+        activate_and_mix_general::<FMA>(isa, mix, a, w, n, out);
     }
 }
 
@@ -476,24 +499,32 @@ fn activate_and_mix_body(isa: Isa, mix: &Mix<'_>, a: &mut [f32], w: &[f32], n: u
 /// activating them there was a second one: the encoder's `memmove`, 7 % of a one-thread
 /// `bench_encoder` pass, with the aggregation's gathers).
 #[inline(always)]
-fn activate_and_mix_over_body(isa: Isa, mix: &Mix<'_>, a: &mut [f32], tmp: &mut Vec<f32>, w: &[f32], n: usize, s: &mut MixScratch) {
+fn activate_and_mix_over_body<const FMA: bool>(
+    isa: Isa,
+    mix: &Mix<'_>,
+    a: &mut [f32],
+    tmp: &mut Vec<f32>,
+    w: &[f32],
+    n: usize,
+    s: &mut MixScratch,
+) {
     let t = sized(tmp, a.len());
     if mix.ks == 16 {
-        activate_from_fixed::<16>(mix, a, t);
+        activate_from_fixed::<16, FMA>(mix, a, t);
         mix_fixed::<16>(isa, mix, t, w, n, a, s);
     } else {
         t.copy_from_slice(a);
-        activate_and_mix_general(isa, mix, t, w, n, a);
+        activate_and_mix_general::<FMA>(isa, mix, t, w, n, a);
     }
 }
 
 /// [`activate_and_mix_body`] for any number of kernel points.
 #[inline(always)]
-fn activate_and_mix_general(isa: Isa, mix: &Mix<'_>, a: &mut [f32], w: &[f32], n: usize, out: &mut [f32]) {
+fn activate_and_mix_general<const FMA: bool>(isa: Isa, mix: &Mix<'_>, a: &mut [f32], w: &[f32], n: usize, out: &mut [f32]) {
     let (k, ks) = (mix.k, mix.ks);
     for row in a.chunks_exact_mut(ks) {
         for ((v, &sc), &sh) in row.iter_mut().zip(mix.scale).zip(mix.shift) {
-            *v = silu(*v * sc + sh);
+            *v = silu::<FMA>(madd::<FMA>(*v, sc, sh));
         }
     }
     let mut g = vec![f32::NEG_INFINITY; n * ks];
@@ -529,27 +560,27 @@ fn max_no_nan(g: f32, p: f32) -> f32 {
 /// loops are whole vectors (the general loops ran 128-bit with NaN handling, `perf annotate`,
 /// session 32). The same operations in the same order, so the same bits for finite inputs.
 #[inline(always)]
-fn activate_fixed<const C: usize>(mix: &Mix<'_>, a: &mut [f32]) {
+fn activate_fixed<const C: usize, const FMA: bool>(mix: &Mix<'_>, a: &mut [f32]) {
     let scale: &[f32; C] = mix.scale.try_into().expect("C scales");
     let shift: &[f32; C] = mix.shift.try_into().expect("C shifts");
     for row in a.chunks_exact_mut(C) {
         let row: &mut [f32; C] = row.try_into().expect("row of C");
         for c in 0..C {
-            row[c] = silu(row[c] * scale[c] + shift[c]);
+            row[c] = silu::<FMA>(madd::<FMA>(row[c], scale[c], shift[c]));
         }
     }
 }
 
 /// [`activate_fixed`] of `src` into `dst` (the same values).
 #[inline(always)]
-fn activate_from_fixed<const C: usize>(mix: &Mix<'_>, src: &[f32], dst: &mut [f32]) {
+fn activate_from_fixed<const C: usize, const FMA: bool>(mix: &Mix<'_>, src: &[f32], dst: &mut [f32]) {
     let scale: &[f32; C] = mix.scale.try_into().expect("C scales");
     let shift: &[f32; C] = mix.shift.try_into().expect("C shifts");
     for (d, r) in dst.chunks_exact_mut(C).zip(src.chunks_exact(C)) {
         let d: &mut [f32; C] = d.try_into().expect("row of C");
         let r: &[f32; C] = r.try_into().expect("row of C");
         for c in 0..C {
-            d[c] = silu(r[c] * scale[c] + shift[c]);
+            d[c] = silu::<FMA>(madd::<FMA>(r[c], scale[c], shift[c]));
         }
     }
 }
@@ -588,23 +619,32 @@ fn mix_fixed<const C: usize>(isa: Isa, mix: &Mix<'_>, a: &[f32], w: &[f32], n: u
 /// first `n · cin · ks` values of `s.agg`.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn kernel_and_aggregate_body(isa: Isa, mix: &Mix<'_>, c: &Nbhd<'_>, b: &mut [f32], w: &[f32], x: &[f32], cin: usize, s: &mut Scratch) {
+fn kernel_and_aggregate_body<const FMA: bool>(
+    isa: Isa,
+    mix: &Mix<'_>,
+    c: &Nbhd<'_>,
+    b: &mut [f32],
+    w: &[f32],
+    x: &[f32],
+    cin: usize,
+    s: &mut Scratch,
+) {
     let (k, ks) = (mix.k, mix.ks);
     let n = c.support.len();
     let kern = sized(&mut s.kern, n * k * ks);
     let agg = sized(&mut s.agg, n * cin * ks);
-    activate_and_mix_body(isa, mix, b, w, n, kern, &mut s.mix);
+    activate_and_mix_body::<FMA>(isa, mix, b, w, n, kern, &mut s.mix);
     if ks == 16 {
         for (v, &wr) in kern.chunks_exact_mut(16).zip(w) {
             let v: &mut [f32; 16] = v.try_into().expect("row of 16");
             for e in v {
-                *e = silu(*e) * wr;
+                *e = silu::<FMA>(*e) * wr;
             }
         }
     } else {
         for (v, &wr) in kern.chunks_exact_mut(ks).zip(w) {
             for e in v {
-                *e = silu(*e) * wr;
+                *e = silu::<FMA>(*e) * wr;
             }
         }
     }
@@ -932,16 +972,23 @@ mod tests {
         let mut checked = 0;
         for bits in (0..=100f32.to_bits()).step_by(97) {
             for x in [f32::from_bits(bits), -f32::from_bits(bits)] {
-                assert_eq!(exp_fast(x).to_bits(), exp_fast_clamped(x).to_bits(), "x = {x:e}");
+                assert_eq!(exp_fast::<false>(x).to_bits(), exp_fast_clamped(x).to_bits(), "x = {x:e}");
                 checked += 1;
             }
         }
         for x in [-87.0, 88.0, -87.000_01, 88.000_01, f32::INFINITY, f32::NEG_INFINITY, f32::MAX, f32::MIN] {
-            assert_eq!(exp_fast(x).to_bits(), exp_fast_clamped(x).to_bits(), "x = {x:e}");
+            assert_eq!(exp_fast::<false>(x).to_bits(), exp_fast_clamped(x).to_bits(), "x = {x:e}");
         }
         assert!(checked > 20_000_000);
-        let rel = |x: f32| ((exp_fast(x) as f64 - (x as f64).exp()) / (x as f64).exp()).abs();
-        assert!([-20.0f32, -1.5, -0.3, 0.0, 0.7, 3.0, 15.0].iter().all(|&x| rel(x) < 1e-6));
+        // Both forms (fused multiply-adds round once per step) to the same accuracy.
+        let rel = |e: f32, x: f32| ((e as f64 - (x as f64).exp()) / (x as f64).exp()).abs();
+        for x in [-20.0f32, -1.5, -0.3, 0.0, 0.7, 3.0, 15.0] {
+            assert!(rel(exp_fast::<false>(x), x) < 1e-6 && rel(exp_fast::<true>(x), x) < 1e-6, "x = {x}");
+        }
+        for x in [f32::INFINITY, f32::NEG_INFINITY, f32::MAX, f32::MIN] {
+            let (a, b) = (exp_fast::<true>(x) as f64, exp_fast_clamped(x) as f64);
+            assert!(((a - b) / b).abs() < 1e-6, "x = {x:e}: {a:e} against {b:e}");
+        }
     }
 
     #[test]
@@ -974,7 +1021,11 @@ mod tests {
                 let (mut a1, mut a2) = (a.clone(), a.clone());
                 let (mut o1, mut o2) = (vec![0f32; n * k * 16], vec![0f32; n * k * 16]);
                 activate_and_mix(isa, &mix, &mut a1, &w, n, &mut o1, &mut scratch);
-                activate_and_mix_general(isa, &mix, &mut a2, &w, n, &mut o2);
+                // The kernels use fused multiply-adds exactly where the CPU has them.
+                match isa {
+                    Isa::Portable => activate_and_mix_general::<false>(isa, &mix, &mut a2, &w, n, &mut o2),
+                    _ => activate_and_mix_general::<true>(isa, &mix, &mut a2, &w, n, &mut o2),
+                }
                 // Written over its input, through a scratch that held larger rows before.
                 let mut a3 = a.clone();
                 activate_and_mix_over(isa, &mix, &mut a3, &mut tmp, &w, n, &mut scratch);
