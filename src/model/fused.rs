@@ -475,6 +475,33 @@ fn dense_avx2(d: &Dense, x: &[f32], rows: usize, relu: bool, y: &mut [f32]) {
     dense::<4, true>(d, x, rows, relu, y);
 }
 
+/// `eˣ` to ~2e-7 relative error without a libm call, so that loops over it vectorise:
+/// `2ⁿ·2ᶠ` with `n` rounded by the 1.5·2²³ trick and a degree-6 Taylor polynomial of `2ᶠ` on
+/// `|f| ≤ ½`, evaluated by Horner's rule in fused multiply-adds where the CPU has them (`FMA`;
+/// separate multiplies and adds ran the SiLU loops 27 % slower, a micro-benchmark of the loop,
+/// session 35). The exponent comes from the rounded sum's own bits and the clamp is a max/min:
+/// `clamp` (NaN-preserving) and the saturating `as i32` compiled to scalar compares and
+/// `cvttss2si` per element (`perf annotate`), which kept the encoder's SiLU loops scalar. For
+/// every non-NaN input the result has the same bits as the clamped formula.
+#[inline(always)]
+#[allow(clippy::manual_clamp)] // `clamp` is what kept the loops scalar (see above).
+pub(crate) fn exp_fast<const FMA: bool>(x: f32) -> f32 {
+    const MAGIC: f32 = 12_582_912.0;
+    let t = x.max(-87.0).min(88.0) * std::f32::consts::LOG2_E;
+    let r = t + MAGIC;
+    let n = r - MAGIC;
+    let f = t - n;
+    let p = madd::<FMA>(f, 0.000_154_035_3, 0.001_333_355_8);
+    let p = madd::<FMA>(f, p, 0.009_618_129);
+    let p = madd::<FMA>(f, p, 0.055_504_11);
+    let p = madd::<FMA>(f, p, 0.240_226_5);
+    let p = madd::<FMA>(f, p, std::f32::consts::LN_2);
+    let p = madd::<FMA>(f, p, 1.0);
+    // `r` = 1.5·2²³ + n exactly (|n| ≤ 127), so its low mantissa bits hold n.
+    let n_int = (r.to_bits() as i32).wrapping_sub(0x4B40_0000);
+    p * f32::from_bits(((n_int + 127) << 23) as u32)
+}
+
 #[inline(always)]
 pub(crate) fn madd<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
     if FMA { a.mul_add(b, c) } else { a * b + c }
@@ -717,13 +744,13 @@ unsafe fn rows_block_avx512<const R: usize>(d: View, x: &[f32], relu: bool, y: &
     }
 }
 
-/// Softmax of `v` in place.
+/// Softmax of `v` in place, with [`exp_fast`] (libm's `expf` per element kept the loop scalar).
 #[inline(always)]
-fn softmax(v: &mut [f32]) {
+fn softmax<const FMA: bool>(v: &mut [f32]) {
     let m = v.iter().copied().fold(f32::NEG_INFINITY, f32::max);
     let mut s = 0.0;
     for x in v.iter_mut() {
-        *x = (*x - m).exp();
+        *x = exp_fast::<FMA>(*x - m);
         s += *x;
     }
     let inv = 1.0 / s;
@@ -759,17 +786,35 @@ fn block<const R: usize, const FMA: bool>(job: &Job, s: &mut Scratch, out: &mut 
     let pooled = sized(&mut s.pq, nq * l);
     pooled.fill(0.0);
     let wts = sized(&mut s.wts, kd);
-    let col = sized(&mut s.col, kd);
+    let col = sized(&mut s.col, 2 * hd);
+    let (mx, sum) = col.split_at_mut(hd);
     for q in 0..nq {
-        wts.fill(0.0);
-        for h in 0..hd {
-            for j in 0..kd {
-                col[j] = s.x[(q * kd + j) * hd + h];
+        // Each head's softmax over the query's neighbours, all heads at once along the rows of
+        // `scores` (one head per lane; a head's column gathered and softmaxed alone was scalar).
+        let sq = &mut s.x[q * kd * hd..(q + 1) * kd * hd];
+        mx.fill(f32::NEG_INFINITY);
+        for row in sq.chunks_exact(hd) {
+            for (m, &v) in mx.iter_mut().zip(row) {
+                *m = m.max(v);
             }
-            softmax(col);
-            for j in 0..kd {
-                wts[j] += col[j];
+        }
+        sum.fill(0.0);
+        for row in sq.chunks_exact_mut(hd) {
+            for ((v, &m), s) in row.iter_mut().zip(mx.iter()).zip(sum.iter_mut()) {
+                *v = exp_fast::<FMA>(*v - m);
+                *s += *v;
             }
+        }
+        for s in sum.iter_mut() {
+            *s = 1.0 / *s;
+        }
+        // The heads' weights added in head order, as one head at a time did.
+        for (wj, row) in wts.iter_mut().zip(sq.chunks_exact(hd)) {
+            let mut acc = 0.0;
+            for (&v, &inv) in row.iter().zip(sum.iter()) {
+                acc += v * inv;
+            }
+            *wj = acc;
         }
         let dst = &mut pooled[q * l..(q + 1) * l];
         for j in 0..kd {
@@ -842,7 +887,7 @@ fn block<const R: usize, const FMA: bool>(job: &Job, s: &mut Scratch, out: &mut 
     pooled.fill(0.0);
     for q in 0..nq {
         let sq = &mut s.b[q * kp..(q + 1) * kp];
-        softmax(sq);
+        softmax::<FMA>(sq);
         let dst = &mut pooled[q * l..(q + 1) * l];
         for p in 0..kp {
             let wp = sq[p];

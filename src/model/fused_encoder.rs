@@ -13,7 +13,7 @@ use burn::module::Module;
 use rayon::prelude::*;
 
 use super::batch::EncoderPrep;
-use super::fused::{Dense, Isa, madd, sized, sized_fresh, vec1, zeros, zeros_par};
+use super::fused::{Dense, Isa, exp_fast, madd, sized, sized_fresh, vec1, zeros, zeros_par};
 use super::net::{Encoder, FkaConv, InstanceNorm, NetConfig, PpsurfNet, ResBlock};
 
 /// Support points per parallel chunk.
@@ -22,33 +22,6 @@ const CHUNK: usize = 64;
 /// Rows of latents the encoder hands out at a time ([`FusedEncoder::forward_each`]): whole
 /// 64-row chunks, 4 MiB at 64 latents.
 const SLAB: usize = 64 * 256;
-
-/// `eˣ` to ~2e-7 relative error without a libm call, so that loops over it vectorise:
-/// `2ⁿ·2ᶠ` with `n` rounded by the 1.5·2²³ trick and a degree-6 Taylor polynomial of `2ᶠ` on
-/// `|f| ≤ ½`, evaluated by Horner's rule in fused multiply-adds where the CPU has them (`FMA`;
-/// separate multiplies and adds ran the SiLU loops 27 % slower, a micro-benchmark of the loop,
-/// session 35). The exponent comes from the rounded sum's own bits and the clamp is a max/min:
-/// `clamp` (NaN-preserving) and the saturating `as i32` compiled to scalar compares and
-/// `cvttss2si` per element (`perf annotate`), which kept the encoder's SiLU loops scalar. For
-/// every non-NaN input the result has the same bits as the clamped formula.
-#[inline(always)]
-#[allow(clippy::manual_clamp)] // `clamp` is what kept the loops scalar (see above).
-fn exp_fast<const FMA: bool>(x: f32) -> f32 {
-    const MAGIC: f32 = 12_582_912.0;
-    let t = x.max(-87.0).min(88.0) * std::f32::consts::LOG2_E;
-    let r = t + MAGIC;
-    let n = r - MAGIC;
-    let f = t - n;
-    let p = madd::<FMA>(f, 0.000_154_035_3, 0.001_333_355_8);
-    let p = madd::<FMA>(f, p, 0.009_618_129);
-    let p = madd::<FMA>(f, p, 0.055_504_11);
-    let p = madd::<FMA>(f, p, 0.240_226_5);
-    let p = madd::<FMA>(f, p, std::f32::consts::LN_2);
-    let p = madd::<FMA>(f, p, 1.0);
-    // `r` = 1.5·2²³ + n exactly (|n| ≤ 127), so its low mantissa bits hold n.
-    let n_int = (r.to_bits() as i32).wrapping_sub(0x4B40_0000);
-    p * f32::from_bits(((n_int + 127) << 23) as u32)
-}
 
 #[inline(always)]
 fn sigmoid<const FMA: bool>(x: f32) -> f32 {
