@@ -29,7 +29,7 @@ fn sigmoid<const FMA: bool>(x: f32) -> f32 {
 }
 
 /// `x·σ(x)` as `x / (1 + e⁻ˣ)`: one rounding fewer than the product with the sigmoid, and one
-/// multiply less per element.
+/// multiply less per element (`examples/bench_silu`: 0.67–0.72 against 0.70–0.73 ns).
 #[inline(always)]
 fn silu<const FMA: bool>(x: f32) -> f32 {
     x / (1.0 + exp_fast::<FMA>(-x))
