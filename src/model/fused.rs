@@ -479,7 +479,8 @@ fn dense_avx2(d: &Dense, x: &[f32], rows: usize, relu: bool, y: &mut [f32]) {
 /// `2ⁿ·2ᶠ` with `n` rounded by the 1.5·2²³ trick and a degree-6 Taylor polynomial of `2ᶠ` on
 /// `|f| ≤ ½`, evaluated by Horner's rule in fused multiply-adds where the CPU has them (`FMA`:
 /// the encoder's SiLU loop took 0.70–0.73 ns an element with them against 0.92–0.95 with
-/// separate multiplies and adds, `examples/bench_silu` on 2 AVX2 cores, session 35). The exponent comes from the rounded sum's own bits and the clamp is a max/min: `clamp`
+/// separate multiplies and adds, `examples/bench_silu` on 2 AVX2 cores, session 35). The
+/// exponent comes from the rounded sum's own bits and the clamp is a max/min: `clamp`
 /// (NaN-preserving) and the saturating `as i32` compiled to scalar compares and `cvttss2si`
 /// per element (`perf annotate`), which kept the encoder's SiLU loops scalar. Without `FMA`,
 /// for every non-NaN input the result has the bits of the clamped formula.
