@@ -1,7 +1,8 @@
 //! Grid kNN cost per query in the two regimes the pipeline runs: the encoder's self-queries
 //! (every point of a pass asks for its `k_conv` = 16 nearest) and the query path's lattice
 //! points near the surface (32 nearest thinned points), on a sphere shell sorted by position
-//! as a tiled run's blocks are.
+//! as a tiled run's blocks are. A third set has the lattice points one to six voxels off the
+//! surface, which the growth reaches too (`max_distance_voxels` = 6).
 //!
 //! `cargo run --release --example bench_knn [-- POINTS]` (default 200,000 points: a keyed pass).
 
@@ -29,22 +30,29 @@ fn main() {
     // (h = 4 × the input spacing, thinned to h / 2), within one h of the surface.
     let spacing = (4.0 * std::f64::consts::PI * 0.16 / points as f64).sqrt();
     let h = 2.0 * spacing;
-    let n_side = (0.8 / h).ceil() as i64 + 2;
-    let mut lattice = Vec::new();
+    let n_side = ((0.4 + 6.0 * h) / h).ceil() as i64 + 1;
+    let (mut lattice, mut far) = (Vec::new(), Vec::new());
     for i in -n_side..=n_side {
         for j in -n_side..=n_side {
             for k in -n_side..=n_side {
                 let p = [i as f64 * h, j as f64 * h, k as f64 * h];
                 let r = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
-                if (r - 0.4).abs() <= h {
+                let off = (r - 0.4).abs();
+                if off <= h {
                     lattice.push(p.map(|c| c as f32));
+                } else if off <= 6.0 * h {
+                    far.push(p.map(|c| c as f32));
                 }
             }
         }
     }
-    println!("{points} points on a sphere shell, {} lattice queries (h = {h:.5})", lattice.len());
+    println!(
+        "{points} points on a sphere shell, {} lattice queries within h of it, {} from h to 6 h (h = {h:.5})",
+        lattice.len(),
+        far.len()
+    );
     let mut out = Vec::new();
-    for (name, queries, k) in [("self, k 16", &cloud, 16usize), ("lattice, k 32", &lattice, 32)] {
+    for (name, queries, k) in [("self, k 16", &cloud, 16usize), ("lattice, k 32", &lattice, 32), ("lattice 1-6 h off, k 32", &far, 32)] {
         let (mut build, mut search) = (Vec::new(), Vec::new());
         for _ in 0..5 {
             let t = Instant::now();

@@ -39,7 +39,28 @@ pub struct Knn {
     /// query: built with the grid, it ran on one thread while the other core waited, also for
     /// searches that never go that far.
     tree: std::sync::OnceLock<ImmutableKdTree<f32, 3>>,
+    /// The coarser grid for queries far from the points.
+    coarse: Coarse,
 }
+
+/// A grid's coarser grid: built on first use, or never (a coarse grid's far queries go to
+/// its k-d tree).
+enum Coarse {
+    Never,
+    Unbuilt(std::sync::OnceLock<Box<Knn>>),
+}
+
+/// How much larger a coarse grid's cells are. A lattice query several voxels off the surface
+/// (the growth reaches `max_distance_voxels` = 6 from the points) needs rings of the fine grid
+/// out to its 32nd neighbour, mostly empty cells: on the 1M block 221k of 9.7M searches ran
+/// past 160 cell lookups to the k-d tree and 115k took three or four rings. `bench_knn`'s
+/// lattice points 1–6 h off a shell, per query: 4.5–4.8 µs with the fine grid alone, 3.6 µs
+/// with factor 2 after ring 1, 3.9–4.5 µs with 3 and 4.0–6.3 µs with 4 (session 36).
+const COARSE_FACTOR: f64 = 2.0;
+
+/// The last ring of the fine grid searched before a query goes to the coarse grid (which
+/// starts again from its own first ring).
+const COARSE_AFTER_RING: i64 = 1;
 
 /// Cells looked up (plus ring columns) before a query goes to the k-d tree: the 5 × 5 × 5
 /// cells around the query and a little more.
@@ -160,11 +181,30 @@ impl Knn {
         // Cell indices stay far inside i32 (and the hash small) even for a few outliers.
         // A single point or coincident points: any cell works.
         let cell = if span > 0.0 { cell.max(span / 1e6) } else { 1.0 };
+        Knn::with_cell(points, None, origin, cell)
+    }
+
+    /// The grid of `points` with cells of edge `cell` anchored at `origin`. Without `ids` (the
+    /// points' indices as results give them) a fine grid, whose results index `points` and
+    /// whose far ring searches may go to its coarse grid ([`Knn::coarse`]); with them that
+    /// coarse grid.
+    fn with_cell(points: &[[f32; 3]], ids: Option<&[u32]>, origin: [f64; 3], cell: f64) -> Knn {
+        let fine = ids.is_none();
         let inv = 1.0 / cell;
-        // Parallel: the keys are distinct (the index is in them), so the order is the same.
-        let mut order: Vec<([i32; 3], u32)> =
-            points.par_iter().enumerate().map(|(i, p)| (cell_of(p, origin, inv).map(|v| v as i32), i as u32)).collect();
-        order.par_sort_unstable();
+        let key = |(i, p): (usize, &[f32; 3])| (cell_of(p, origin, inv).map(|v| v as i32), i as u32);
+        // The coarse grid is built on one thread: it is built inside a parallel search, where
+        // a rayon call could run another search's first use of it on this thread, inside its
+        // own initialisation. The keys are distinct (the index is in them), so either way the
+        // order is the same.
+        let order: Vec<([i32; 3], u32)> = if fine {
+            let mut o: Vec<_> = points.par_iter().enumerate().map(key).collect();
+            o.par_sort_unstable();
+            o
+        } else {
+            let mut o: Vec<_> = points.iter().enumerate().map(key).collect();
+            o.sort_unstable();
+            o
+        };
         let mut cells: FxHashMap<[i32; 3], (u32, u32)> = FxHashMap::default();
         let (mut clo, mut chi) = ([i32::MAX; 3], [i32::MIN; 3]);
         let mut i = 0;
@@ -181,9 +221,23 @@ impl Knn {
             }
             i = j;
         }
-        let pts: Vec<[f32; 3]> = order.par_iter().map(|&(_, i)| points[i as usize]).collect();
-        let ids = order.par_iter().map(|&(_, i)| i).collect();
-        Knn { pts, ids, cells, origin, cell, inv, lo: clo, hi: chi, tree: std::sync::OnceLock::new() }
+        let (pts, ids): (Vec<[f32; 3]>, Vec<u32>) = match ids {
+            None => (order.par_iter().map(|&(_, i)| points[i as usize]).collect(), order.par_iter().map(|&(_, i)| i).collect()),
+            Some(ids) => (order.iter().map(|&(_, i)| points[i as usize]).collect(), order.iter().map(|&(_, i)| ids[i as usize]).collect()),
+        };
+        let coarse = if fine { Coarse::Unbuilt(std::sync::OnceLock::new()) } else { Coarse::Never };
+        Knn { pts, ids, cells, origin, cell, inv, lo: clo, hi: chi, tree: std::sync::OnceLock::new(), coarse }
+    }
+
+    /// The same points on a grid of [`COARSE_FACTOR`] times the cell edge, built by the first
+    /// ring search that runs past [`COARSE_AFTER_RING`]; `None` for a grid that is itself coarse.
+    fn coarse(&self) -> Option<&Knn> {
+        match &self.coarse {
+            Coarse::Never => None,
+            Coarse::Unbuilt(c) => {
+                Some(c.get_or_init(|| Box::new(Knn::with_cell(&self.pts, Some(&self.ids), self.origin, self.cell * COARSE_FACTOR))))
+            }
+        }
     }
 
     /// kiddo's tree over the points in cell order (its items index `pts`). An empty slice
@@ -366,13 +420,6 @@ impl Knn {
         let mut limit = f32::INFINITY;
         loop {
             lookups += 1 + self.scan_ring(q, qc, r, limit, best);
-            // A query far from the cloud (queries uniform in a training cube, a cloud stretched
-            // by outliers into a sparse grid) would search ring after ring of empty cells: past
-            // the 5 × 5 × 5 cells around it, the k-d tree answers.
-            if lookups > FAR_LOOKUPS {
-                self.nearest_far(q, k, best);
-                return;
-            }
             if best.len() >= k {
                 best.select_nth_unstable_by(k - 1, order);
                 best.truncate(k);
@@ -385,6 +432,21 @@ impl Knn {
             let covered = self.covers(qc, r);
             if done || covered {
                 best.sort_unstable_by(order);
+                return;
+            }
+            // Far from the points each further ring costs more cells: the coarse grid answers
+            // (the same order: it holds the same points and ids).
+            if r >= COARSE_AFTER_RING
+                && let Some(c) = self.coarse()
+            {
+                c.nearest(q, k, best);
+                return;
+            }
+            // A query far from the cloud (queries uniform in a training cube, a cloud stretched
+            // by outliers into a sparse grid) would search ring after ring of empty cells: past
+            // the 5 × 5 × 5 cells around it, the k-d tree answers.
+            if lookups > FAR_LOOKUPS {
+                self.nearest_far(q, k, best);
                 return;
             }
             r += 1;
@@ -693,6 +755,41 @@ mod tests {
         for x in [0.0, -0.0, -1.0, -0.5, 1.0, 1e9, -1e9, -1e9 + 0.5, f64::NAN] {
             assert_eq!(floor_i64(x), x.floor() as i64, "{x}");
         }
+    }
+
+    /// Lattice-like queries one to six cells off a sphere shell take the coarse grid (it gets
+    /// built) and give the brute-force rows, ties included.
+    #[test]
+    fn far_queries_through_the_coarse_grid_equal_brute_force() {
+        let mut rng = Rng(17);
+        let shell: Vec<[f32; 3]> = (0..6000)
+            .map(|_| {
+                let v = [rng.f64() - 0.5, rng.f64() - 0.5, rng.f64() - 0.5];
+                let l = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt().max(1e-9);
+                v.map(|c| (2.0 * c / l) as f32)
+            })
+            // Repeated points: exact ties.
+            .flat_map(|p| [p, p])
+            .collect();
+        let knn = Knn::new(&shell);
+        let cell = knn.cell as f32;
+        let queries: Vec<[f32; 3]> = (0..400)
+            .map(|i| {
+                let v = [rng.f64() - 0.5, rng.f64() - 0.5, rng.f64() - 0.5];
+                let l = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt().max(1e-9);
+                let r = 2.0 + (if i % 2 == 0 { 1.0 } else { -1.0 }) * (1.0 + 5.0 * rng.f64()) * f64::from(cell);
+                v.map(|c| (r * c / l) as f32)
+            })
+            .collect();
+        for k in [16usize, 32, 50] {
+            let mut got = Vec::new();
+            knn.knn(&queries, k, &mut got);
+            for (qi, w) in knn_brute(&shell, &queries, k).iter().enumerate() {
+                let ids: Vec<u32> = w.iter().map(|e| e.1).collect();
+                assert_eq!(&got[qi * k..(qi + 1) * k], &ids[..], "k {k} query {qi}");
+            }
+        }
+        assert!(matches!(&knn.coarse, Coarse::Unbuilt(c) if c.get().is_some()), "the coarse grid was not used");
     }
 
     #[test]
