@@ -303,30 +303,52 @@ impl Spill {
     /// All points inside the half-open world box `[lo, hi)`, sorted lexicographically by
     /// position (so a tile's points do not depend on how they were binned).
     pub fn gather(&self, lo: [f64; 3], hi: [f64; 3]) -> std::io::Result<Gathered> {
-        let mut all = Gathered::default();
-        let mut cell = Gathered::default();
-        for k in self.cells_in(lo, hi) {
-            cell.positions.clear();
-            cell.rgb.clear();
-            self.read_cell(k, &mut cell)?;
-            for (i, p) in cell.positions.iter().enumerate() {
-                if (0..3).all(|a| p[a] >= lo[a] && p[a] < hi[a]) {
-                    all.positions.push(*p);
-                    if !cell.rgb.is_empty() {
-                        all.rgb.push(cell.rgb[i]);
+        use rayon::prelude::*;
+        // Cells read and decompressed in parallel (on one thread, the start of every block
+        // encode ran while the other core waited: session 36), joined in cell order.
+        let inside = |p: &[f64; 3]| (0..3).all(|a| p[a] >= lo[a] && p[a] < hi[a]);
+        let cells: Vec<Gathered> = self
+            .cells_in(lo, hi)
+            .par_iter()
+            .map(|&k| {
+                let mut cell = Gathered::default();
+                self.read_cell(k, &mut cell)?;
+                if cell.positions.iter().all(inside) {
+                    return Ok(cell);
+                }
+                let mut out = Gathered::default();
+                for (i, p) in cell.positions.iter().enumerate() {
+                    if inside(p) {
+                        out.positions.push(*p);
+                        if let Some(c) = cell.rgb.get(i) {
+                            out.rgb.push(*c);
+                        }
                     }
                 }
+                Ok(out)
+            })
+            .collect::<std::io::Result<_>>()?;
+        let n = cells.iter().map(|c| c.positions.len()).sum();
+        let cmp = |p: &[f64; 3], q: &[f64; 3]| p[0].total_cmp(&q[0]).then(p[1].total_cmp(&q[1])).then(p[2].total_cmp(&q[2]));
+        // Stable sorts: equal positions keep their gathered order (the order the index
+        // tie-break of the one-thread sort gave).
+        if cells.iter().all(|c| c.rgb.is_empty()) {
+            let mut positions = Vec::with_capacity(n);
+            for c in cells {
+                positions.extend_from_slice(&c.positions);
             }
+            positions.par_sort_by(cmp);
+            return Ok(Gathered { positions, rgb: Vec::new() });
         }
-        let mut order: Vec<u32> = (0..all.positions.len() as u32).collect();
-        order.sort_by(|&a, &b| {
-            let (p, q) = (all.positions[a as usize], all.positions[b as usize]);
-            p[0].total_cmp(&q[0]).then(p[1].total_cmp(&q[1])).then(p[2].total_cmp(&q[2])).then(a.cmp(&b))
-        });
-        Ok(Gathered {
-            positions: order.iter().map(|&i| all.positions[i as usize]).collect(),
-            rgb: if all.rgb.is_empty() { Vec::new() } else { order.iter().map(|&i| all.rgb[i as usize]).collect() },
-        })
+        let mut both: Vec<([f64; 3], [u16; 3])> = Vec::with_capacity(n);
+        for c in cells {
+            // Every chunk of a coloured spill has colours; a cell without them gets black
+            // rather than shifting the colours of the others.
+            let rgb = c.rgb.iter().copied().chain(std::iter::repeat([0; 3]));
+            both.extend(c.positions.iter().copied().zip(rgb));
+        }
+        both.par_sort_by(|a, b| cmp(&a.0, &b.0));
+        Ok(Gathered { positions: both.iter().map(|b| b.0).collect(), rgb: both.iter().map(|b| b.1).collect() })
     }
 
     /// The non-empty fine cells overlapping the world box `[lo, hi)`, sorted: by walking the
@@ -496,11 +518,16 @@ mod tests {
             pts.push([rng.f64() * 2.0, rng.f64() * 2.0 - 1.0, rng.f64()]);
             rgb.push([i as u16, 0, 1]);
         }
+        // Repeated positions with other colours: they keep the order they were pushed in.
+        for i in 0..2_000 {
+            pts.push(pts[i * 7]);
+            rgb.push([i as u16, 1, 0]);
+        }
         for (c, r) in pts.chunks(777).zip(rgb.chunks(777)) {
             w.push(c, r).unwrap();
         }
         let s = w.finish().unwrap();
-        assert_eq!(s.points, 20_000);
+        assert_eq!(s.points, 22_000);
         let (lo, hi) = ([0.5, -0.2, 0.1], [1.1, 0.7, 0.9]);
         let g = s.gather(lo, hi).unwrap();
         let mut want: Vec<([f64; 3], [u16; 3])> =

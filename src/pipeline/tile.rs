@@ -89,22 +89,39 @@ pub struct LoadedTile<'a> {
 /// Keeps one point per thinning cell (world-anchored grid of edge `s`): the one closest to the
 /// cell centre, ties by position. The choice depends only on the points in the cell, so
 /// neighbouring tiles agree wherever they both see a whole cell.
+///
+/// Parallel: (cell, distance, index) sorted, the first of each cell kept, which is the point a
+/// pass in index order keeping the strictly nearer one chose (ties: the lower index, the lower
+/// position, since gathers are sorted). On one thread, with a hash map, it ran at the start of
+/// every block encode and tile while the other core waited (`perf record -a` of the 1M block:
+/// the top function in windows a quarter to a half idle, session 36).
 pub fn thin(points: &[[f64; 3]], s: f64) -> Vec<[f64; 3]> {
+    use rayon::prelude::*;
     if s <= 0.0 || points.len() < 2 {
         return points.to_vec();
     }
-    let mut best: FxHashMap<[i64; 3], (f64, usize)> = FxHashMap::default();
-    for (i, p) in points.iter().enumerate() {
-        let k = p.map(|v| (v / s).floor() as i64);
-        let d: f64 = (0..3).map(|a| (p[a] - (k[a] as f64 + 0.5) * s).powi(2)).sum();
-        let e = best.entry(k).or_insert((d, i));
-        if d < e.0 {
-            *e = (d, i);
+    // Distances are sums of squares (≥ 0, +0 at the least), so their bits sort as their values.
+    let mut keyed: Vec<([i64; 3], u64, usize)> = points
+        .par_iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let k = p.map(|v| (v / s).floor() as i64);
+            let d: f64 = (0..3).map(|a| (p[a] - (k[a] as f64 + 0.5) * s).powi(2)).sum();
+            (k, d.to_bits(), i)
+        })
+        .collect();
+    keyed.par_sort_unstable();
+    let mut keep: Vec<usize> = Vec::new();
+    let mut last = None;
+    for &(k, _, i) in &keyed {
+        if last != Some(k) {
+            keep.push(i);
+            last = Some(k);
         }
     }
-    let mut keep: Vec<usize> = best.values().map(|v| v.1).collect();
-    keep.sort_unstable();
-    keep.into_iter().map(|i| points[i]).collect()
+    drop(keyed);
+    keep.par_sort_unstable();
+    keep.into_par_iter().map(|i| points[i]).collect()
 }
 
 /// A tile's core + halo points from the spill.
@@ -628,6 +645,37 @@ mod tests {
         // Near the dense cluster with a room of a few cells, 32 points are vouched for.
         assert!(c.at_least([0.35, 0.35, 0.5], 0.2, 32));
         assert!(!c.at_least([0.9, 0.9, 0.1], 0.01, 32));
+    }
+
+    /// The parallel thinning keeps what one pass in index order keeping the strictly nearer
+    /// point of each cell keeps (the implementation before session 36), ties included.
+    #[test]
+    fn thinning_equals_the_sequential_choice() {
+        fn reference(points: &[[f64; 3]], s: f64) -> Vec<[f64; 3]> {
+            let mut best: FxHashMap<[i64; 3], (f64, usize)> = FxHashMap::default();
+            for (i, p) in points.iter().enumerate() {
+                let k = p.map(|v| (v / s).floor() as i64);
+                let d: f64 = (0..3).map(|a| (p[a] - (k[a] as f64 + 0.5) * s).powi(2)).sum();
+                let e = best.entry(k).or_insert((d, i));
+                if d < e.0 {
+                    *e = (d, i);
+                }
+            }
+            let mut keep: Vec<usize> = best.values().map(|v| v.1).collect();
+            keep.sort_unstable();
+            keep.into_iter().map(|i| points[i]).collect()
+        }
+        let mut rng = crate::model::knn::Rng(21);
+        let mut pts: Vec<[f64; 3]> = (0..30_000).map(|_| [rng.f64() * 3.0 - 1.0, rng.f64() * 2.0, rng.f64() * 0.5]).collect();
+        // Exact ties: repeated points, and points mirrored about their cell centre.
+        for i in 0..3_000 {
+            pts.push(pts[i]);
+            let p = pts[i];
+            pts.push(p.map(|v| (2.0 * ((v / 0.25).floor() + 0.5) * 0.25) - v));
+        }
+        for s in [0.01, 0.25, 1.0] {
+            assert_eq!(thin(&pts, s), reference(&pts, s), "spacing {s}");
+        }
     }
 
     #[test]
