@@ -579,7 +579,7 @@ impl TileField for Learned {
             // From here to the tile's end no encode runs beside it (in the tile stage): its
             // rows, evaluations and results and another block's encode buffers were the
             // stage's peak together.
-            if self.tile_stage.load(std::sync::atomic::Ordering::Relaxed) && std::env::var_os("NOPHASE").is_none() {
+            if self.tile_stage.load(std::sync::atomic::Ordering::Relaxed) {
                 store.begin_queries();
             }
             let mut rows = vec![0f32; points.len() * width];
