@@ -97,10 +97,81 @@ impl Nearest {
     }
 }
 
+/// Occupied cells of a grid fine enough that a point in a cell near a query's is certainly
+/// within the cap of it: most lattice points lie a voxel or two from the points, where the
+/// k-d tree's nearest-point search (0.9 µs; 1.5–1.9 % of a 1M run's samples) is not needed to
+/// tell that they are within the cap of `max_distance_voxels` = 6 (session 36).
+struct CapCells {
+    cells: rustc_hash::FxHashSet<[i64; 3]>,
+    inv: f64,
+}
+
+impl CapCells {
+    /// Cell edge over the cap. Two points in cells `o` apart differ by less than
+    /// `edge · (|o_a| + 1)` along each axis, so with this edge every cell within one of the
+    /// query's and the six two along an axis hold only points within the cap
+    /// (`√(2² + 2² + 2²) = √12` and `√(3² + 1 + 1) = √11` against `1 / 0.28 = 3.57`).
+    const EDGE: f64 = 0.28;
+
+    /// The offsets checked, nearest first.
+    const OFFSETS: [[i64; 3]; 33] = {
+        let mut o = [[0i64; 3]; 33];
+        let mut n = 1;
+        // The six faces, the twelve edges, the eight corners, then the six two-cell steps.
+        let mut pass = 1;
+        while pass <= 4 {
+            let mut x = -2;
+            while x <= 2 {
+                let mut y = -2;
+                while y <= 2 {
+                    let mut z = -2;
+                    while z <= 2 {
+                        let (ax, ay, az) = ((x as i64).abs(), (y as i64).abs(), (z as i64).abs());
+                        let ones = (ax == 1) as i64 + (ay == 1) as i64 + (az == 1) as i64;
+                        let twos = (ax == 2) as i64 + (ay == 2) as i64 + (az == 2) as i64;
+                        let take = if pass <= 3 { twos == 0 && ones == pass } else { twos == 1 && ones == 0 };
+                        if take {
+                            o[n] = [x, y, z];
+                            n += 1;
+                        }
+                        z += 1;
+                    }
+                    y += 1;
+                }
+                x += 1;
+            }
+            pass += 1;
+        }
+        assert!(n == 33);
+        o
+    };
+
+    fn new(points: &[[f64; 3]], cap: f64) -> Option<CapCells> {
+        if !(cap.is_finite() && cap > 0.0) {
+            return None;
+        }
+        let inv = 1.0 / (cap * Self::EDGE);
+        Some(CapCells { cells: points.iter().map(|p| Self::cell(p, inv)).collect(), inv })
+    }
+
+    #[inline]
+    fn cell(p: &[f64; 3], inv: f64) -> [i64; 3] {
+        p.map(|v| (v * inv).floor() as i64)
+    }
+
+    /// True when a point certainly lies within the cap of `q` (false: not known).
+    #[inline]
+    fn vouch(&self, q: &[f64; 3]) -> bool {
+        let c = Self::cell(q, self.inv);
+        Self::OFFSETS.iter().any(|o| self.cells.contains(&[c[0] + o[0], c[1] + o[1], c[2] + o[2]]))
+    }
+}
+
 /// Wraps a field: points farther than `max_distance` from the tile's points are outside.
 pub struct Capped<'a> {
     inner: Box<dyn Occupancy + 'a>,
     near: Nearest,
+    cells: Option<CapCells>,
     max_distance: f64,
     /// Points answered by the cap.
     pub capped: u64,
@@ -116,6 +187,7 @@ impl<'a> Capped<'a> {
         Capped {
             inner,
             near: Nearest::new(points),
+            cells: CapCells::new(points, max_distance),
             max_distance,
             capped: 0,
             idx: Vec::new(),
@@ -142,8 +214,11 @@ impl Occupancy for Capped<'_> {
         // The distances in parallel: on the calling thread they ran while the other core
         // waited for the batch (the tile's query phase runs alone while the other worker waits
         // to encode).
-        let (near, cap) = (&self.near, self.max_distance);
-        points.par_iter().map(|p| near.distance(*p) <= cap).collect_into_vec(&mut self.within);
+        let (near, cells, cap) = (&self.near, &self.cells, self.max_distance);
+        points
+            .par_iter()
+            .map(|p| cells.as_ref().is_some_and(|c| c.vouch(p)) || near.distance(*p) <= cap)
+            .collect_into_vec(&mut self.within);
         for (i, (p, &w)) in points.iter().zip(&self.within).enumerate() {
             if w {
                 self.idx.push(i);
@@ -710,6 +785,29 @@ pub fn tile_hash(t: TileId) -> u64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A query the cap cells vouch for has a point within the cap (by brute force, with room
+    /// to spare), and near the points most queries are vouched for.
+    #[test]
+    fn cap_cells_vouch_only_within_the_cap() {
+        let mut rng = crate::model::knn::Rng(31);
+        let pts: Vec<[f64; 3]> = (0..2000).map(|_| [rng.f64() * 10.0 + 5e5, rng.f64() * 10.0 - 3e6, rng.f64() * 0.2]).collect();
+        for cap in [0.05, 0.3, 1.7] {
+            let cells = CapCells::new(&pts, cap).unwrap();
+            let (mut vouched, mut near) = (0, 0);
+            for _ in 0..4000 {
+                let q = [rng.f64() * 12.0 - 1.0 + 5e5, rng.f64() * 12.0 - 1.0 - 3e6, rng.f64() * 4.0 - 2.0];
+                let d = pts.iter().map(|p| (0..3).map(|a| (p[a] - q[a]).powi(2)).sum::<f64>()).fold(f64::INFINITY, f64::min).sqrt();
+                if cells.vouch(&q) {
+                    vouched += 1;
+                    assert!(d <= 0.98 * cap, "cap {cap}: vouched for {q:?} at {d}");
+                }
+                near += usize::from(d <= 0.25 * cap);
+            }
+            assert!(vouched >= near, "cap {cap}: {vouched} vouched, {near} within a quarter cap");
+        }
+        assert!(CapCells::new(&pts, 0.0).is_none() && CapCells::new(&pts, f64::INFINITY).is_none());
+    }
 
     #[test]
     fn cap_answers_far_points_without_the_inner_field() {
