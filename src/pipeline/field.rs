@@ -104,6 +104,8 @@ impl Nearest {
 struct CapCells {
     cells: rustc_hash::FxHashSet<[i64; 3]>,
     inv: f64,
+    /// The cells checked around a query's, nearest first.
+    offsets: Vec<[i64; 3]>,
 }
 
 impl CapCells {
@@ -113,45 +115,18 @@ impl CapCells {
     /// (`√(2² + 2² + 2²) = √12` and `√(3² + 1 + 1) = √11` against `1 / 0.28 = 3.57`).
     const EDGE: f64 = 0.28;
 
-    /// The offsets checked, nearest first.
-    const OFFSETS: [[i64; 3]; 33] = {
-        let mut o = [[0i64; 3]; 33];
-        let mut n = 1;
-        // The six faces, the twelve edges, the eight corners, then the six two-cell steps.
-        let mut pass = 1;
-        while pass <= 4 {
-            let mut x = -2;
-            while x <= 2 {
-                let mut y = -2;
-                while y <= 2 {
-                    let mut z = -2;
-                    while z <= 2 {
-                        let (ax, ay, az) = ((x as i64).abs(), (y as i64).abs(), (z as i64).abs());
-                        let ones = (ax == 1) as i64 + (ay == 1) as i64 + (az == 1) as i64;
-                        let twos = (ax == 2) as i64 + (ay == 2) as i64 + (az == 2) as i64;
-                        let take = if pass <= 3 { twos == 0 && ones == pass } else { twos == 1 && ones == 0 };
-                        if take {
-                            o[n] = [x, y, z];
-                            n += 1;
-                        }
-                        z += 1;
-                    }
-                    y += 1;
-                }
-                x += 1;
-            }
-            pass += 1;
-        }
-        assert!(n == 33);
-        o
-    };
-
     fn new(points: &[[f64; 3]], cap: f64) -> Option<CapCells> {
         if !(cap.is_finite() && cap > 0.0) {
             return None;
         }
         let inv = 1.0 / (cap * Self::EDGE);
-        Some(CapCells { cells: points.iter().map(|p| Self::cell(p, inv)).collect(), inv })
+        let reach = |o: &[i64; 3]| o.iter().map(|v| (v.abs() + 1).pow(2)).sum::<i64>();
+        let mut offsets: Vec<[i64; 3]> = (-2..=2i64)
+            .flat_map(|x| (-2..=2i64).flat_map(move |y| (-2..=2i64).map(move |z| [x, y, z])))
+            .filter(|o| reach(o) <= 12)
+            .collect();
+        offsets.sort_by_key(reach);
+        Some(CapCells { cells: points.iter().map(|p| Self::cell(p, inv)).collect(), inv, offsets })
     }
 
     #[inline]
@@ -163,7 +138,7 @@ impl CapCells {
     #[inline]
     fn vouch(&self, q: &[f64; 3]) -> bool {
         let c = Self::cell(q, self.inv);
-        Self::OFFSETS.iter().any(|o| self.cells.contains(&[c[0] + o[0], c[1] + o[1], c[2] + o[2]]))
+        self.offsets.iter().any(|o| self.cells.contains(&[c[0] + o[0], c[1] + o[1], c[2] + o[2]]))
     }
 }
 
