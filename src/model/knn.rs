@@ -708,13 +708,30 @@ pub fn grid_subsample(points: &[[f32; 3]], target: usize, rng: &mut Rng) -> Vec<
     let voxel = diag / (target as f32).sqrt();
     let mut order: Vec<u32> = (0..n as u32).collect();
     rng.shuffle(&mut order);
-    let mut seen = rustc_hash::FxHashSet::default();
+    // The first point of each voxel in shuffled order is chosen: (voxel, rank in that order)
+    // sorted in parallel, the first of each voxel marked. A hash set filled in shuffled order
+    // gave the same choice on one thread, the encoder preparation's longest stretch with the
+    // other core idle (`perf record -a` of `bench_encoder`, session 36).
+    let mut keyed: Vec<([i32; 3], u32)> = order
+        .par_iter()
+        .enumerate()
+        .map(|(r, &i)| {
+            let p = points[i as usize];
+            ([0, 1, 2].map(|a| ((p[a] - lo[a]) / voxel) as i32), r as u32)
+        })
+        .collect();
+    keyed.par_sort_unstable();
+    let mut first = vec![false; n];
+    for (j, &(key, r)) in keyed.iter().enumerate() {
+        if j == 0 || keyed[j - 1].0 != key {
+            first[r as usize] = true;
+        }
+    }
+    drop(keyed);
     let mut chosen = Vec::with_capacity(target);
     let mut rest = Vec::new();
-    for &i in &order {
-        let p = points[i as usize];
-        let key = [0, 1, 2].map(|a| ((p[a] - lo[a]) / voxel) as i32);
-        if seen.insert(key) { chosen.push(i) } else { rest.push(i) }
+    for (&i, &f) in order.iter().zip(&first) {
+        if f { chosen.push(i) } else { rest.push(i) }
     }
     if chosen.len() > target {
         chosen.truncate(target); // `order` was shuffled, so this is a random choice
@@ -790,6 +807,50 @@ mod tests {
             }
         }
         assert!(matches!(&knn.coarse, Coarse::Unbuilt(c) if c.get().is_some()), "the coarse grid was not used");
+    }
+
+    /// The parallel grid subsample picks what a hash set filled in shuffled order picked
+    /// (the implementation before session 36), on clouds with many points a voxel and with
+    /// fewer voxels than the target.
+    #[test]
+    fn grid_subsample_equals_the_sequential_choice() {
+        fn reference(points: &[[f32; 3]], target: usize, rng: &mut Rng) -> Vec<u32> {
+            let n = points.len();
+            let target = target.min(n).max(1.min(n));
+            if target == n {
+                return (0..n as u32).collect();
+            }
+            let (lo, hi) = bounds(points);
+            let diag = ((hi[0] - lo[0]).powi(2) + (hi[1] - lo[1]).powi(2) + (hi[2] - lo[2]).powi(2)).sqrt().max(1e-12);
+            let voxel = diag / (target as f32).sqrt();
+            let mut order: Vec<u32> = (0..n as u32).collect();
+            rng.shuffle(&mut order);
+            let mut seen = rustc_hash::FxHashSet::default();
+            let (mut chosen, mut rest) = (Vec::new(), Vec::new());
+            for &i in &order {
+                let p = points[i as usize];
+                let key = [0, 1, 2].map(|a| ((p[a] - lo[a]) / voxel) as i32);
+                if seen.insert(key) { chosen.push(i) } else { rest.push(i) }
+            }
+            if chosen.len() > target {
+                chosen.truncate(target);
+            } else {
+                let need = target - chosen.len();
+                chosen.extend_from_slice(&rest[..need]);
+            }
+            chosen.sort_unstable();
+            chosen
+        }
+        let mut rng = Rng(41);
+        let cube: Vec<[f32; 3]> = (0..20_000).map(|_| [rng.f64() as f32, rng.f64() as f32, rng.f64() as f32]).collect();
+        let plate: Vec<[f32; 3]> = (0..20_000).map(|_| [rng.f64() as f32 * 4.0, rng.f64() as f32, 0.0]).collect();
+        for pts in [&cube, &plate] {
+            for target in [1usize, 50, 5_000, 19_999] {
+                let (mut a, mut b) = (Rng(target as u64), Rng(target as u64));
+                assert_eq!(grid_subsample(pts, target, &mut a), reference(pts, target, &mut b), "target {target}");
+                assert_eq!(a.next_u64(), b.next_u64(), "the same draws");
+            }
+        }
     }
 
     #[test]
