@@ -100,8 +100,52 @@ pub fn thin(points: &[[f64; 3]], s: f64) -> Vec<[f64; 3]> {
     if s <= 0.0 || points.len() < 2 {
         return points.to_vec();
     }
+    if points.len() > u32::MAX as usize {
+        return thin_wide(points, s);
+    }
+    let cell = |p: &[f64; 3]| p.map(|v| (v / s).floor() as i64);
     // Distances are sums of squares (≥ 0, +0 at the least), so their bits sort as their values.
-    let mut keyed: Vec<([i64; 3], u64, usize)> = points
+    let dist = |p: &[f64; 3], k: [i64; 3]| -> u64 { (0..3).map(|a| (p[a] - (k[a] as f64 + 0.5) * s).powi(2)).sum::<f64>().to_bits() };
+    let (lo, hi) = points
+        .par_iter()
+        .map(|p| (cell(p), cell(p)))
+        .reduce(|| ([i64::MAX; 3], [i64::MIN; 3]), |a, b| ([0, 1, 2].map(|i| a.0[i].min(b.0[i])), [0, 1, 2].map(|i| a.1[i].max(b.1[i]))));
+    // Cells relative to the lowest, 21 bits an axis, in one u64 (lexicographic order kept):
+    // 24 bytes a point sorted instead of 40 (a tile's gather at 10M: ~0.25 M points).
+    if (0..3).any(|a| hi[a].saturating_sub(lo[a]) >= 1 << 21) {
+        return thin_wide(points, s);
+    }
+    let keyed: Vec<(u64, u64, u32)> = points
+        .par_iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let k = cell(p);
+            let packed = (0..3).fold(0u64, |acc, a| (acc << 21) | (k[a] - lo[a]) as u64);
+            (packed, dist(p, k), i as u32)
+        })
+        .collect();
+    first_of_each_cell(keyed).into_par_iter().map(|i| points[i as usize]).collect()
+}
+
+/// The index of each cell's first (cell, distance bits, index) in sorted order, ascending.
+fn first_of_each_cell<K: Ord + Copy + Send, I: Ord + Copy + Send>(mut keyed: Vec<(K, u64, I)>) -> Vec<I> {
+    use rayon::prelude::*;
+    keyed.par_sort_unstable();
+    let mut keep: Vec<I> = Vec::new();
+    for (j, &(k, _, i)) in keyed.iter().enumerate() {
+        if j == 0 || keyed[j - 1].0 != k {
+            keep.push(i);
+        }
+    }
+    drop(keyed);
+    keep.par_sort_unstable();
+    keep
+}
+
+/// [`thin`] with full cell keys, for a cloud too wide to pack them.
+fn thin_wide(points: &[[f64; 3]], s: f64) -> Vec<[f64; 3]> {
+    use rayon::prelude::*;
+    let keyed: Vec<([i64; 3], u64, usize)> = points
         .par_iter()
         .enumerate()
         .map(|(i, p)| {
@@ -110,18 +154,7 @@ pub fn thin(points: &[[f64; 3]], s: f64) -> Vec<[f64; 3]> {
             (k, d.to_bits(), i)
         })
         .collect();
-    keyed.par_sort_unstable();
-    let mut keep: Vec<usize> = Vec::new();
-    let mut last = None;
-    for &(k, _, i) in &keyed {
-        if last != Some(k) {
-            keep.push(i);
-            last = Some(k);
-        }
-    }
-    drop(keyed);
-    keep.par_sort_unstable();
-    keep.into_par_iter().map(|i| points[i]).collect()
+    first_of_each_cell(keyed).into_par_iter().map(|i| points[i]).collect()
 }
 
 /// A tile's core + halo points from the spill.
@@ -675,7 +708,11 @@ mod tests {
         }
         for s in [0.01, 0.25, 1.0] {
             assert_eq!(thin(&pts, s), reference(&pts, s), "spacing {s}");
+            assert_eq!(thin_wide(&pts, s), reference(&pts, s), "spacing {s}, full keys");
         }
+        // A cloud wider than 2²¹ cells takes the full keys.
+        pts.push([1e7, 0.0, 0.0]);
+        assert_eq!(thin(&pts, 0.25), reference(&pts, 0.25));
     }
 
     #[test]
