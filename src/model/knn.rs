@@ -54,8 +54,8 @@ enum Coarse {
 /// (the growth reaches `max_distance_voxels` = 6 from the points) needs rings of the fine grid
 /// out to its 32nd neighbour, mostly empty cells: on the 1M block 221k of 9.7M searches ran
 /// past 160 cell lookups to the k-d tree and 115k took three or four rings. `bench_knn`'s
-/// lattice points 1–6 h off a shell, per query: 4.5–4.8 µs with the fine grid alone, 3.6 µs
-/// with factor 2 after ring 1, 3.9–4.5 µs with 3 and 4.0–6.3 µs with 4 (session 36).
+/// lattice points 1–6 h off a shell, per query: 4.4–4.6 µs with the fine grid alone, 3.5–3.9 µs
+/// with factor 2 after ring 1, 3.9–4.5 µs with 3 and 3.9–6.3 µs with 4 (session 36).
 const COARSE_FACTOR: f64 = 2.0;
 
 /// The last ring of the fine grid searched before a query goes to the coarse grid (which
