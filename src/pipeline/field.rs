@@ -138,7 +138,9 @@ impl CapCells {
     #[inline]
     fn vouch(&self, q: &[f64; 3]) -> bool {
         let c = Self::cell(q, self.inv);
-        self.offsets.iter().any(|o| self.cells.contains(&[c[0] + o[0], c[1] + o[1], c[2] + o[2]]))
+        // Wrapping: a cell cast from a coordinate beyond ~10¹⁷ m saturates at the ends of
+        // i64, where a plain sum would overflow.
+        self.offsets.iter().any(|o| self.cells.contains(&[c[0].wrapping_add(o[0]), c[1].wrapping_add(o[1]), c[2].wrapping_add(o[2])]))
     }
 }
 
