@@ -103,12 +103,12 @@ pub fn thin(points: &[[f64; 3]], s: f64) -> Vec<[f64; 3]> {
     if points.len() > u32::MAX as usize {
         return thin_wide(points, s);
     }
-    let cell = |p: &[f64; 3]| p.map(|v| (v / s).floor() as i64);
-    // Distances are sums of squares (≥ 0, +0 at the least), so their bits sort as their values.
-    let dist = |p: &[f64; 3], k: [i64; 3]| -> u64 { (0..3).map(|a| (p[a] - (k[a] as f64 + 0.5) * s).powi(2)).sum::<f64>().to_bits() };
     let (lo, hi) = points
         .par_iter()
-        .map(|p| (cell(p), cell(p)))
+        .map(|p| {
+            let c = thin_cell(p, s);
+            (c, c)
+        })
         .reduce(|| ([i64::MAX; 3], [i64::MIN; 3]), |a, b| ([0, 1, 2].map(|i| a.0[i].min(b.0[i])), [0, 1, 2].map(|i| a.1[i].max(b.1[i]))));
     // Cells relative to the lowest, 21 bits an axis, in one u64 (lexicographic order kept):
     // 24 bytes a point sorted instead of 40 (a tile's gather at 10M: ~0.25 M points).
@@ -119,9 +119,9 @@ pub fn thin(points: &[[f64; 3]], s: f64) -> Vec<[f64; 3]> {
         .par_iter()
         .enumerate()
         .map(|(i, p)| {
-            let k = cell(p);
+            let k = thin_cell(p, s);
             let packed = (0..3).fold(0u64, |acc, a| (acc << 21) | (k[a] - lo[a]) as u64);
-            (packed, dist(p, k), i as u32)
+            (packed, thin_distance(p, k, s), i as u32)
         })
         .collect();
     first_of_each_cell(keyed).into_par_iter().map(|i| points[i as usize]).collect()
@@ -149,12 +149,24 @@ fn thin_wide(points: &[[f64; 3]], s: f64) -> Vec<[f64; 3]> {
         .par_iter()
         .enumerate()
         .map(|(i, p)| {
-            let k = p.map(|v| (v / s).floor() as i64);
-            let d: f64 = (0..3).map(|a| (p[a] - (k[a] as f64 + 0.5) * s).powi(2)).sum();
-            (k, d.to_bits(), i)
+            let k = thin_cell(p, s);
+            (k, thin_distance(p, k, s), i)
         })
         .collect();
     first_of_each_cell(keyed).into_par_iter().map(|i| points[i]).collect()
+}
+
+/// The thinning cell of `p` (edge `s`, anchored at the world origin).
+#[inline]
+fn thin_cell(p: &[f64; 3], s: f64) -> [i64; 3] {
+    p.map(|v| (v / s).floor() as i64)
+}
+
+/// The bits of `p`'s squared distance to the centre of its cell `k`: sums of squares (≥ 0, +0
+/// at the least), so the bits sort as the values.
+#[inline]
+fn thin_distance(p: &[f64; 3], k: [i64; 3], s: f64) -> u64 {
+    (0..3).map(|a| (p[a] - (k[a] as f64 + 0.5) * s).powi(2)).sum::<f64>().to_bits()
 }
 
 /// A tile's core + halo points from the spill.
