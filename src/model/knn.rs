@@ -2,6 +2,7 @@
 
 use rayon::prelude::*;
 use std::num::NonZero;
+use std::sync::Arc;
 
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rustc_hash::FxHashMap;
@@ -20,12 +21,13 @@ use rustc_hash::FxHashMap;
 /// is faster there (BENCHMARKS.md, session 17: one tile of the 1M block 36.5–41.5 → 29.0 s; the
 /// model benchmark, whose queries fill the cube around a sphere, 57k → 51k queries/s).
 pub struct Knn {
-    /// Points in cell order.
-    pts: Vec<[f32; 3]>,
+    /// Points in cell order (shared with the coarse grid, whose cells are unions of 2 × 2 × 2
+    /// of these: the order sorts by the coarse cell first, so both grids' cells are ranges).
+    pts: Arc<Vec<[f32; 3]>>,
     /// Original index of each point of `pts`.
-    ids: Vec<u32>,
+    ids: Arc<Vec<u32>>,
     /// Occupied cell → range of `pts`.
-    cells: FxHashMap<[i32; 3], (u32, u32)>,
+    cells: CellMap,
     /// Cells are anchored here; cell arithmetic is in f64 so that a point's cell and the
     /// search's reach agree to far below a cell (differences of f32 values are exact in f64).
     origin: [f64; 3],
@@ -37,11 +39,14 @@ pub struct Knn {
     hi: [i32; 3],
     /// kiddo's tree over `pts`, for queries far from every point, built by the first such
     /// query: built with the grid, it ran on one thread while the other core waited, also for
-    /// searches that never go that far.
-    tree: std::sync::OnceLock<ImmutableKdTree<f32, 3>>,
+    /// searches that never go that far. Shared with the coarse grid (same points, same order).
+    tree: Arc<std::sync::OnceLock<ImmutableKdTree<f32, 3>>>,
     /// The coarser grid for queries far from the points.
     coarse: Coarse,
 }
+
+/// Occupied cell → range of a grid's points.
+type CellMap = FxHashMap<[i32; 3], (u32, u32)>;
 
 /// A grid's coarser grid: built on first use, or never (a coarse grid's far queries go to
 /// its k-d tree).
@@ -50,13 +55,16 @@ enum Coarse {
     Unbuilt(std::sync::OnceLock<Box<Knn>>),
 }
 
-/// How much larger a coarse grid's cells are. A lattice query several voxels off the surface
+/// How much larger a coarse grid's cells are (2: a coarse cell is 2 × 2 × 2 fine cells, see
+/// [`Knn::coarse`]). A lattice query several voxels off the surface
 /// (the growth reaches `max_distance_voxels` = 6 from the points) needs rings of the fine grid
 /// out to its 32nd neighbour, mostly empty cells: on the 1M block 221k of 9.7M searches ran
 /// past 160 cell lookups to the k-d tree and 115k took three or four rings. `bench_knn`'s
 /// lattice points 1–6 h off a shell, per query: 4.4–4.6 µs with the fine grid alone, 3.5–3.9 µs
 /// with factor 2 after ring 1, 3.9–4.5 µs with 3 and 3.9–6.3 µs with 4 (session 36).
 const COARSE_FACTOR: f64 = 2.0;
+// `Knn::coarse` takes a coarse cell as 2 × 2 × 2 fine ones.
+const _: () = assert!(COARSE_FACTOR == 2.0);
 
 /// The last ring of the fine grid searched before a query goes to the coarse grid (which
 /// starts again from its own first ring).
@@ -181,62 +189,63 @@ impl Knn {
         // Cell indices stay far inside i32 (and the hash small) even for a few outliers.
         // A single point or coincident points: any cell works.
         let cell = if span > 0.0 { cell.max(span / 1e6) } else { 1.0 };
-        Knn::with_cell(points, None, origin, cell)
+        Knn::with_cell(points, origin, cell)
     }
 
-    /// The grid of `points` with cells of edge `cell` anchored at `origin`. Without `ids` (the
-    /// points' indices as results give them) a fine grid, whose results index `points` and
-    /// whose far ring searches may go to its coarse grid ([`Knn::coarse`]); with them that
-    /// coarse grid.
-    fn with_cell(points: &[[f32; 3]], ids: Option<&[u32]>, origin: [f64; 3], cell: f64) -> Knn {
-        let fine = ids.is_none();
+    /// The grid of `points` with cells of edge `cell` anchored at `origin`, its points sorted
+    /// by their cell's [`coarse_major`] key, so that the coarse grid's cells are ranges of
+    /// the same array.
+    fn with_cell(points: &[[f32; 3]], origin: [f64; 3], cell: f64) -> Knn {
         let inv = 1.0 / cell;
-        let key = |(i, p): (usize, &[f32; 3])| (cell_of(p, origin, inv).map(|v| v as i32), i as u32);
-        // The coarse grid is built on one thread: it is built inside a parallel search, where
-        // a rayon call could run another search's first use of it on this thread, inside its
-        // own initialisation. The keys are distinct (the index is in them), so either way the
-        // order is the same.
-        let order: Vec<([i32; 3], u32)> = if fine {
-            let mut o: Vec<_> = points.par_iter().enumerate().map(key).collect();
-            o.par_sort_unstable();
-            o
-        } else {
-            let mut o: Vec<_> = points.iter().enumerate().map(key).collect();
-            o.sort_unstable();
-            o
-        };
-        let mut cells: FxHashMap<[i32; 3], (u32, u32)> = FxHashMap::default();
-        let (mut clo, mut chi) = ([i32::MAX; 3], [i32::MIN; 3]);
-        let mut i = 0;
-        while i < order.len() {
-            let c = order[i].0;
-            let mut j = i;
-            while j < order.len() && order[j].0 == c {
-                j += 1;
-            }
-            cells.insert(c, (i as u32, j as u32));
-            for a in 0..3 {
-                clo[a] = clo[a].min(c[a]);
-                chi[a] = chi[a].max(c[a]);
-            }
-            i = j;
+        let mut order: Vec<([i32; 3], u32)> =
+            points.par_iter().enumerate().map(|(i, p)| (cell_of(p, origin, inv).map(|v| v as i32), i as u32)).collect();
+        // Parallel: the keys are distinct (the index is in them), so the order is the same.
+        order.par_sort_unstable_by(|a, b| coarse_major(a.0).cmp(&coarse_major(b.0)).then(a.1.cmp(&b.1)));
+        let (cells, lo, hi) = runs(order.iter().map(|e| e.0));
+        let pts = order.par_iter().map(|&(_, i)| points[i as usize]).collect();
+        let ids = order.par_iter().map(|&(_, i)| i).collect();
+        Knn {
+            pts: Arc::new(pts),
+            ids: Arc::new(ids),
+            cells,
+            origin,
+            cell,
+            inv,
+            lo,
+            hi,
+            tree: Arc::new(std::sync::OnceLock::new()),
+            coarse: Coarse::Unbuilt(std::sync::OnceLock::new()),
         }
-        let (pts, ids): (Vec<[f32; 3]>, Vec<u32>) = match ids {
-            None => (order.par_iter().map(|&(_, i)| points[i as usize]).collect(), order.par_iter().map(|&(_, i)| i).collect()),
-            Some(ids) => (order.iter().map(|&(_, i)| points[i as usize]).collect(), order.iter().map(|&(_, i)| ids[i as usize]).collect()),
-        };
-        let coarse = if fine { Coarse::Unbuilt(std::sync::OnceLock::new()) } else { Coarse::Never };
-        Knn { pts, ids, cells, origin, cell, inv, lo: clo, hi: chi, tree: std::sync::OnceLock::new(), coarse }
     }
 
     /// The same points on a grid of [`COARSE_FACTOR`] times the cell edge, built by the first
     /// ring search that runs past [`COARSE_AFTER_RING`]; `None` for a grid that is itself coarse.
+    /// It shares the points, their ids and the k-d tree: a coarse cell is the 2 × 2 × 2 fine
+    /// cells `c` with `c >> 1` equal to it (the coarse inverse edge is half the fine one, so
+    /// `(p - origin) · inv / 2` is the fine value halved exactly and its floor is the fine
+    /// cell's halved), and the fine order sorts by that first. It held a copy of the points and
+    /// ids before (16 bytes a point, and a k-d tree of its own).
     fn coarse(&self) -> Option<&Knn> {
         match &self.coarse {
             Coarse::Never => None,
-            Coarse::Unbuilt(c) => {
-                Some(c.get_or_init(|| Box::new(Knn::with_cell(&self.pts, Some(&self.ids), self.origin, self.cell * COARSE_FACTOR))))
-            }
+            Coarse::Unbuilt(c) => Some(c.get_or_init(|| {
+                // One thread: it is built inside a parallel search, where a rayon call could run
+                // another search's first use of it on this thread, inside its own initialisation.
+                let (cells, lo, hi) = runs(self.pts.iter().map(|p| cell_of(p, self.origin, self.inv).map(|v| (v >> 1) as i32)));
+                let cell = self.cell * COARSE_FACTOR;
+                Box::new(Knn {
+                    pts: Arc::clone(&self.pts),
+                    ids: Arc::clone(&self.ids),
+                    cells,
+                    origin: self.origin,
+                    cell,
+                    inv: 1.0 / cell,
+                    lo,
+                    hi,
+                    tree: Arc::clone(&self.tree),
+                    coarse: Coarse::Never,
+                })
+            })),
         }
     }
 
@@ -468,7 +477,7 @@ impl Knn {
             best.extend_from_slice(&c[..k]);
             return;
         }
-        for (p, &i) in self.pts.iter().zip(&self.ids) {
+        for (p, &i) in self.pts.iter().zip(self.ids.iter()) {
             push(best, k, (dist2(p, q), i));
         }
     }
@@ -591,6 +600,44 @@ fn push(best: &mut Vec<(f32, u32)>, k: usize, c: (f32, u32)) {
 #[inline]
 fn cell_of(p: &[f32; 3], origin: [f64; 3], inv: f64) -> [i64; 3] {
     [0, 1, 2].map(|a| floor_i64(((f64::from(p[a]) - origin[a]) * inv).clamp(-1e9, 1e9)))
+}
+
+/// The fine grid's sort key of a cell: its coarse cell (`c >> 1`, floor halving) first, then
+/// which of the eight it is, so that each coarse cell's points are one range.
+#[inline]
+fn coarse_major(c: [i32; 3]) -> ([i32; 3], i32) {
+    (c.map(|v| v >> 1), (c[0] & 1) << 2 | (c[1] & 1) << 1 | (c[2] & 1))
+}
+
+/// The cell map of points whose cells come in runs (each cell's points consecutive): cell →
+/// range, and the bounds of the cells.
+fn runs(cells_in_order: impl Iterator<Item = [i32; 3]>) -> (CellMap, [i32; 3], [i32; 3]) {
+    let mut cells = CellMap::default();
+    let (mut lo, mut hi) = ([i32::MAX; 3], [i32::MIN; 3]);
+    let mut cur: Option<([i32; 3], u32)> = None;
+    let mut n = 0u32;
+    for c in cells_in_order {
+        match cur {
+            Some((pc, _)) if pc == c => {}
+            _ => {
+                if let Some((pc, start)) = cur {
+                    let prev = cells.insert(pc, (start, n));
+                    debug_assert!(prev.is_none(), "a cell's points are not consecutive");
+                }
+                cur = Some((c, n));
+                for a in 0..3 {
+                    lo[a] = lo[a].min(c[a]);
+                    hi[a] = hi[a].max(c[a]);
+                }
+            }
+        }
+        n += 1;
+    }
+    if let Some((pc, start)) = cur {
+        let prev = cells.insert(pc, (start, n));
+        debug_assert!(prev.is_none(), "a cell's points are not consecutive");
+    }
+    (cells, lo, hi)
 }
 
 /// `x.floor() as i64` for |x| ≤ 10⁹ (and 0 for NaN, as the cast gives): truncation corrected
