@@ -1043,9 +1043,7 @@ pub fn stitch(
     // Windows one per thread at a time: their cores are built in parallel too, so each holds
     // its whole own result while it builds (a chunk of 2 per thread was no faster at 10M and
     // peaked 21 MB higher).
-    for chunk in order.chunks(rayon::current_num_threads().max(1)) {
-        // SIGTERM / Ctrl-C stop a long stitch between windows (nothing is at the output yet).
-        crate::signal::check()?;
+    let mut build = |chunk: &[TileId]| -> Result<Vec<Result<Window, Error>>, Error> {
         let cores = view.cores(chunk)?;
         let added = chunk
             .iter()
@@ -1054,8 +1052,9 @@ pub fn stitch(
                 view.added.window(plan, lo.map(|v| v - rim), hi.map(|v| v + rim), &mut nb)
             })
             .collect::<Result<Vec<_>, _>>()?;
-        let windows: Vec<Result<Window, Error>> =
-            chunk.par_iter().zip(&cores).zip(&added).map(|((&t, c), a)| mesh_window(&frozen, t, c, a)).collect();
+        Ok(chunk.par_iter().zip(&cores).zip(&added).map(|((&t, c), a)| mesh_window(&frozen, t, c, a)).collect())
+    };
+    let mut write = |windows: Vec<Result<Window, Error>>| -> Result<(), Error> {
         for w in windows {
             let w = w?;
             let t = w.tile;
@@ -1116,7 +1115,25 @@ pub fn stitch(
                 }
             }
         }
+        Ok(())
+    };
+    // Each chunk's windows are built while the previous chunk's are written (one thread, in
+    // tile order: the same bytes), which left the other core idle; only the finished windows'
+    // faces, positions and keys are held meanwhile. The stitch alone on the 1M block (its tiles
+    // reused): 149-152 % CPU before, 155-157 % with this, wall within the noise.
+    let mut pending: Vec<Result<Window, Error>> = Vec::new();
+    for chunk in order.chunks(rayon::current_num_threads().max(1)) {
+        // SIGTERM / Ctrl-C stop a long stitch between windows (nothing is at the output yet).
+        crate::signal::check()?;
+        let mut next = None;
+        let written = rayon::in_place_scope(|s| {
+            s.spawn(|_| next = Some(build(chunk)));
+            write(std::mem::take(&mut pending))
+        });
+        written?;
+        pending = next.expect("the chunk's windows were built")?;
     }
+    write(pending)?;
     st.lattice_points += view.added.counts.values;
     st.added_spills = view.added.counts.spilled;
     st.added_reloads = view.added.counts.reloaded;
