@@ -1,10 +1,14 @@
-//! One-thread dense-layer kernel timing (`forward_rows`), best of many repeats, for the query
-//! path's layer shapes: `cargo run --release --example bench_dense`.
-use ppsurf_stream::model::fused::Dense;
+//! The query path's speed on this CPU: its dense layers' kernels (`Dense::forward_rows`, on the
+//! calling thread) at the layer shapes of the cpu profile plus a large product, best of 15
+//! repeats, and the whole query path (`FusedNet::evaluate` on 4096 queries over 73k stored rows,
+//! an untrained network: the cost does not depend on the weights) with each query's decoder
+//! neighbours drawn from 64, 2048 or all rows. Parallel over rayon's threads:
+//! `RAYON_NUM_THREADS=1 cargo run --release --example bench_dense` for one thread.
+
 use std::time::Instant;
 
 use burn::tensor::Device;
-use ppsurf_stream::model::fused::FusedNet;
+use ppsurf_stream::model::fused::{Dense, FusedNet};
 use ppsurf_stream::model::net::{NetConfig, PpsurfNet};
 
 fn main() {
