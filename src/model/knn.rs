@@ -745,6 +745,18 @@ pub fn mix_seed(seed: u64, index: u64) -> u64 {
 /// too many are thinned at random. This is the quantized sampling of the reference (§1.3) up to
 /// its random rotation, which only matters for exact checkpoint parity.
 pub fn grid_subsample(points: &[[f32; 3]], target: usize, rng: &mut Rng) -> Vec<u32> {
+    subsample_with(points, target, rng, first_of_each_voxel)
+}
+
+/// [`grid_subsample`] with the choice of each voxel's point made by `first`: given the points,
+/// the shuffled order, the lowest corner and the voxel edge, it marks (by rank in the order) the
+/// first point of each voxel.
+fn subsample_with(
+    points: &[[f32; 3]],
+    target: usize,
+    rng: &mut Rng,
+    first: impl Fn(&[[f32; 3]], &[u32], [f32; 3], f32) -> Vec<bool>,
+) -> Vec<u32> {
     let n = points.len();
     let target = target.min(n).max(1.min(n));
     if target == n {
@@ -755,26 +767,7 @@ pub fn grid_subsample(points: &[[f32; 3]], target: usize, rng: &mut Rng) -> Vec<
     let voxel = diag / (target as f32).sqrt();
     let mut order: Vec<u32> = (0..n as u32).collect();
     rng.shuffle(&mut order);
-    // The first point of each voxel in shuffled order is chosen: (voxel, rank in that order)
-    // sorted in parallel, the first of each voxel marked. A hash set filled in shuffled order
-    // gave the same choice on one thread, the encoder preparation's longest stretch with the
-    // other core idle (`perf record -a` of `bench_encoder`, session 36).
-    let mut keyed: Vec<([i32; 3], u32)> = order
-        .par_iter()
-        .enumerate()
-        .map(|(r, &i)| {
-            let p = points[i as usize];
-            ([0, 1, 2].map(|a| ((p[a] - lo[a]) / voxel) as i32), r as u32)
-        })
-        .collect();
-    keyed.par_sort_unstable();
-    let mut first = vec![false; n];
-    for (j, &(key, r)) in keyed.iter().enumerate() {
-        if j == 0 || keyed[j - 1].0 != key {
-            first[r as usize] = true;
-        }
-    }
-    drop(keyed);
+    let first = first(points, &order, lo, voxel);
     let mut chosen = Vec::with_capacity(target);
     let mut rest = Vec::new();
     for (&i, &f) in order.iter().zip(&first) {
@@ -788,6 +781,29 @@ pub fn grid_subsample(points: &[[f32; 3]], target: usize, rng: &mut Rng) -> Vec<
     }
     chosen.sort_unstable();
     chosen
+}
+
+/// The voxel of `p` (edge `voxel`, anchored at `lo`).
+#[inline]
+fn voxel_of(p: &[f32; 3], lo: [f32; 3], voxel: f32) -> [i32; 3] {
+    [0, 1, 2].map(|a| ((p[a] - lo[a]) / voxel) as i32)
+}
+
+/// The first point of each voxel in shuffled order, marked by rank: (voxel, rank in that order)
+/// sorted in parallel, the first of each voxel marked. A hash set filled in shuffled order gave
+/// the same choice on one thread, the encoder preparation's longest stretch with the other core
+/// idle (`perf record -a` of `bench_encoder`, session 36).
+fn first_of_each_voxel(points: &[[f32; 3]], order: &[u32], lo: [f32; 3], voxel: f32) -> Vec<bool> {
+    let mut keyed: Vec<([i32; 3], u32)> =
+        order.par_iter().enumerate().map(|(r, &i)| (voxel_of(&points[i as usize], lo, voxel), r as u32)).collect();
+    keyed.par_sort_unstable();
+    let mut first = vec![false; order.len()];
+    for (j, &(key, r)) in keyed.iter().enumerate() {
+        if j == 0 || keyed[j - 1].0 != key {
+            first[r as usize] = true;
+        }
+    }
+    first
 }
 
 #[cfg(test)]
@@ -861,32 +877,10 @@ mod tests {
     /// fewer voxels than the target.
     #[test]
     fn grid_subsample_equals_the_sequential_choice() {
-        fn reference(points: &[[f32; 3]], target: usize, rng: &mut Rng) -> Vec<u32> {
-            let n = points.len();
-            let target = target.min(n).max(1.min(n));
-            if target == n {
-                return (0..n as u32).collect();
-            }
-            let (lo, hi) = bounds(points);
-            let diag = ((hi[0] - lo[0]).powi(2) + (hi[1] - lo[1]).powi(2) + (hi[2] - lo[2]).powi(2)).sqrt().max(1e-12);
-            let voxel = diag / (target as f32).sqrt();
-            let mut order: Vec<u32> = (0..n as u32).collect();
-            rng.shuffle(&mut order);
+        // The sequential marking: a hash set filled in shuffled order.
+        fn sequential(points: &[[f32; 3]], order: &[u32], lo: [f32; 3], voxel: f32) -> Vec<bool> {
             let mut seen = rustc_hash::FxHashSet::default();
-            let (mut chosen, mut rest) = (Vec::new(), Vec::new());
-            for &i in &order {
-                let p = points[i as usize];
-                let key = [0, 1, 2].map(|a| ((p[a] - lo[a]) / voxel) as i32);
-                if seen.insert(key) { chosen.push(i) } else { rest.push(i) }
-            }
-            if chosen.len() > target {
-                chosen.truncate(target);
-            } else {
-                let need = target - chosen.len();
-                chosen.extend_from_slice(&rest[..need]);
-            }
-            chosen.sort_unstable();
-            chosen
+            order.iter().map(|&i| seen.insert(voxel_of(&points[i as usize], lo, voxel))).collect()
         }
         let mut rng = Rng(41);
         let cube: Vec<[f32; 3]> = (0..20_000).map(|_| [rng.f64() as f32, rng.f64() as f32, rng.f64() as f32]).collect();
@@ -894,7 +888,7 @@ mod tests {
         for pts in [&cube, &plate] {
             for target in [1usize, 50, 5_000, 19_999] {
                 let (mut a, mut b) = (Rng(target as u64), Rng(target as u64));
-                assert_eq!(grid_subsample(pts, target, &mut a), reference(pts, target, &mut b), "target {target}");
+                assert_eq!(grid_subsample(pts, target, &mut a), subsample_with(pts, target, &mut b, sequential), "target {target}");
                 assert_eq!(a.next_u64(), b.next_u64(), "the same draws");
             }
         }
