@@ -330,13 +330,23 @@ fn sigterm_stops_cleanly_with_75_and_a_rerun_resumes() {
     };
     let child = cmd().stderr(std::process::Stdio::piped()).spawn().unwrap();
     let tiles = dir.path().join("scene.ply.work/tiles");
-    // Wait for the first finished tile, then pre-empt.
+    // A finished tile is its result file (`tile_I_J_K.bin`); its status file (`.json`) shares the
+    // stem, so counting both would take one finished tile for two.
+    let finished = || {
+        std::fs::read_dir(&tiles)
+            .map(|d| {
+                d.filter_map(|e| e.ok())
+                    .filter(|e| {
+                        let n = e.file_name().to_string_lossy().into_owned();
+                        n.starts_with("tile_") && n.ends_with(".bin")
+                    })
+                    .count()
+            })
+            .unwrap_or(0)
+    };
+    // Wait for two finished tiles, then pre-empt.
     let t0 = std::time::Instant::now();
-    while std::fs::read_dir(&tiles)
-        .map(|d| d.filter_map(|e| e.ok()).filter(|e| e.file_name().to_string_lossy().starts_with("tile_")).count())
-        .unwrap_or(0)
-        < 2
-    {
+    while finished() < 2 {
         assert!(t0.elapsed().as_secs() < 120, "no tile finished");
         std::thread::sleep(std::time::Duration::from_millis(20));
     }
@@ -349,14 +359,13 @@ fn sigterm_stops_cleanly_with_75_and_a_rerun_resumes() {
     }
     assert_eq!(o.status.code(), Some(75), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(!out.exists(), "nothing at the output path after a pre-emption");
-    let kept =
-        std::fs::read_dir(&tiles).unwrap().filter_map(|e| e.ok()).filter(|e| e.file_name().to_string_lossy().starts_with("tile_")).count();
+    let kept = finished();
     assert!(kept >= 2);
     let o = cmd().output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let summary: serde_json::Value =
         serde_json::from_slice(&std::fs::read(dir.path().join("scene.ply.work/summary.json")).unwrap()).unwrap();
-    assert!(summary["tiles_reused"].as_u64().unwrap() >= 2, "{summary}");
+    assert!(summary["tiles_reused"].as_u64().unwrap() >= kept as u64, "{kept} tiles kept; {summary}");
     assert!(validate(&read_mesh(&out).unwrap()).is_valid());
 }
 
