@@ -91,11 +91,25 @@ pub struct MeshConfig {
     pub allow_open: bool,
     /// Queries per occupancy batch.
     pub batch_queries: u32,
+    /// `recon`: standard deviation of a Gaussian low-pass over the lattice values, in the
+    /// normalised frame of `resolution` (the object's largest side × 1.05 = 1, so one lattice
+    /// step is 1 / resolution); 0 = the raw field. It removes the bubbles and small handles
+    /// that the learned field's roughness at the point-spacing scale leaves; in this frame,
+    /// not in lattice steps, because that roughness has a size in the object, whatever the
+    /// lattice (BENCHMARKS.md, session 38).
+    pub smooth_sigma: f64,
 }
 
 impl Default for MeshConfig {
     fn default() -> Self {
-        MeshConfig { resolution: 256, refine_iterations: 0, min_component_faces: 7, allow_open: false, batch_queries: 16384 }
+        MeshConfig {
+            resolution: 256,
+            refine_iterations: 0,
+            min_component_faces: 7,
+            allow_open: false,
+            batch_queries: 16384,
+            smooth_sigma: 0.0,
+        }
     }
 }
 
@@ -352,6 +366,19 @@ impl Config {
         }
         if self.mesh.refine_iterations > 50 {
             return inv("mesh.refine_iterations", self.mesh.refine_iterations.to_string(), "must be at most 50");
+        }
+        if !(self.mesh.smooth_sigma.is_finite() && (0.0..=0.05).contains(&self.mesh.smooth_sigma)) {
+            return inv("mesh.smooth_sigma", self.mesh.smooth_sigma.to_string(), "must be in 0..=0.05 (of the object's size)");
+        }
+        if self.mesh.smooth_sigma * self.mesh.resolution as f64 > 8.0 {
+            return inv(
+                "mesh.smooth_sigma",
+                self.mesh.smooth_sigma.to_string(),
+                &format!(
+                    "is more than 8 lattice steps at mesh.resolution {} (its stencil would be over 33 steps wide)",
+                    self.mesh.resolution
+                ),
+            );
         }
         if self.mesh.batch_queries == 0 {
             return inv("mesh.batch_queries", "0".into(), "must be positive");

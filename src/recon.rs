@@ -90,6 +90,7 @@ pub fn run(input: &Path, output: &Path, cfg: &Config) -> Result<ExitCode> {
         batch_queries: cfg.mesh.batch_queries as usize,
         max_evaluations: 50_000_000,
         domain: Some(([0; 3], [res; 3])),
+        smooth_sigma_voxels: cfg.mesh.smooth_sigma * res as f64,
     };
     let seeds: Vec<[f64; 3]> = model_pts.iter().map(|p| p.map(f64::from)).collect();
     let mut field = EngineField { engine: &mut engine, batch: cfg.mesh.batch_queries as usize, buf: Vec::new() };
@@ -101,6 +102,7 @@ pub fn run(input: &Path, output: &Path, cfg: &Config) -> Result<ExitCode> {
     tracing::info!(
         lattice_evaluations = gs.lattice_evaluations,
         refine_evaluations = gs.refine_evaluations,
+        smoothing_evaluations = gs.smoothing_evaluations,
         faces = mesh.triangles.len(),
         encode_secs = t_enc,
         total_secs = t0.elapsed().as_secs_f64(),

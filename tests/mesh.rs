@@ -153,6 +153,61 @@ fn evaluations_grow_with_area_and_no_point_is_evaluated_twice() {
     }
 }
 
+/// The sphere's signed distance with salt noise: about one in five lattice points less than
+/// 2.5 h outside the surface reads inside (the learned field's bubbles and small handles, in
+/// caricature). Which points flip depends only on the point, as the learned field's values do.
+struct SaltedSphere {
+    shape: Shape,
+    h: f64,
+    seen: std::collections::HashSet<[u64; 3]>,
+    repeats: u64,
+}
+
+impl Occupancy for SaltedSphere {
+    fn eval_batch(&mut self, points: &[[f64; 3]], out: &mut Vec<f32>) -> Result<(), MeshError> {
+        out.clear();
+        for p in points {
+            if !self.seen.insert(p.map(f64::to_bits)) {
+                self.repeats += 1;
+            }
+            let d = self.shape.sdf(*p);
+            let k = p.map(|c| (c / self.h).round() as i64);
+            let hash = (k[0].wrapping_mul(73_856_093) ^ k[1].wrapping_mul(19_349_663) ^ k[2].wrapping_mul(83_492_791)).rem_euclid(5);
+            out.push(if d > 0.0 && d < 2.5 * self.h && hash == 0 { (-0.5 * self.h) as f32 } else { d as f32 });
+        }
+        Ok(())
+    }
+}
+
+#[test]
+fn a_low_pass_removes_salt_noise_and_keeps_the_surface() {
+    let shape = sphere();
+    let seeds = surface_seeds(&shape, [0.01, 0.02, 0.03], 400);
+    let lat = lattice(64);
+    let run = |sigma: f64| {
+        let mut occ = SaltedSphere { shape: shape.clone(), h: lat.h, seen: Default::default(), repeats: 0 };
+        let cfg = GrowConfig { refine_iterations: 2, smooth_sigma_voxels: sigma, ..Default::default() };
+        let (mesh, stats) = reconstruct(lat, &seeds, &mut occ, &cfg).unwrap();
+        assert_eq!(occ.repeats, 0, "sigma {sigma}: a point evaluated twice");
+        (mesh, stats, occ.seen.len() as u64)
+    };
+    let (raw, raw_stats, _) = run(0.0);
+    let r = validate(&raw);
+    assert!(r.is_valid(), "{}", r.failures());
+    assert!(r.components > 1 || r.genus != Some(0), "the salt must spoil the raw mesh ({} components, genus {:?})", r.components, r.genus);
+    assert_eq!(raw_stats.smoothing_evaluations, 0);
+    let (smooth, stats, evaluated) = run(1.5);
+    let r = validate(&smooth);
+    assert!(r.is_valid(), "{}", r.failures());
+    assert_eq!((r.components, r.genus), (1, Some(0)));
+    // Every network evaluation is a raw one, made once; refinement is skipped with a low-pass.
+    assert_eq!(stats.smoothing_evaluations, evaluated);
+    assert_eq!(stats.refine_evaluations, 0);
+    // The salt biases the mean outward-inward a little; the surface stays within half a voxel.
+    let err = max_abs_sdf(&shape, &smooth);
+    assert!(err <= 0.5 * lat.h, "max |sdf| {err} against h {}", lat.h);
+}
+
 /// A field given at lattice points of a small box; NaN-free, zeros included.
 struct TableField {
     dims: [usize; 3],

@@ -9,6 +9,7 @@
 use rustc_hash::FxHashMap;
 
 use super::grid::{CellSet, SparseField};
+use super::smooth::LatticeSmoothing;
 use super::tables::{EDGE_CORNERS, cases, corner_offset, edge_axis};
 use super::{Lattice, Occupancy, TriMesh};
 use crate::error::MeshError;
@@ -32,11 +33,23 @@ pub struct GrowConfig {
     pub max_evaluations: u64,
     /// Inclusive lattice-point range that may be evaluated; points outside are [`OUTSIDE`].
     pub domain: Option<([i64; 3], [i64; 3])>,
+    /// Standard deviation, in lattice steps, of the Gaussian low-pass applied to the lattice
+    /// values ([`super::smooth`]); 0 = the raw field. With a low-pass, vertices are placed by
+    /// linear interpolation only: refinement would need the whole stencil at every off-lattice
+    /// point, so `refine_iterations` is ignored.
+    pub smooth_sigma_voxels: f64,
 }
 
 impl Default for GrowConfig {
     fn default() -> Self {
-        GrowConfig { refine_iterations: 3, min_component_faces: 7, batch_queries: 16384, max_evaluations: 2_000_000_000, domain: None }
+        GrowConfig {
+            refine_iterations: 3,
+            min_component_faces: 7,
+            batch_queries: 16384,
+            max_evaluations: 2_000_000_000,
+            domain: None,
+            smooth_sigma_voxels: 0.0,
+        }
     }
 }
 
@@ -47,6 +60,9 @@ pub struct GrowStats {
     pub lattice_evaluations: u64,
     /// Evaluations spent refining vertices.
     pub refine_evaluations: u64,
+    /// Raw field evaluations behind a low-pass's lattice values (each point once; 0 without
+    /// one): with a low-pass these, not `lattice_evaluations`, are the network's lattice work.
+    pub smoothing_evaluations: u64,
     /// Cells grown.
     pub cells: u64,
     /// Growth waves.
@@ -210,7 +226,15 @@ pub fn grow(
         occ.eval_batch(&world, out)
     };
     let rules = GrowRules { may_eval: &|_| true, may_grow: &|_| true };
-    grow_core(&mut g, wave, &mut eval, &rules, cfg, stats)?;
+    match LatticeSmoothing::new(cfg.smooth_sigma_voxels, cfg.domain) {
+        None => grow_core(&mut g, wave, &mut eval, &rules, cfg, stats)?,
+        Some(mut s) => {
+            let batch = cfg.batch_queries;
+            let mut smoothed = |pts: &[[i64; 3]], out: &mut Vec<f32>| s.eval(pts, &mut eval, batch, out);
+            grow_core(&mut g, wave, &mut smoothed, &rules, cfg, stats)?;
+            stats.smoothing_evaluations = s.raw_evaluations;
+        }
+    }
     Ok(g)
 }
 
@@ -710,6 +734,7 @@ pub fn reconstruct(
 ) -> Result<(TriMesh, GrowStats), MeshError> {
     let mut stats = GrowStats::default();
     let g = grow(lattice, seeds, occ, cfg, &mut stats)?;
+    let cfg = &GrowConfig { refine_iterations: if cfg.smooth_sigma_voxels > 0.0 { 0 } else { cfg.refine_iterations }, ..cfg.clone() };
     let mesh = extract(&g, occ, cfg, &mut stats)?;
     Ok((mesh, stats))
 }

@@ -10,6 +10,7 @@ pub mod distance;
 pub mod grid;
 pub mod grow;
 pub mod meshio;
+pub mod smooth;
 pub mod tables;
 pub mod validate;
 

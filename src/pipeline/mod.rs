@@ -527,6 +527,8 @@ fn grow_config(cfg: &Config) -> GrowConfig {
         batch_queries: cfg.mesh.batch_queries as usize,
         max_evaluations: cfg.pipeline.max_tile_evaluations,
         domain: None,
+        // The low-pass is `recon`'s only: a tile's values would need its neighbours' raw field.
+        smooth_sigma_voxels: 0.0,
     }
 }
 
