@@ -96,7 +96,11 @@ pub struct MeshConfig {
     /// step is 1 / resolution); 0 = the raw field. It removes the bubbles and small handles
     /// that the learned field's roughness at the point-spacing scale leaves; in this frame,
     /// not in lattice steps, because that roughness has a size in the object, whatever the
-    /// lattice (BENCHMARKS.md, session 38).
+    /// lattice. The default, 2 / 256 (two lattice steps at the default resolution), took the
+    /// 20 test scans' means from 290.6 components / genus 164.6 to 2.2 / 2.1 and the normal
+    /// error from 0.564 to 0.316, Chamfer×100 0.767 → 0.672, at 1.8× the time
+    /// (BENCHMARKS.md, session 38). The stencil is 4σ wide, so its cost grows with the
+    /// resolution: the raw field is evaluated over the growth's band widened by 2σ each side.
     pub smooth_sigma: f64,
 }
 
@@ -108,7 +112,7 @@ impl Default for MeshConfig {
             min_component_faces: 7,
             allow_open: false,
             batch_queries: 16384,
-            smooth_sigma: 0.0,
+            smooth_sigma: 2.0 / 256.0,
         }
     }
 }
@@ -369,16 +373,6 @@ impl Config {
         }
         if !(self.mesh.smooth_sigma.is_finite() && (0.0..=0.05).contains(&self.mesh.smooth_sigma)) {
             return inv("mesh.smooth_sigma", self.mesh.smooth_sigma.to_string(), "must be in 0..=0.05 (of the object's size)");
-        }
-        if self.mesh.smooth_sigma * self.mesh.resolution as f64 > 8.0 {
-            return inv(
-                "mesh.smooth_sigma",
-                self.mesh.smooth_sigma.to_string(),
-                &format!(
-                    "is more than 8 lattice steps at mesh.resolution {} (its stencil would be over 33 steps wide)",
-                    self.mesh.resolution
-                ),
-            );
         }
         if self.mesh.batch_queries == 0 {
             return inv("mesh.batch_queries", "0".into(), "must be positive");

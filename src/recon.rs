@@ -1,6 +1,7 @@
 //! `recon`: one object, no tiling, normalised as the reference does (bounding-box centre,
-//! largest side × 1.05), region growing on a lattice of `resolution` cells per side, output in
-//! input coordinates. This is the path compared with the paper's tables.
+//! largest side × 1.05), region growing on a lattice of `resolution` cells per side over the
+//! field's Gaussian low-pass (`mesh.smooth_sigma`, [`crate::mesh::smooth`]), output in input
+//! coordinates. This is the path compared with the paper's tables.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
