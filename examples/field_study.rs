@@ -19,17 +19,7 @@ use ppsurf_stream::mesh::{Lattice, Occupancy};
 
 fn normalised(scan: &Path) -> (Vec<[f32; 3]>, [f64; 3], f64) {
     let (_, b, _) = read_all(scan, &ReadOptions::default()).expect("scan");
-    let mut lo = [f64::INFINITY; 3];
-    let mut hi = [f64::NEG_INFINITY; 3];
-    for p in &b.positions {
-        for a in 0..3 {
-            lo[a] = lo[a].min(p[a]);
-            hi[a] = hi[a].max(p[a]);
-        }
-    }
-    let centre = [0, 1, 2].map(|a| 0.5 * (lo[a] + hi[a]));
-    let scale = (0..3).map(|a| hi[a] - lo[a]).fold(0.0, f64::max).max(1e-12) * 1.05;
-    (b.positions.iter().map(|p| [0, 1, 2].map(|a| ((p[a] - centre[a]) / scale) as f32)).collect(), centre, scale)
+    ppsurf_stream::recon::normalise(&b.positions)
 }
 
 struct GridField {

@@ -49,6 +49,22 @@ impl Occupancy for EngineField<'_> {
     }
 }
 
+/// The reference's frame of one object: points relative to the bounding box's centre, divided
+/// by its largest side × 1.05. Returns the points in that frame, the centre and the scale.
+pub fn normalise(points: &[[f64; 3]]) -> (Vec<[f32; 3]>, [f64; 3], f64) {
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for p in points {
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    let centre = [0, 1, 2].map(|a| 0.5 * (lo[a] + hi[a]));
+    let scale = (0..3).map(|a| hi[a] - lo[a]).fold(0.0, f64::max).max(1e-12) * 1.05;
+    (points.iter().map(|p| [0, 1, 2].map(|a| ((p[a] - centre[a]) / scale) as f32)).collect(), centre, scale)
+}
+
 /// Runs `recon`.
 pub fn run(input: &Path, output: &Path, cfg: &Config) -> Result<ExitCode> {
     let t0 = Instant::now();
@@ -66,17 +82,7 @@ pub fn run(input: &Path, output: &Path, cfg: &Config) -> Result<ExitCode> {
             })
         }));
     }
-    let mut lo = [f64::INFINITY; 3];
-    let mut hi = [f64::NEG_INFINITY; 3];
-    for p in &batch.positions {
-        for a in 0..3 {
-            lo[a] = lo[a].min(p[a]);
-            hi[a] = hi[a].max(p[a]);
-        }
-    }
-    let centre = [0, 1, 2].map(|a| 0.5 * (lo[a] + hi[a]));
-    let scale = (0..3).map(|a| hi[a] - lo[a]).fold(0.0, f64::max).max(1e-12) * 1.05;
-    let model_pts: Vec<[f32; 3]> = batch.positions.iter().map(|p| [0, 1, 2].map(|a| ((p[a] - centre[a]) / scale) as f32)).collect();
+    let (model_pts, centre, scale) = normalise(&batch.positions);
     let wpath = weights_path(cfg)?;
     let (model, header) = weights::load(&wpath, None, &burn::tensor::Device::flex())?;
     tracing::info!(points = model_pts.len(), dropped = stats.dropped_class + stats.dropped_withheld + stats.dropped_nonfinite, weights = %wpath.display(), profile = %header.profile, "encoding");

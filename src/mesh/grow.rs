@@ -86,7 +86,12 @@ pub(crate) fn add(a: [i64; 3], b: [i64; 3]) -> [i64; 3] {
 }
 
 /// Evaluates lattice points in sorted batches through `occ` and stores them.
-fn evaluate_with(points: &mut Vec<[i64; 3]>, eval: &mut LatticeEval<'_>, field: &mut SparseField, batch: usize) -> Result<u64, MeshError> {
+pub(crate) fn evaluate_with(
+    points: &mut Vec<[i64; 3]>,
+    eval: &mut LatticeEval<'_>,
+    field: &mut SparseField,
+    batch: usize,
+) -> Result<u64, MeshError> {
     points.sort_unstable();
     points.dedup();
     let mut vals = Vec::new();

@@ -11,7 +11,7 @@
 //! proportional to the area: the band the growth visits, widened by r on each side.
 
 use super::grid::{CellSet, SparseField};
-use super::grow::{LatticeEval, OUTSIDE};
+use super::grow::{LatticeEval, OUTSIDE, evaluate_with};
 use crate::error::MeshError;
 
 /// Smoothed lattice values over a cache of raw ones.
@@ -90,18 +90,8 @@ impl LatticeSmoothing {
         let s1 = self.dilate(&s0, 2);
         let s2 = self.dilate(&s1, 1);
         let s3 = self.dilate(&s2, 0);
-        let pending: Vec<[i64; 3]> = s3.into_iter().filter(|&p| self.in_domain(p) && self.raw.get(p).is_none()).collect();
-        let mut vals = Vec::new();
-        for chunk in pending.chunks(batch.max(1)) {
-            raw_eval(chunk, &mut vals)?;
-            if vals.len() != chunk.len() {
-                return Err(MeshError::Occupancy(format!("returned {} values for {} points", vals.len(), chunk.len())));
-            }
-            for (p, v) in chunk.iter().zip(&vals) {
-                self.raw.set(*p, *v);
-            }
-        }
-        self.raw_evaluations += pending.len() as u64;
+        let mut pending: Vec<[i64; 3]> = s3.into_iter().filter(|&p| self.in_domain(p) && self.raw.get(p).is_none()).collect();
+        self.raw_evaluations += evaluate_with(&mut pending, raw_eval, &mut self.raw, batch)?;
         let raw = |p: [i64; 3]| if self.in_domain(p) { self.raw.get(p).map_or(OUTSIDE as f64, f64::from) } else { OUTSIDE as f64 };
         let t1 = self.pass(&s2, 0, raw);
         let t2 = self.pass(&s1, 1, |p| t1.get(p).map_or(OUTSIDE as f64, f64::from));
