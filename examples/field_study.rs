@@ -34,7 +34,6 @@ impl Occupancy for GridField {
         for p in points {
             let i = [0, 1, 2].map(|a| ((p[a] - self.lattice.origin[a]) / self.lattice.h).round() as i64);
             let inside = i.iter().all(|&c| c >= 0 && (c as usize) < self.n);
-            // Off-lattice queries (refinement) are not expected: refine_iterations = 0.
             out.push(if inside { self.vals[(i[2] as usize * self.n + i[1] as usize) * self.n + i[0] as usize] } else { 1.0 });
         }
         Ok(())
@@ -81,14 +80,9 @@ fn main() {
             let vals: Vec<f32> = b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
             assert_eq!(vals.len(), n * n * n, "grid size");
             let mut f = GridField { vals, n, lattice };
-            let gcfg = GrowConfig {
-                refine_iterations: 0,
-                min_component_faces: 7,
-                batch_queries: 65536,
-                max_evaluations: 500_000_000,
-                domain: Some(([0; 3], [res as i64; 3])),
-                smooth_sigma_voxels: 0.0,
-            };
+            // Off-lattice queries (refinement) would find no value: none.
+            let gcfg =
+                GrowConfig { refine_iterations: 0, batch_queries: 65536, domain: Some(([0; 3], [res as i64; 3])), ..Default::default() };
             let seeds: Vec<[f64; 3]> = pts.iter().map(|p| p.map(f64::from)).collect();
             let (mesh, gs) = reconstruct(lattice, &seeds, &mut f, &gcfg).expect("mesh");
             let r = validate(&mesh);

@@ -237,7 +237,7 @@ pub fn grow(
             let batch = cfg.batch_queries;
             let mut smoothed = |pts: &[[i64; 3]], out: &mut Vec<f32>| s.eval(pts, &mut eval, batch, out);
             grow_core(&mut g, wave, &mut smoothed, &rules, cfg, stats)?;
-            stats.smoothing_evaluations = s.raw_evaluations;
+            stats.smoothing_evaluations = s.raw_evaluations();
         }
     }
     Ok(g)
@@ -582,6 +582,9 @@ pub fn polygonise(g: &GrownField, with_cells: bool) -> Result<Polygons, MeshErro
 
 /// Marching cubes over the grown cells, refinement, and removal of small components.
 pub fn extract(g: &GrownField, occ: &mut dyn Occupancy, cfg: &GrowConfig, stats: &mut GrowStats) -> Result<TriMesh, MeshError> {
+    // A low-pass's values exist on the lattice only: refining edge vertices and loop centres
+    // would need its whole stencil at every off-lattice point, so both are skipped with one.
+    let cfg = &GrowConfig { refine_iterations: if cfg.smooth_sigma_voxels > 0.0 { 0 } else { cfg.refine_iterations }, ..cfg.clone() };
     let p = polygonise(g, true)?;
     let ts = refine(&p.vertices(g), cfg.refine_iterations, occ, cfg.batch_queries, stats)?;
     assemble(g, p, &ts, Some(occ), cfg, stats)
@@ -739,7 +742,6 @@ pub fn reconstruct(
 ) -> Result<(TriMesh, GrowStats), MeshError> {
     let mut stats = GrowStats::default();
     let g = grow(lattice, seeds, occ, cfg, &mut stats)?;
-    let cfg = &GrowConfig { refine_iterations: if cfg.smooth_sigma_voxels > 0.0 { 0 } else { cfg.refine_iterations }, ..cfg.clone() };
     let mesh = extract(&g, occ, cfg, &mut stats)?;
     Ok((mesh, stats))
 }

@@ -1,12 +1,12 @@
-//! A Gaussian low-pass of the field over the lattice (`mesh.smooth_sigma_spacing`, `recon`): each
+//! A Gaussian low-pass of the field over the lattice (`mesh.smooth_sigma`, `recon`): each
 //! lattice value becomes the weighted mean of the raw field over the (2r + 1)³ lattice points
 //! around it.
 //!
 //! Why: the learned field is rough at the scale of the input's point spacing (its decoder and
 //! patch neighbour sets switch as a query moves), and near the surface those wiggles cross zero:
 //! bubbles of a few lattice points and small handles (BENCHMARKS.md, Meshing, session 38). A
-//! low-pass over a point spacing or so removes them and leaves the surface where it was to
-//! well under a voxel. The raw field is evaluated once per lattice point (a cache), the
+//! low-pass over a point spacing or so removes them and moves the surface little (on the salted
+//! sphere of `tests/mesh.rs`, 0.2 voxel at most). The raw field is evaluated once per lattice point (a cache), the
 //! smoothed value of a point only when region growing asks for it, so the cost stays
 //! proportional to the area: the band the growth visits, widened by r on each side.
 
@@ -18,10 +18,9 @@ use crate::error::MeshError;
 pub struct LatticeSmoothing {
     /// Normalised weights of the offsets `-r ..= r` (the same along each axis).
     weights: Vec<f64>,
+    /// The raw field's values, each lattice point evaluated once.
     raw: SparseField,
     domain: Option<([i64; 3], [i64; 3])>,
-    /// Raw field evaluations made so far (each lattice point at most once).
-    pub raw_evaluations: u64,
 }
 
 impl LatticeSmoothing {
@@ -35,7 +34,12 @@ impl LatticeSmoothing {
         let r = (2.0 * sigma_voxels).ceil().max(1.0) as i64;
         let w: Vec<f64> = (-r..=r).map(|o| (-((o * o) as f64) / (2.0 * sigma_voxels * sigma_voxels)).exp()).collect();
         let sum: f64 = w.iter().sum();
-        Some(LatticeSmoothing { weights: w.iter().map(|v| v / sum).collect(), raw: SparseField::default(), domain, raw_evaluations: 0 })
+        Some(LatticeSmoothing { weights: w.iter().map(|v| v / sum).collect(), raw: SparseField::default(), domain })
+    }
+
+    /// Raw field evaluations made so far (each lattice point at most once).
+    pub fn raw_evaluations(&self) -> u64 {
+        self.raw.len() as u64
     }
 
     /// The stencil's half-width r in lattice steps.
@@ -62,18 +66,23 @@ impl LatticeSmoothing {
         set.sorted()
     }
 
+    /// The weighted sum along `axis` around `p` of the values `get` gives.
+    fn sum_along(&self, p: [i64; 3], axis: usize, get: &impl Fn([i64; 3]) -> f64) -> f32 {
+        let r = self.radius();
+        let mut s = 0.0;
+        for (k, w) in self.weights.iter().enumerate() {
+            let mut q = p;
+            q[axis] += k as i64 - r;
+            s += w * get(q);
+        }
+        s as f32
+    }
+
     /// One pass along `axis`: the weighted sums at `at` of the values `get` gives.
     fn pass(&self, at: &[[i64; 3]], axis: usize, get: impl Fn([i64; 3]) -> f64) -> SparseField {
-        let r = self.radius();
         let mut out = SparseField::default();
         for &p in at {
-            let mut s = 0.0;
-            for (k, w) in self.weights.iter().enumerate() {
-                let mut q = p;
-                q[axis] += k as i64 - r;
-                s += w * get(q);
-            }
-            out.set(p, s as f32);
+            out.set(p, self.sum_along(p, axis, &get));
         }
         out
     }
@@ -83,20 +92,17 @@ impl LatticeSmoothing {
     /// Each value depends only on the raw field around its point, not on the batch.
     pub fn eval(&mut self, pts: &[[i64; 3]], raw_eval: &mut LatticeEval<'_>, batch: usize, out: &mut Vec<f32>) -> Result<(), MeshError> {
         out.clear();
-        let mut s0 = pts.to_vec();
-        s0.sort_unstable();
-        s0.dedup();
         // Passes run x, then y, then z; each needs the previous one's values on a wider set.
-        let s1 = self.dilate(&s0, 2);
+        let s1 = self.dilate(pts, 2);
         let s2 = self.dilate(&s1, 1);
         let s3 = self.dilate(&s2, 0);
         let mut pending: Vec<[i64; 3]> = s3.into_iter().filter(|&p| self.in_domain(p) && self.raw.get(p).is_none()).collect();
-        self.raw_evaluations += evaluate_with(&mut pending, raw_eval, &mut self.raw, batch)?;
+        evaluate_with(&mut pending, raw_eval, &mut self.raw, batch)?;
         let raw = |p: [i64; 3]| if self.in_domain(p) { self.raw.get(p).map_or(OUTSIDE as f64, f64::from) } else { OUTSIDE as f64 };
         let t1 = self.pass(&s2, 0, raw);
         let t2 = self.pass(&s1, 1, |p| t1.get(p).map_or(OUTSIDE as f64, f64::from));
-        let t3 = self.pass(&s0, 2, |p| t2.get(p).map_or(OUTSIDE as f64, f64::from));
-        out.extend(pts.iter().map(|&p| t3.get(p).unwrap_or(OUTSIDE)));
+        let t2 = |p| t2.get(p).map_or(OUTSIDE as f64, f64::from);
+        out.extend(pts.iter().map(|&p| self.sum_along(p, 2, &t2)));
         Ok(())
     }
 }
@@ -150,7 +156,7 @@ mod tests {
         s.eval(&a[..1], &mut raw_eval, 3, &mut again).unwrap();
         assert_eq!(again[0].to_bits(), va[0].to_bits());
         assert_eq!(twice, 0, "a raw point evaluated twice");
-        assert_eq!(s.raw_evaluations as usize, seen.len());
+        assert_eq!(s.raw_evaluations() as usize, seen.len());
     }
 
     #[test]
