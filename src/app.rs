@@ -74,7 +74,10 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
         }
         Some(Command::Eval(args)) => eval(args),
         Some(Command::Scan(args)) => scan(args),
-        Some(Command::Synth(args)) => synth(args),
+        Some(Command::Synth(args)) => {
+            cfg.validate()?;
+            synth(args, &cfg)
+        }
         Some(Command::Train(args)) => {
             if cli.global.dump_config {
                 return dump(&cfg);
@@ -369,13 +372,16 @@ fn scan(_args: &crate::cli::ScanArgs) -> Result<ExitCode> {
 }
 
 #[cfg(feature = "model")]
-fn synth(args: &crate::cli::SynthArgs) -> Result<ExitCode> {
+fn synth(args: &crate::cli::SynthArgs, cfg: &Config) -> Result<ExitCode> {
     use crate::io::ply_writer::{PlyMeshWriter, PlyWriteOptions};
     let mk = |e: std::io::Error| Error::Write(crate::error::WriteError::Create { path: args.output.clone(), source: e });
     std::fs::create_dir_all(&args.output).map_err(mk)?;
-    let scan = crate::synth::scanner::ScanConfig::default();
+    // The training run's data: its scan count and variation (`[train]` of the config).
+    let t = &cfg.train;
+    let scan = crate::synth::scanner::ScanConfig { scans: (5, t.scans_max.max(5)), ..Default::default() };
+    let variation = crate::synth::Variation { crop_fraction: t.crop_fraction, thin_fraction: t.thin_fraction };
     for i in args.start..args.start + args.count {
-        let g = crate::synth::generate(args.seed, i, &scan, args.queries);
+        let g = crate::synth::generate_with(args.seed, i, &scan, args.queries, variation);
         let pts = args.output.join(format!("sample_{i:06}.ply"));
         let mut w = PlyMeshWriter::create(&pts, PlyWriteOptions { double_coordinates: false, ..Default::default() })?;
         for p in &g.sample.points {
@@ -393,6 +399,6 @@ fn synth(args: &crate::cli::SynthArgs) -> Result<ExitCode> {
 }
 
 #[cfg(not(feature = "model"))]
-fn synth(_args: &crate::cli::SynthArgs) -> Result<ExitCode> {
+fn synth(_args: &crate::cli::SynthArgs, _cfg: &Config) -> Result<ExitCode> {
     Err(Error::Config(ConfigError::Unsupported("this build has no model (feature `model` off)".into())))
 }

@@ -289,6 +289,9 @@ pub struct TrainConfig {
     pub scans_max: usize,
     /// Fraction of the generated samples that are tile crops (`synth::generate_with`).
     pub crop_fraction: f64,
+    /// Fraction of the generated solids that are thin shapes (tubes close to each other, open
+    /// thin shells: `synth::shapes::thin_shape`).
+    pub thin_fraction: f64,
     /// Weights to start from when the checkpoint directory is empty ("" = random init): a
     /// fine-tuning run.
     pub init_from: String,
@@ -310,6 +313,7 @@ impl Default for TrainConfig {
             output: "models/default.ppsw".into(),
             scans_max: 30,
             crop_fraction: 0.0,
+            thin_fraction: 0.0,
             init_from: String::new(),
         }
     }
@@ -403,6 +407,11 @@ impl Config {
         }
         if !["", "balls"].contains(&self.model.stand_in.as_str()) {
             return inv("model.stand_in", self.model.stand_in.clone(), "must be \"\" (the network) or \"balls\"");
+        }
+        for (key, v) in [("train.crop_fraction", self.train.crop_fraction), ("train.thin_fraction", self.train.thin_fraction)] {
+            if !(0.0..=1.0).contains(&v) {
+                return inv(key, v.to_string(), "must be a fraction in 0..=1");
+            }
         }
         if self.pipeline.max_tile_evaluations == 0 {
             return inv("pipeline.max_tile_evaluations", "0".into(), "must be positive");

@@ -2,7 +2,7 @@
 //! with the solid, queries half uniform and half near the surface.
 
 use ppsurf_stream::synth::scanner::ScanConfig;
-use ppsurf_stream::synth::{NEAR_BAND, generate, generate_with};
+use ppsurf_stream::synth::{NEAR_BAND, Variation, generate, generate_with};
 
 /// Near-surface queries lie within the band of the surface: their labels flip under a small
 /// move along some axis far more often than uniform ones.
@@ -56,8 +56,8 @@ fn crops_cut_the_cloud_and_keep_queries_in_the_box() {
     let mut cropped = 0;
     for index in 0..8u64 {
         let whole = generate(7, index, &cfg, 400);
-        assert_eq!(generate_with(7, index, &cfg, 400, 0.0).sample.points, whole.sample.points, "index {index}");
-        let c = generate_with(7, index, &cfg, 400, 1.0);
+        assert_eq!(generate_with(7, index, &cfg, 400, Variation::default()).sample.points, whole.sample.points, "index {index}");
+        let c = generate_with(7, index, &cfg, 400, Variation { crop_fraction: 1.0, ..Variation::default() });
         assert_eq!(c.sample.queries.len(), 400);
         if c.sample.points.len() == whole.sample.points.len() {
             continue; // the crop missed the surface: the whole object was kept
@@ -78,4 +78,43 @@ fn crops_cut_the_cloud_and_keep_queries_in_the_box() {
         assert!(pmax <= 0.5 * 3f32.sqrt() + 0.1, "index {index}: point radius {pmax}");
     }
     assert!(cropped >= 4, "only {cropped} of 8 samples were cropped");
+}
+
+/// Thin shapes: a fraction of 0 leaves the stream untouched, a fraction of 1 replaces every
+/// solid, and the thin families are thin (no point deeper inside than a tube's radius or a
+/// hub's; the default families have thick parts).
+#[test]
+fn thin_shapes_are_thin_and_leave_the_default_stream_alone() {
+    use ppsurf_stream::model::knn::Rng;
+    use ppsurf_stream::synth::shapes::{Solid, random_shape, thin_shape};
+    let cfg = ScanConfig { scans: (3, 5), ..ScanConfig::default() };
+    for index in 0..4u64 {
+        let whole = generate(7, index, &cfg, 300);
+        let none = generate_with(7, index, &cfg, 300, Variation { thin_fraction: 0.0, ..Variation::default() });
+        assert_eq!(none.sample.points, whole.sample.points, "index {index}");
+        let thin = generate_with(7, index, &cfg, 300, Variation { thin_fraction: 1.0, ..Variation::default() });
+        assert_ne!(thin.sample.points, whole.sample.points, "index {index}");
+        let inside = thin.sample.labels.iter().filter(|&&l| l == 1).count();
+        assert!(inside > 5 && inside < 295, "index {index}: {inside} inside");
+    }
+    // The deepest inside point of a solid, over a 48³ grid of [-0.6, 0.6]³.
+    let depth = |s: &Solid| {
+        let mut d = 0f64;
+        for i in 0..48 {
+            for j in 0..48 {
+                for k in 0..48 {
+                    let p = [i, j, k].map(|c| -0.6 + 1.2 * (c as f64 + 0.5) / 48.0);
+                    d = d.max(-s.sdf(p));
+                }
+            }
+        }
+        d
+    };
+    let (mut thin_max, mut default_max) = (0f64, 0f64);
+    for seed in 0..12u64 {
+        thin_max = thin_max.max(depth(&thin_shape(&mut Rng(seed))));
+        default_max = default_max.max(depth(&random_shape(&mut Rng(seed))));
+    }
+    assert!(thin_max > 0.005 && thin_max <= 0.1, "thin shapes reach {thin_max} deep");
+    assert!(default_max > 0.15, "the default families reach only {default_max}");
 }

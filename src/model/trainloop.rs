@@ -16,7 +16,7 @@ use super::train::Trainer;
 use super::weights::{self, WeightsHeader};
 use crate::config::TrainConfig;
 use crate::error::{ConfigError, Error, ModelError};
-use crate::synth::{generate_with, scanner::ScanConfig};
+use crate::synth::{Variation, generate_with, scanner::ScanConfig};
 
 /// Progress stored with each checkpoint.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -189,6 +189,7 @@ pub fn run(cfg: &TrainConfig, max_steps_this_run: Option<u64>) -> Result<Option<
     let validation =
         if cfg.validate_every_steps > 0 && val_dir.join("trainset.txt").exists() { load_validation(&val_dir)? } else { Vec::new() };
     let scan = ScanConfig { scans: (5, cfg.scans_max.max(5)), ..ScanConfig::default() };
+    let variation = Variation { crop_fraction: cfg.crop_fraction, thin_fraction: cfg.thin_fraction };
     let t0 = Instant::now();
     let mut last_ckpt = Instant::now();
     let mut last = None;
@@ -197,7 +198,7 @@ pub fn run(cfg: &TrainConfig, max_steps_this_run: Option<u64>) -> Result<Option<
     for step in start..end {
         let ids: Vec<u64> = (0..cfg.batch_shapes as u64).map(|i| step * cfg.batch_shapes as u64 + i).collect();
         let samples: Vec<Sample> =
-            ids.par_iter().map(|&i| generate_with(cfg.seed, i, &scan, cfg.queries_per_shape, cfg.crop_fraction).sample).collect();
+            ids.par_iter().map(|&i| generate_with(cfg.seed, i, &scan, cfg.queries_per_shape, variation).sample).collect();
         let seeds: Vec<u64> = ids.iter().map(|&i| mix_seed(cfg.seed ^ 0x5eed, i)).collect();
         // Dropout draws from burn's generator: reseed per step so a resumed run repeats it.
         trainer.device.seed(mix_seed(cfg.seed, step));

@@ -36,21 +36,43 @@ impl Normalised<'_> {
 
 /// The sample for `index` of a run with `seed` (depends on nothing else).
 pub fn generate(seed: u64, index: u64, scan_cfg: &ScanConfig, num_queries: usize) -> Generated {
-    generate_with(seed, index, scan_cfg, num_queries, 0.0)
+    generate_with(seed, index, scan_cfg, num_queries, Variation::default())
 }
+
+/// What [`generate_with`] mixes into the whole-object stream; all zero: [`generate`]'s stream.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Variation {
+    /// Probability that a sample is a tile crop.
+    pub crop_fraction: f64,
+    /// Probability that the solid is a thin shape ([`shapes::thin_shape`]: tubes close to each
+    /// other, thin open shells) instead of one of the default families.
+    pub thin_fraction: f64,
+}
+
+/// Salt of the thin-shape draw: a stream of its own, so that the default families' draws
+/// (and with them every sample that stays a default shape) are unchanged by it.
+const THIN_SALT: u64 = 0x7417_5ba9_e11f_0d21;
 
 /// Tile crops (what a tile of the pipeline sees): the query box's half-size range, and the
 /// halo of points kept around it — all in the normalised frame (object = unit cube).
 const CROP_HALF: (f64, f64) = (0.15, 0.4);
 const CROP_HALO: f64 = 0.1;
 
-/// Like [`generate`], but with probability `crop_fraction` the sample is a tile crop: the cloud
-/// is cut to a random axis-aligned box plus a halo and the queries lie inside the box, in the
-/// same frame and scale (the pipeline keeps one scale and only recentres; the network is
-/// translation-invariant). The whole-object stream is unchanged when `crop_fraction` is 0.
-pub fn generate_with(seed: u64, index: u64, scan_cfg: &ScanConfig, num_queries: usize, crop_fraction: f64) -> Generated {
+/// Like [`generate`], but with probability `thin_fraction` the solid is a thin shape, and with
+/// probability `crop_fraction` the sample is a tile crop: the cloud is cut to a random
+/// axis-aligned box plus a halo and the queries lie inside the box, in the same frame and scale
+/// (the pipeline keeps one scale and only recentres; the network is translation-invariant).
+/// With both fractions 0 this is [`generate`]'s stream, sample for sample.
+pub fn generate_with(seed: u64, index: u64, scan_cfg: &ScanConfig, num_queries: usize, variation: Variation) -> Generated {
+    let crop_fraction = variation.crop_fraction;
     let mut rng = Rng(mix_seed(seed, index));
     let mut solid = random_shape(&mut rng);
+    if variation.thin_fraction > 0.0 {
+        let mut thin = Rng(mix_seed(seed ^ THIN_SALT, index));
+        if thin.f64() < variation.thin_fraction {
+            solid = shapes::thin_shape(&mut thin);
+        }
+    }
     let (mut noisy, mut clean) = scan(&solid, 0.9, scan_cfg, &mut rng);
     if clean.len() < 200 {
         // A shape that the scans barely saw (tiny or thin): use a sphere instead.

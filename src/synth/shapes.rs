@@ -320,6 +320,70 @@ pub fn organic(rng: &mut Rng) -> Solid {
     Solid::Xf { rot: random_rotation(rng), t: [0.0; 3], inner: Box::new(Solid::Smooth(blobs, u(rng, 0.02, 0.08))) }
 }
 
+/// Tubes passing close to each other (knots, chains, wire frames): unions of thin tori and
+/// bars placed within about one tube diameter of each other, so that the free space between
+/// two tubes is as narrow as the tubes.
+pub fn tubes(rng: &mut Rng) -> Solid {
+    let n = 2 + rng.below(5);
+    let minor = u(rng, 0.02, 0.06);
+    let parts: Vec<Solid> = (0..n)
+        .map(|_| {
+            let m = minor * u(rng, 0.7, 1.3);
+            let s = if rng.f64() < 0.75 {
+                Solid::Torus { major: u(rng, 0.12, 0.3), minor: m }
+            } else {
+                Solid::Cylinder { r: m, h: u(rng, 0.15, 0.4) }
+            };
+            place(rng, s, 0.12)
+        })
+        .collect();
+    Solid::Union(parts)
+}
+
+/// Thin-walled solids whose inside is open to the scanner (pipes, cups, bowls, a rim on
+/// spokes, as rotors and housings): walls 0.015–0.06 of the object thick.
+pub fn shells(rng: &mut Rng) -> Solid {
+    let t = u(rng, 0.015, 0.06);
+    let r = u(rng, 0.15, 0.4);
+    let h = u(rng, 0.05, 0.3);
+    let shifted = |s: Solid, z: f64| Solid::Xf { rot: ident(), t: [0.0, 0.0, z], inner: Box::new(s) };
+    let body = match rng.below(4) {
+        // Pipe, open at both ends.
+        0 => Solid::Diff(Box::new(Solid::Cylinder { r, h }), vec![Solid::Cylinder { r: r - t, h: h + 1.0 }]),
+        // Cup: the bore stops a wall above the bottom.
+        1 => Solid::Diff(Box::new(Solid::Cylinder { r, h }), vec![shifted(Solid::Cylinder { r: r - t, h }, t)]),
+        // Bowl: a hollow sphere's lower part.
+        2 => Solid::Inter(vec![
+            Solid::Diff(Box::new(Solid::Sphere { r }), vec![Solid::Sphere { r: r - t }]),
+            Solid::HalfSpace { n: [0.0, 0.0, 1.0], d: u(rng, -0.5, 0.5) * r },
+        ]),
+        // Rim on spokes around a hub.
+        _ => {
+            let rim = Solid::Diff(Box::new(Solid::Cylinder { r, h }), vec![Solid::Cylinder { r: r - t, h: h + 1.0 }]);
+            let hub_r = u(rng, 0.03, 0.1);
+            let mut parts = vec![rim, Solid::Cylinder { r: hub_r, h: h * u(rng, 0.8, 1.5) }];
+            let spokes = 3 + rng.below(4);
+            let a0 = u(rng, 0.0, std::f64::consts::TAU);
+            for k in 0..spokes {
+                let a = a0 + std::f64::consts::TAU * k as f64 / spokes as f64;
+                let (c, sn) = (a.cos(), a.sin());
+                let rot = [[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]];
+                let half = [0.5 * (r - 0.5 * t), u(rng, 0.5, 1.5) * t, h * u(rng, 0.3, 1.0)];
+                let bar = Solid::Box { half, round: 0.0 };
+                parts.push(Solid::Xf { rot, t: [0.5 * (r - 0.5 * t) * c, 0.5 * (r - 0.5 * t) * sn, 0.0], inner: Box::new(bar) });
+            }
+            Solid::Union(parts)
+        }
+    };
+    Solid::Xf { rot: random_rotation(rng), t: [0.0; 3], inner: Box::new(body) }
+}
+
+/// A thin shape (tubes or shells, half each): the families the variation
+/// [`crate::synth::Variation::thin_fraction`] mixes in.
+pub fn thin_shape(rng: &mut Rng) -> Solid {
+    if rng.f64() < 0.5 { tubes(rng) } else { shells(rng) }
+}
+
 fn ident() -> Mat3 {
     [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
 }
