@@ -379,7 +379,7 @@ fn synth(args: &crate::cli::SynthArgs, cfg: &Config) -> Result<ExitCode> {
     // The training run's data: its scan count and variation (`[train]` of the config).
     let t = &cfg.train;
     let scan = crate::synth::scanner::ScanConfig { scans: (5, t.scans_max.max(5)), ..Default::default() };
-    let variation = crate::synth::Variation { crop_fraction: t.crop_fraction, thin_fraction: t.thin_fraction };
+    let variation = crate::synth::Variation::of_run(t);
     for i in args.start..args.start + args.count {
         let g = crate::synth::generate_with(args.seed, i, &scan, args.queries, variation);
         let pts = args.output.join(format!("sample_{i:06}.ply"));

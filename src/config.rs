@@ -292,6 +292,8 @@ pub struct TrainConfig {
     /// Fraction of the generated solids that are thin shapes (tubes close to each other, open
     /// thin shells: `synth::shapes::thin_shape`).
     pub thin_fraction: f64,
+    /// Share of the thin shapes that are open shells (the rest are tubes).
+    pub thin_shell_share: f64,
     /// Weights to start from when the checkpoint directory is empty ("" = random init): a
     /// fine-tuning run.
     pub init_from: String,
@@ -314,6 +316,7 @@ impl Default for TrainConfig {
             scans_max: 30,
             crop_fraction: 0.0,
             thin_fraction: 0.0,
+            thin_shell_share: 0.5,
             init_from: String::new(),
         }
     }
@@ -408,7 +411,11 @@ impl Config {
         if !["", "balls"].contains(&self.model.stand_in.as_str()) {
             return inv("model.stand_in", self.model.stand_in.clone(), "must be \"\" (the network) or \"balls\"");
         }
-        for (key, v) in [("train.crop_fraction", self.train.crop_fraction), ("train.thin_fraction", self.train.thin_fraction)] {
+        for (key, v) in [
+            ("train.crop_fraction", self.train.crop_fraction),
+            ("train.thin_fraction", self.train.thin_fraction),
+            ("train.thin_shell_share", self.train.thin_shell_share),
+        ] {
             if !(0.0..=1.0).contains(&v) {
                 return inv(key, v.to_string(), "must be a fraction in 0..=1");
             }

@@ -81,7 +81,7 @@ fn crops_cut_the_cloud_and_keep_queries_in_the_box() {
 }
 
 /// Thin shapes: a fraction of 0 leaves the stream untouched, a fraction of 1 replaces every
-/// solid, and the thin families are thin (no point deeper inside than a tube's radius or a
+/// solid, the shell share picks the family, and the thin families are thin (no point deeper inside than a tube's radius or a
 /// hub's; the default families have thick parts).
 #[test]
 fn thin_shapes_are_thin_and_leave_the_default_stream_alone() {
@@ -112,9 +112,14 @@ fn thin_shapes_are_thin_and_leave_the_default_stream_alone() {
     };
     let (mut thin_max, mut default_max) = (0f64, 0f64);
     for seed in 0..12u64 {
-        thin_max = thin_max.max(depth(&thin_shape(&mut Rng(seed))));
+        thin_max = thin_max.max(depth(&thin_shape(&mut Rng(seed), 0.5)));
         default_max = default_max.max(depth(&random_shape(&mut Rng(seed))));
     }
     assert!(thin_max > 0.005 && thin_max <= 0.1, "thin shapes reach {thin_max} deep");
+    // The shell share picks the family: tubes are a union of parts, shells one rotated body.
+    for seed in 0..8u64 {
+        assert!(matches!(thin_shape(&mut Rng(seed), 0.0), Solid::Union(_)), "seed {seed}: share 0 gave a shell");
+        assert!(matches!(thin_shape(&mut Rng(seed), 1.0), Solid::Xf { .. }), "seed {seed}: share 1 gave tubes");
+    }
     assert!(default_max > 0.15, "the default families reach only {default_max}");
 }

@@ -189,7 +189,7 @@ pub fn run(cfg: &TrainConfig, max_steps_this_run: Option<u64>) -> Result<Option<
     let validation =
         if cfg.validate_every_steps > 0 && val_dir.join("trainset.txt").exists() { load_validation(&val_dir)? } else { Vec::new() };
     let scan = ScanConfig { scans: (5, cfg.scans_max.max(5)), ..ScanConfig::default() };
-    let variation = Variation { crop_fraction: cfg.crop_fraction, thin_fraction: cfg.thin_fraction };
+    let variation = Variation::of_run(cfg);
     let t0 = Instant::now();
     let mut last_ckpt = Instant::now();
     let mut last = None;

@@ -40,13 +40,28 @@ pub fn generate(seed: u64, index: u64, scan_cfg: &ScanConfig, num_queries: usize
 }
 
 /// What [`generate_with`] mixes into the whole-object stream; all zero: [`generate`]'s stream.
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Variation {
     /// Probability that a sample is a tile crop.
     pub crop_fraction: f64,
     /// Probability that the solid is a thin shape ([`shapes::thin_shape`]: tubes close to each
     /// other, thin open shells) instead of one of the default families.
     pub thin_fraction: f64,
+    /// Share of the thin shapes that are shells (the rest are tubes).
+    pub thin_shell_share: f64,
+}
+
+impl Default for Variation {
+    fn default() -> Self {
+        Variation { crop_fraction: 0.0, thin_fraction: 0.0, thin_shell_share: 0.5 }
+    }
+}
+
+impl Variation {
+    /// The variation a training run's `[train]` settings ask for.
+    pub fn of_run(cfg: &crate::config::TrainConfig) -> Variation {
+        Variation { crop_fraction: cfg.crop_fraction, thin_fraction: cfg.thin_fraction, thin_shell_share: cfg.thin_shell_share }
+    }
 }
 
 /// Salt of the thin-shape draw: a stream of its own, so that the default families' draws
@@ -70,7 +85,7 @@ pub fn generate_with(seed: u64, index: u64, scan_cfg: &ScanConfig, num_queries: 
     if variation.thin_fraction > 0.0 {
         let mut thin = Rng(mix_seed(seed ^ THIN_SALT, index));
         if thin.f64() < variation.thin_fraction {
-            solid = shapes::thin_shape(&mut thin);
+            solid = shapes::thin_shape(&mut thin, variation.thin_shell_share);
         }
     }
     let (mut noisy, mut clean) = scan(&solid, 0.9, scan_cfg, &mut rng);

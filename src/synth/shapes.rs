@@ -378,10 +378,11 @@ pub fn shells(rng: &mut Rng) -> Solid {
     Solid::Xf { rot: random_rotation(rng), t: [0.0; 3], inner: Box::new(body) }
 }
 
-/// A thin shape (tubes or shells, half each): the families the variation
-/// [`crate::synth::Variation::thin_fraction`] mixes in.
-pub fn thin_shape(rng: &mut Rng) -> Solid {
-    if rng.f64() < 0.5 { tubes(rng) } else { shells(rng) }
+/// A thin shape: shells with probability `shell_share`, tubes otherwise (the families the
+/// variation [`crate::synth::Variation::thin_fraction`] mixes in).
+pub fn thin_shape(rng: &mut Rng, shell_share: f64) -> Solid {
+    // Tubes below the draw's threshold, as the first thin run (`tools/train_thin.toml`) drew them.
+    if rng.f64() < 1.0 - shell_share { tubes(rng) } else { shells(rng) }
 }
 
 fn ident() -> Mat3 {
