@@ -39,7 +39,8 @@ pub fn generate(seed: u64, index: u64, scan_cfg: &ScanConfig, num_queries: usize
     generate_with(seed, index, scan_cfg, num_queries, Variation::default())
 }
 
-/// What [`generate_with`] mixes into the whole-object stream; all zero: [`generate`]'s stream.
+/// What [`generate_with`] mixes into the whole-object stream; with both fractions 0 (the
+/// default) it is [`generate`]'s stream.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Variation {
     /// Probability that a sample is a tile crop.
