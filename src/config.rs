@@ -102,6 +102,13 @@ pub struct MeshConfig {
     /// (BENCHMARKS.md, session 38). The stencil is 4σ wide, so its cost grows with the
     /// resolution: the raw field is evaluated over the growth's band widened by 2σ each side.
     pub smooth_sigma: f64,
+    /// `recon`: a connected component whose median vertex distance to the nearest input point
+    /// exceeds this many median point spacings is removed, the largest always kept
+    /// ([`crate::mesh::support`]); 0 = keep all. Such a surface was seen by no scan: on the
+    /// learned field, voids deep inside solids (fandisk's: 11.6 spacings), while over 80
+    /// reconstructions of the 20 test scans no largest component exceeded 2.5 (BENCHMARKS.md,
+    /// session 40). Not applied by the tiled pipeline, whose components span tiles.
+    pub unsupported_spacings: f64,
 }
 
 impl Default for MeshConfig {
@@ -113,6 +120,7 @@ impl Default for MeshConfig {
             allow_open: false,
             batch_queries: 16384,
             smooth_sigma: 2.0 / 256.0,
+            unsupported_spacings: 4.0,
         }
     }
 }
@@ -378,6 +386,13 @@ impl Config {
         if self.mesh.refine_iterations > 50 {
             return inv("mesh.refine_iterations", self.mesh.refine_iterations.to_string(), "must be at most 50");
         }
+        if !(self.mesh.unsupported_spacings.is_finite() && self.mesh.unsupported_spacings >= 0.0) {
+            return inv(
+                "mesh.unsupported_spacings",
+                self.mesh.unsupported_spacings.to_string(),
+                "must be a finite number >= 0 (point spacings; 0 = keep all)",
+            );
+        }
         if !(self.mesh.smooth_sigma.is_finite() && (0.0..=0.05).contains(&self.mesh.smooth_sigma)) {
             return inv("mesh.smooth_sigma", self.mesh.smooth_sigma.to_string(), "must be in 0..=0.05 (of the object's size)");
         }
@@ -509,5 +524,20 @@ mod tests {
         c.pipeline.memory_budget_bytes = 3 << 30;
         c.fit_memory_to_cgroup(Some(1 << 30));
         assert_eq!(c.pipeline.memory_budget_bytes, 3 << 30, "explicit budgets are the user's");
+    }
+
+    #[test]
+    fn the_support_limit_must_be_a_finite_count_of_spacings() {
+        let mut c = Config::default();
+        assert!(c.validate().is_ok());
+        c.mesh.unsupported_spacings = 0.0;
+        assert!(c.validate().is_ok(), "0 turns the removal off");
+        for bad in [-1.0, f64::NAN, f64::INFINITY] {
+            c.mesh.unsupported_spacings = bad;
+            match c.validate() {
+                Err(ConfigError::Invalid { key, .. }) => assert_eq!(key, "mesh.unsupported_spacings"),
+                other => panic!("{bad}: {other:?}"),
+            }
+        }
     }
 }

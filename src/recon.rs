@@ -1,7 +1,8 @@
 //! `recon`: one object, no tiling, normalised as the reference does (bounding-box centre,
 //! largest side × 1.05), region growing on a lattice of `resolution` cells per side over the
 //! field's Gaussian low-pass (`mesh.smooth_sigma`, [`crate::mesh::smooth`]), output in input
-//! coordinates. This is the path compared with the paper's tables.
+//! coordinates, without the components no input point supports (`mesh.unsupported_spacings`,
+//! [`crate::mesh::support`]). This is the path compared with the paper's tables.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -10,6 +11,7 @@ use crate::config::Config;
 use crate::error::{Error, ExitCode, MeshError, ModelError, Result};
 use crate::io::{self, ReadOptions, ply_writer::PlyWriteOptions};
 use crate::mesh::grow::{GrowConfig, reconstruct};
+use crate::mesh::support::remove_unsupported;
 use crate::mesh::{Lattice, Occupancy, validate::validate};
 use crate::model::engine::Engine;
 use crate::model::weights;
@@ -101,7 +103,9 @@ pub fn run(input: &Path, output: &Path, cfg: &Config) -> Result<ExitCode> {
     };
     let seeds: Vec<[f64; 3]> = model_pts.iter().map(|p| p.map(f64::from)).collect();
     let mut field = EngineField { engine: &mut engine, batch: cfg.mesh.batch_queries as usize, buf: Vec::new() };
-    let (mut mesh, gs) = reconstruct(lattice, &seeds, &mut field, &gcfg)?;
+    let (mesh, gs) = reconstruct(lattice, &seeds, &mut field, &gcfg)?;
+    let spacing = crate::pipeline::plan::median_spacing(&seeds);
+    let (mut mesh, support) = remove_unsupported(mesh, &seeds, cfg.mesh.unsupported_spacings * spacing);
     for p in &mut mesh.positions {
         *p = [0, 1, 2].map(|a| p[a] * scale + centre[a]);
     }
@@ -111,6 +115,8 @@ pub fn run(input: &Path, output: &Path, cfg: &Config) -> Result<ExitCode> {
         refine_evaluations = gs.refine_evaluations,
         smoothing_evaluations = gs.smoothing_evaluations,
         faces = mesh.triangles.len(),
+        unsupported_components = support.removed_components,
+        unsupported_faces = support.removed_faces,
         encode_secs = t_enc,
         total_secs = t0.elapsed().as_secs_f64(),
         "meshed"

@@ -690,47 +690,14 @@ pub fn triangulate(poly: &[u32], centre: Option<u32>, out: &mut Vec<[u32; 3]>) {
 /// Removes components (by shared vertices) with fewer than `min_faces` faces; compacts vertices
 /// in first-use order (deterministic).
 pub fn remove_small_components(mesh: TriMesh, min_faces: usize, stats: &mut GrowStats) -> TriMesh {
-    let n = mesh.positions.len();
-    let mut parent: Vec<u32> = (0..n as u32).collect();
-    fn find(p: &mut [u32], mut x: u32) -> u32 {
-        while p[x as usize] != x {
-            p[x as usize] = p[p[x as usize] as usize];
-            x = p[x as usize];
-        }
-        x
+    let comps = mesh.triangle_components();
+    let mut count = vec![0usize; comps.iter().map(|&c| c as usize + 1).max().unwrap_or(0)];
+    for &c in &comps {
+        count[c as usize] += 1;
     }
-    for t in &mesh.triangles {
-        let a = find(&mut parent, t[0]);
-        for &v in &t[1..] {
-            let b = find(&mut parent, v);
-            if a != b {
-                parent[b as usize] = a;
-            }
-        }
-    }
-    let mut count: FxHashMap<u32, usize> = FxHashMap::default();
-    for t in &mesh.triangles {
-        *count.entry(find(&mut parent, t[0])).or_default() += 1;
-    }
-    let small: usize = count.values().filter(|&&c| c < min_faces).count();
-    stats.removed_components += small as u64;
-    let mut remap = vec![u32::MAX; n];
-    let mut out = TriMesh::default();
-    for t in &mesh.triangles {
-        if count[&find(&mut parent, t[0])] < min_faces {
-            stats.removed_faces += 1;
-            continue;
-        }
-        let nt = t.map(|v| {
-            if remap[v as usize] == u32::MAX {
-                remap[v as usize] = out.positions.len() as u32;
-                out.positions.push(mesh.positions[v as usize]);
-            }
-            remap[v as usize]
-        });
-        out.triangles.push(nt);
-    }
-    out
+    stats.removed_components += count.iter().filter(|&&c| c < min_faces).count() as u64;
+    stats.removed_faces += comps.iter().filter(|&&c| count[c as usize] < min_faces).count() as u64;
+    mesh.retain_triangles(|i| count[comps[i] as usize] >= min_faces)
 }
 
 /// Grow, extract and clean in one call.

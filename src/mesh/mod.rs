@@ -11,6 +11,7 @@ pub mod grid;
 pub mod grow;
 pub mod meshio;
 pub mod smooth;
+pub mod support;
 pub mod tables;
 pub mod validate;
 
@@ -86,6 +87,57 @@ impl TriMesh {
             w.push_face(*t)?;
         }
         w.finish()
+    }
+
+    /// Connected components by shared vertices: one id per triangle, dense from 0 in the order
+    /// of each component's first triangle (so the ids are deterministic).
+    pub fn triangle_components(&self) -> Vec<u32> {
+        let mut parent: Vec<u32> = (0..self.positions.len() as u32).collect();
+        fn find(p: &mut [u32], mut x: u32) -> u32 {
+            while p[x as usize] != x {
+                p[x as usize] = p[p[x as usize] as usize];
+                x = p[x as usize];
+            }
+            x
+        }
+        for t in &self.triangles {
+            for k in 1..3 {
+                let (a, b) = (find(&mut parent, t[0]), find(&mut parent, t[k]));
+                if a != b {
+                    parent[b as usize] = a;
+                }
+            }
+        }
+        let mut ids: rustc_hash::FxHashMap<u32, u32> = rustc_hash::FxHashMap::default();
+        self.triangles
+            .iter()
+            .map(|t| {
+                let root = find(&mut parent, t[0]);
+                let n = ids.len() as u32;
+                *ids.entry(root).or_insert(n)
+            })
+            .collect()
+    }
+
+    /// The triangles `keep` selects (by index), with the vertices they use renumbered in
+    /// first-use order (deterministic).
+    pub fn retain_triangles(self, keep: impl Fn(usize) -> bool) -> TriMesh {
+        let mut remap = vec![u32::MAX; self.positions.len()];
+        let mut out = TriMesh::default();
+        for (i, t) in self.triangles.iter().enumerate() {
+            if !keep(i) {
+                continue;
+            }
+            let nt = t.map(|v| {
+                if remap[v as usize] == u32::MAX {
+                    remap[v as usize] = out.positions.len() as u32;
+                    out.positions.push(self.positions[v as usize]);
+                }
+                remap[v as usize]
+            });
+            out.triangles.push(nt);
+        }
+        out
     }
 
     /// Signed volume (positive for an outward-oriented closed mesh).

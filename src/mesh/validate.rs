@@ -5,7 +5,6 @@
 use std::path::Path;
 
 use rayon::prelude::*;
-use rustc_hash::FxHashMap;
 use serde::Serialize;
 
 use super::TriMesh;
@@ -212,7 +211,7 @@ fn validate_impl(mesh: &TriMesh, core: Option<&[bool]>) -> Report {
         }
     }
     // Components by shared vertices (needed for the per-component Euler characteristic).
-    let comps = components(mesh);
+    let comps = mesh.triangle_components();
     r.components = comps.iter().copied().max().map_or(0, |m| m as usize + 1);
     let mut vcomp = vec![u32::MAX; nv];
     for (i, t) in mesh.triangles.iter().enumerate() {
@@ -384,35 +383,6 @@ fn validate_impl(mesh: &TriMesh, core: Option<&[bool]>) -> Report {
     }
     r.self_intersections = self_intersections(mesh, &is_core);
     r
-}
-
-fn components(mesh: &TriMesh) -> Vec<u32> {
-    let nv = mesh.positions.len();
-    let mut parent: Vec<u32> = (0..nv as u32).collect();
-    fn find(p: &mut [u32], mut x: u32) -> u32 {
-        while p[x as usize] != x {
-            p[x as usize] = p[p[x as usize] as usize];
-            x = p[x as usize];
-        }
-        x
-    }
-    for t in &mesh.triangles {
-        for k in 1..3 {
-            let (a, b) = (find(&mut parent, t[0]), find(&mut parent, t[k]));
-            if a != b {
-                parent[b as usize] = a;
-            }
-        }
-    }
-    let mut ids: FxHashMap<u32, u32> = FxHashMap::default();
-    mesh.triangles
-        .iter()
-        .map(|t| {
-            let root = find(&mut parent, t[0]);
-            let n = ids.len() as u32;
-            *ids.entry(root).or_insert(n)
-        })
-        .collect()
 }
 
 /// Ray-parity inside test of `p` against the faces of one component (x-directed ray, with a
