@@ -182,7 +182,7 @@ pub struct ReconArgs {
     /// Lattice cells along the largest side.
     #[arg(long, value_name = "N")]
     pub resolution: Option<u32>,
-    /// Weights file (default: the shipped model).
+    /// Weights file (default: the shipped single-object model, models/recon.ppsw).
     #[arg(long, value_name = "FILE")]
     pub weights: Option<PathBuf>,
     /// Write the mesh even if it fails validation (exit 0 with a warning).
@@ -260,7 +260,7 @@ pub struct RunArgs {
     /// Work directory (spill, tile files, summary; default OUTPUT.work).
     #[arg(long, value_name = "DIR")]
     pub work_dir: Option<PathBuf>,
-    /// Weights file (default: the shipped model).
+    /// Weights file (default: the shipped model of tiled runs, models/default.ppsw).
     #[arg(long, value_name = "FILE")]
     pub weights: Option<PathBuf>,
     /// Write the mesh even if it fails validation (exit 0 with a warning).

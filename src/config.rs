@@ -206,7 +206,8 @@ impl Default for OutputConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ModelConfig {
-    /// Weights file; empty = the shipped `models/default.ppsw`.
+    /// Weights file; empty = the shipped `models/default.ppsw` for tiled runs and
+    /// `models/recon.ppsw` for `recon` (a fine-tune for single objects; BENCHMARKS.md, session 40).
     pub weights: String,
     /// Test-time augmentation: every point is encoded in at least this many random subsamples;
     /// 0 (the default) = [`TTA_ROUNDS_RECON`] for `recon`, [`TTA_ROUNDS_TILED`] for tiled runs.

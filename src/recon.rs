@@ -16,22 +16,44 @@ use crate::mesh::{Lattice, Occupancy, validate::validate};
 use crate::model::engine::Engine;
 use crate::model::weights;
 
-/// The shipped model's path: `models/default.ppsw` next to the executable's crate, or beside
+/// A shipped weights file `name` (under `models/`): next to the executable's crate, or beside
 /// the executable.
-pub fn default_weights() -> Option<PathBuf> {
-    let mut c = vec![Path::new(env!("CARGO_MANIFEST_DIR")).join("models/default.ppsw")];
+fn shipped(name: &str) -> Option<PathBuf> {
+    let mut c = vec![Path::new(env!("CARGO_MANIFEST_DIR")).join("models").join(name)];
     if let Some(d) = std::env::current_exe().ok().as_deref().and_then(Path::parent) {
-        c.push(d.join("models/default.ppsw"));
+        c.push(d.join("models").join(name));
     }
     c.into_iter().find(|p| p.exists())
 }
 
-/// The weights a config selects.
+/// The shipped model of tiled runs: `models/default.ppsw`.
+pub fn default_weights() -> Option<PathBuf> {
+    shipped("default.ppsw")
+}
+
+/// The shipped model of `recon`: `models/recon.ppsw`, else the tiled runs' model. Two models
+/// because each path is best served by a different one (measured, BENCHMARKS.md session 40):
+/// the single-object fine-tune reproduces four of the five genus checks against the tiled
+/// model's two, but leaves 560 components / genus 2,118 on the 1M block against 146 / 626.
+pub fn default_recon_weights() -> Option<PathBuf> {
+    shipped("recon.ppsw").or_else(default_weights)
+}
+
+/// The weights a config selects for tiled runs.
 pub fn weights_path(cfg: &Config) -> Result<PathBuf> {
+    chosen(cfg, default_weights())
+}
+
+/// The weights a config selects for `recon`.
+pub fn recon_weights_path(cfg: &Config) -> Result<PathBuf> {
+    chosen(cfg, default_recon_weights())
+}
+
+fn chosen(cfg: &Config, shipped: Option<PathBuf>) -> Result<PathBuf> {
     if !cfg.model.weights.is_empty() {
         return Ok(PathBuf::from(&cfg.model.weights));
     }
-    default_weights().ok_or_else(|| {
+    shipped.ok_or_else(|| {
         Error::Model(ModelError::Other("no shipped model (models/default.ppsw) in this build yet; pass --weights FILE".into()))
     })
 }
@@ -85,7 +107,7 @@ pub fn run(input: &Path, output: &Path, cfg: &Config) -> Result<ExitCode> {
         }));
     }
     let (model_pts, centre, scale) = normalise(&batch.positions);
-    let wpath = weights_path(cfg)?;
+    let wpath = recon_weights_path(cfg)?;
     let (model, header) = weights::load(&wpath, None, &burn::tensor::Device::flex())?;
     tracing::info!(points = model_pts.len(), dropped = stats.dropped_class + stats.dropped_withheld + stats.dropped_nonfinite, weights = %wpath.display(), profile = %header.profile, "encoding");
     let mut engine = Engine::new(&model, &header.net, model_pts.clone(), cfg.model.tta_rounds_recon() as usize, cfg.model.seed);
@@ -134,4 +156,20 @@ pub fn run(input: &Path, output: &Path, cfg: &Config) -> Result<ExitCode> {
     };
     mesh.write_ply(output, opts)?;
     Ok(ExitCode::Ok)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn recon_and_tiled_runs_default_to_their_own_shipped_model_and_both_take_weights() {
+        let cfg = Config::default();
+        assert!(recon_weights_path(&cfg).unwrap().ends_with("models/recon.ppsw"));
+        assert!(weights_path(&cfg).unwrap().ends_with("models/default.ppsw"));
+        let mut cfg = Config::default();
+        cfg.model.weights = "w.ppsw".into();
+        assert_eq!(recon_weights_path(&cfg).unwrap(), PathBuf::from("w.ppsw"));
+        assert_eq!(weights_path(&cfg).unwrap(), PathBuf::from("w.ppsw"));
+    }
 }
