@@ -102,13 +102,15 @@ pub struct MeshConfig {
     /// (BENCHMARKS.md, session 38). The stencil is 4σ wide, so its cost grows with the
     /// resolution: the raw field is evaluated over the growth's band widened by 2σ each side.
     pub smooth_sigma: f64,
-    /// `recon`: a connected component whose median vertex distance to the nearest input point
-    /// exceeds this many median point spacings is removed, the largest always kept
+    /// `recon`: a connected component whose median vertex lies farther from the input than this
+    /// many local radii (a vertex's distance to its nearest point over that point's distance to
+    /// its 8th nearest, itself included) is removed, the largest always kept
     /// ([`crate::mesh::support`]); 0 = keep all. Such a surface was seen by no scan: on the
-    /// learned field, voids deep inside solids (fandisk's: 11.6 spacings), while over 80
-    /// reconstructions of the 20 test scans no largest component exceeded 2.5 (BENCHMARKS.md,
-    /// session 40). Not applied by the tiled pipeline, whose components span tiles.
-    pub unsupported_spacings: f64,
+    /// learned field, voids deep inside solids (fandisk's: 2.59–3.07, with noise 1.46–1.60),
+    /// while over 80 reconstructions of the 20 test scans no other component exceeded 0.93 and
+    /// no largest one 0.64 (BENCHMARKS.md, session 40). Not applied by the tiled pipeline, whose components span
+    /// tiles.
+    pub unsupported_radii: f64,
 }
 
 impl Default for MeshConfig {
@@ -120,7 +122,7 @@ impl Default for MeshConfig {
             allow_open: false,
             batch_queries: 16384,
             smooth_sigma: 2.0 / 256.0,
-            unsupported_spacings: 4.0,
+            unsupported_radii: 1.25,
         }
     }
 }
@@ -387,11 +389,11 @@ impl Config {
         if self.mesh.refine_iterations > 50 {
             return inv("mesh.refine_iterations", self.mesh.refine_iterations.to_string(), "must be at most 50");
         }
-        if !(self.mesh.unsupported_spacings.is_finite() && self.mesh.unsupported_spacings >= 0.0) {
+        if !(self.mesh.unsupported_radii.is_finite() && self.mesh.unsupported_radii >= 0.0) {
             return inv(
-                "mesh.unsupported_spacings",
-                self.mesh.unsupported_spacings.to_string(),
-                "must be a finite number >= 0 (point spacings; 0 = keep all)",
+                "mesh.unsupported_radii",
+                self.mesh.unsupported_radii.to_string(),
+                "must be a finite number >= 0 (local radii; 0 = keep all)",
             );
         }
         if !(self.mesh.smooth_sigma.is_finite() && (0.0..=0.05).contains(&self.mesh.smooth_sigma)) {
@@ -528,15 +530,15 @@ mod tests {
     }
 
     #[test]
-    fn the_support_limit_must_be_a_finite_count_of_spacings() {
+    fn the_support_limit_must_be_a_finite_count_of_radii() {
         let mut c = Config::default();
         assert!(c.validate().is_ok());
-        c.mesh.unsupported_spacings = 0.0;
+        c.mesh.unsupported_radii = 0.0;
         assert!(c.validate().is_ok(), "0 turns the removal off");
         for bad in [-1.0, f64::NAN, f64::INFINITY] {
-            c.mesh.unsupported_spacings = bad;
+            c.mesh.unsupported_radii = bad;
             match c.validate() {
-                Err(ConfigError::Invalid { key, .. }) => assert_eq!(key, "mesh.unsupported_spacings"),
+                Err(ConfigError::Invalid { key, .. }) => assert_eq!(key, "mesh.unsupported_radii"),
                 other => panic!("{bad}: {other:?}"),
             }
         }

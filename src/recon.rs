@@ -1,7 +1,7 @@
 //! `recon`: one object, no tiling, normalised as the reference does (bounding-box centre,
 //! largest side × 1.05), region growing on a lattice of `resolution` cells per side over the
 //! field's Gaussian low-pass (`mesh.smooth_sigma`, [`crate::mesh::smooth`]), output in input
-//! coordinates, without the components no input point supports (`mesh.unsupported_spacings`,
+//! coordinates, without the components no input point supports (`mesh.unsupported_radii`,
 //! [`crate::mesh::support`]). This is the path compared with the paper's tables.
 
 use std::path::{Path, PathBuf};
@@ -126,8 +126,7 @@ pub fn run(input: &Path, output: &Path, cfg: &Config) -> Result<ExitCode> {
     let seeds: Vec<[f64; 3]> = model_pts.iter().map(|p| p.map(f64::from)).collect();
     let mut field = EngineField { engine: &mut engine, batch: cfg.mesh.batch_queries as usize, buf: Vec::new() };
     let (mesh, gs) = reconstruct(lattice, &seeds, &mut field, &gcfg)?;
-    let spacing = crate::pipeline::plan::median_spacing(&seeds);
-    let (mut mesh, support) = remove_unsupported(mesh, &seeds, cfg.mesh.unsupported_spacings * spacing);
+    let (mut mesh, support) = remove_unsupported(mesh, &seeds, cfg.mesh.unsupported_radii);
     for p in &mut mesh.positions {
         *p = [0, 1, 2].map(|a| p[a] * scale + centre[a]);
     }
