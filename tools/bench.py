@@ -14,6 +14,7 @@ work directory, so an interrupted bench resumes; `--fresh` recomputes.
 """
 
 import argparse
+import hashlib
 import json
 import math
 import os
@@ -324,9 +325,13 @@ def main():
     args.work.mkdir(parents=True, exist_ok=True)
     cache_p = args.work / "results.json"
     cache = {} if args.fresh or not cache_p.exists() else json.loads(cache_p.read_text())
-    info = subprocess.run([BIN, "model", "info", "--json", "--weights", ROOT / "models" / "default.ppsw"], capture_output=True, text=True)
+    # `recon` without --weights uses models/recon.ppsw (session 40); the cache keys carry a hash
+    # of it, so that results of another model are not mixed in.
+    weights = ROOT / "models" / "recon.ppsw"
+    info = subprocess.run([BIN, "model", "info", "--json", "--weights", weights], capture_output=True, text=True)
     note = json.loads(info.stdout).get("note", "") if info.returncode == 0 else ""
-    args.weights_note = "models/default.ppsw" + (f" ({note})" if note else "")
+    args.weights_note = "models/recon.ppsw" + (f" ({note})" if note else "")
+    weights_tag = hashlib.sha256(weights.read_bytes()).hexdigest()[:12] if weights.exists() else "none"
     sets = args.sets.split(",")
     inputs = []
     if "abc" in sets:
@@ -340,7 +345,7 @@ def main():
     results, shadow = [], []
     for k, (s, shape, pts, gt) in enumerate(inputs):
         for meth, fn in METHODS.items():
-            key = f"{s}/{shape}/{meth}/{args.resolution}"
+            key = f"{s}/{shape}/{meth}/{args.resolution}" + (f"/{weights_tag}" if meth != "poisson" else "")
             if key not in cache and args.report_only:
                 continue
             if key not in cache:
