@@ -53,8 +53,9 @@ pub struct Variation {
 }
 
 impl Default for Variation {
+    /// A default training run's variation (one source for the defaults: `[train]`'s).
     fn default() -> Self {
-        Variation { crop_fraction: 0.0, thin_fraction: 0.0, thin_shell_share: 0.5 }
+        Variation::of_run(&crate::config::TrainConfig::default())
     }
 }
 
