@@ -76,14 +76,7 @@ impl Occupancy for EngineField<'_> {
 /// The reference's frame of one object: points relative to the bounding box's centre, divided
 /// by its largest side × 1.05. Returns the points in that frame, the centre and the scale.
 pub fn normalise(points: &[[f64; 3]]) -> (Vec<[f32; 3]>, [f64; 3], f64) {
-    let mut lo = [f64::INFINITY; 3];
-    let mut hi = [f64::NEG_INFINITY; 3];
-    for p in points {
-        for a in 0..3 {
-            lo[a] = lo[a].min(p[a]);
-            hi[a] = hi[a].max(p[a]);
-        }
-    }
+    let (lo, hi) = crate::mesh::bounds(points);
     let centre = [0, 1, 2].map(|a| 0.5 * (lo[a] + hi[a]));
     let scale = (0..3).map(|a| hi[a] - lo[a]).fold(0.0, f64::max).max(1e-12) * 1.05;
     (points.iter().map(|p| [0, 1, 2].map(|a| ((p[a] - centre[a]) / scale) as f32)).collect(), centre, scale)

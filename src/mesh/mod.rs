@@ -58,6 +58,20 @@ impl Lattice {
     }
 }
 
+/// Lowest and highest coordinate per axis of `points` (infinities for none).
+#[inline]
+pub fn bounds<'a>(points: impl IntoIterator<Item = &'a [f64; 3]>) -> ([f64; 3], [f64; 3]) {
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for p in points {
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    (lo, hi)
+}
+
 /// Signed volume of the tetrahedron of triangle `t` and apex `o` (summed over a closed mesh: its
 /// volume, the same for any `o`; `o` near the mesh keeps the products exact enough).
 pub fn tet_volume(t: [[f64; 3]; 3], o: [f64; 3]) -> f64 {

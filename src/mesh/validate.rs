@@ -462,17 +462,7 @@ struct Node {
 }
 
 fn tri_box(mesh: &TriMesh, f: u32) -> (V3, V3) {
-    let t = mesh.triangles[f as usize];
-    let mut lo = [f64::INFINITY; 3];
-    let mut hi = [f64::NEG_INFINITY; 3];
-    for &v in &t {
-        let p = mesh.positions[v as usize];
-        for a in 0..3 {
-            lo[a] = lo[a].min(p[a]);
-            hi[a] = hi[a].max(p[a]);
-        }
-    }
-    (lo, hi)
+    super::bounds(mesh.triangles[f as usize].iter().map(|&v| &mesh.positions[v as usize]))
 }
 
 impl Bvh {
@@ -576,14 +566,7 @@ fn segment_crosses(p: V3, q: V3, (sp, sq): (f64, f64), t: &[V3; 3], tol: f64) ->
 /// Whether two triangles (as positions) properly cross: an edge of one through the other's
 /// interior. Contacts at shared vertices or edges do not count.
 pub fn triangles_cross(pf: &[V3; 3], pg: &[V3; 3]) -> bool {
-    let mut lo = [f64::INFINITY; 3];
-    let mut hi = [f64::NEG_INFINITY; 3];
-    for p in pf.iter().chain(pg) {
-        for a in 0..3 {
-            lo[a] = lo[a].min(p[a]);
-            hi[a] = hi[a].max(p[a]);
-        }
-    }
+    let (lo, hi) = super::bounds(pf.iter().chain(pg));
     let size = (0..3).map(|a| hi[a] - lo[a]).fold(0.0, f64::max);
     let tol = 1e-9 * size * size * size;
     // Each vertex's side of the other triangle's plane, once: every edge test starts with its

@@ -99,14 +99,7 @@ pub fn generate_with(seed: u64, index: u64, scan_cfg: &ScanConfig, num_queries: 
         clean = s.1;
     }
     // Normalise by the clean hits' bounding box: centre, largest side = 1 (as the P2S data).
-    let mut lo = [f64::INFINITY; 3];
-    let mut hi = [f64::NEG_INFINITY; 3];
-    for p in &clean {
-        for a in 0..3 {
-            lo[a] = lo[a].min(p[a]);
-            hi[a] = hi[a].max(p[a]);
-        }
-    }
+    let (lo, hi) = crate::mesh::bounds(&clean);
     let centre = [0, 1, 2].map(|a| 0.5 * (lo[a] + hi[a]));
     let scale = (0..3).map(|a| hi[a] - lo[a]).fold(1e-9, f64::max);
     let ns = Normalised { inner: &solid, centre, scale };
@@ -203,14 +196,7 @@ pub fn variant(name: &str) -> Option<ScanConfig> {
 /// Normalises a mesh to the unit cube (bounding-box centre at 0, largest side 1) and scans it.
 /// Returns the noisy points and the normalised mesh (both in the normalised frame).
 pub fn scan_mesh(mesh: &crate::mesh::TriMesh, cfg: &ScanConfig, seed: u64) -> (Vec<[f64; 3]>, crate::mesh::TriMesh) {
-    let mut lo = [f64::INFINITY; 3];
-    let mut hi = [f64::NEG_INFINITY; 3];
-    for p in &mesh.positions {
-        for a in 0..3 {
-            lo[a] = lo[a].min(p[a]);
-            hi[a] = hi[a].max(p[a]);
-        }
-    }
+    let (lo, hi) = crate::mesh::bounds(&mesh.positions);
     let c = [0, 1, 2].map(|a| 0.5 * (lo[a] + hi[a]));
     let s = (0..3).map(|a| hi[a] - lo[a]).fold(1e-12, f64::max);
     let norm = crate::mesh::TriMesh {
