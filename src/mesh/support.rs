@@ -13,8 +13,9 @@ use rustc_hash::FxHashMap;
 use super::TriMesh;
 
 /// A point's local radius is the distance to the farthest of its this many nearest input points
-/// (itself included): about 1.5 to 3 nearest-neighbour spacings on a scanned surface, steadier
-/// than one spacing against noise and duplicates.
+/// (itself included): a median 2.0–3.0 nearest-neighbour spacings on the test scans (bunny,
+/// fandisk, rotor; noisy ones at the low end; session 40), steadier than one spacing against
+/// noise and duplicates.
 pub const RADIUS_NEIGHBOURS: usize = 8;
 
 /// What [`remove_unsupported`] removed.
