@@ -54,6 +54,7 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
             }
         }
         Some(Command::Model(crate::cli::ModelCommand::Info(args))) => model_info(args),
+        Some(Command::Model(crate::cli::ModelCommand::Average(args))) => model_average(args),
         Some(Command::Recon(args)) => {
             let mut cfg = cfg;
             args.input_args.apply(&mut cfg).map_err(|m| usage("--classes", m))?;
@@ -277,15 +278,17 @@ fn model_info(args: &crate::cli::ModelInfoArgs) -> Result<ExitCode> {
     // What the fused CPU kernels execute after their exact rewrites (folds, pooled projections).
     let fused = crate::model::fused::FusedNet::new(&net, &cfg);
     let mflop_cpu = fused.mflop_per_query();
+    // A closed pipe (`| head`) ends the listing quietly.
     if args.json {
         let v = serde_json::json!({
             "profile": name, "parameters": counts.total, "parameters_per_branch": counts,
             "mflop_per_query": mflop, "mflop_per_query_cpu_kernels": mflop_cpu,
             "cpu_kernels": fused.kernels(), "config": cfg, "note": note,
         });
-        println!("{v}");
+        let _ = writeln!(std::io::stdout(), "{v}");
     } else {
-        println!(
+        let _ = writeln!(
+            std::io::stdout(),
             "profile {name}: {} parameters (encoder {}, decoder {}, local {}, head {}); {mflop:.2} MFLOP per query \
              ({mflop_cpu:.2} executed by the fused CPU kernels, {})",
             counts.total,
@@ -295,9 +298,24 @@ fn model_info(args: &crate::cli::ModelInfoArgs) -> Result<ExitCode> {
             counts.head,
             fused.kernels()
         );
-        println!("{}", serde_json::to_string_pretty(&cfg).unwrap_or_default());
+        let _ = writeln!(std::io::stdout(), "{}", serde_json::to_string_pretty(&cfg).unwrap_or_default());
     }
     Ok(ExitCode::Ok)
+}
+
+#[cfg(feature = "model")]
+fn model_average(args: &crate::cli::ModelAverageArgs) -> Result<ExitCode> {
+    let device = burn::tensor::Device::flex();
+    let paths: Vec<&std::path::Path> = args.inputs.iter().map(std::path::PathBuf::as_path).collect();
+    let (model, header) = crate::model::weights::average(&paths, &device)?;
+    crate::model::weights::save(&args.output, &model, header)?;
+    tracing::info!(inputs = paths.len(), output = %args.output.display(), "averaged weights written");
+    Ok(ExitCode::Ok)
+}
+
+#[cfg(not(feature = "model"))]
+fn model_average(_args: &crate::cli::ModelAverageArgs) -> Result<ExitCode> {
+    Err(Error::Config(ConfigError::Unsupported("this build has no model (feature `model` off)".into())))
 }
 
 #[cfg(not(feature = "model"))]

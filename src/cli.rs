@@ -206,6 +206,19 @@ pub struct TrainArgs {
 pub enum ModelCommand {
     /// Parameters per branch and in total, MFLOP per query, sizes.
     Info(ModelInfoArgs),
+    /// Parameter-wise mean of weights files of one network (checkpoints of one run).
+    Average(ModelAverageArgs),
+}
+
+/// `model average` arguments.
+#[derive(Debug, Args)]
+pub struct ModelAverageArgs {
+    /// Weights files to average (same profile and sizes).
+    #[arg(required = true, num_args = 1.., value_name = "FILE")]
+    pub inputs: Vec<PathBuf>,
+    /// The averaged weights file.
+    #[arg(short, long, value_name = "FILE")]
+    pub output: PathBuf,
 }
 
 /// `model info` arguments.

@@ -305,6 +305,13 @@ pub struct TrainConfig {
     pub thin_fraction: f64,
     /// Share of the thin shapes that are open shells (the rest are tubes).
     pub thin_shell_share: f64,
+    /// Wall thickness range of the open shells, before normalisation (objects ≈ unit size).
+    pub thin_wall_min: f64,
+    /// Upper end of [`TrainConfig::thin_wall_min`]'s range.
+    pub thin_wall_max: f64,
+    /// Most range noise σ of a thin shape's scans (0: the scanner's whole range, as for every
+    /// other solid), so that walls thinner than the noise do not teach a blur.
+    pub thin_noise_max: f64,
     /// Weights to start from when the checkpoint directory is empty ("" = random init): a
     /// fine-tuning run.
     pub init_from: String,
@@ -328,6 +335,9 @@ impl Default for TrainConfig {
             crop_fraction: 0.0,
             thin_fraction: 0.0,
             thin_shell_share: 0.5,
+            thin_wall_min: 0.015,
+            thin_wall_max: 0.06,
+            thin_noise_max: 0.0,
             init_from: String::new(),
         }
     }
@@ -438,6 +448,13 @@ impl Config {
                 return inv(key, v.to_string(), "must be a fraction in 0..=1");
             }
         }
+        let (w0, w1) = (self.train.thin_wall_min, self.train.thin_wall_max);
+        if !(w0 > 0.0 && w0 <= w1 && w1 < 0.5) {
+            return inv("train.thin_wall_min", format!("{w0} (max {w1})"), "must satisfy 0 < thin_wall_min ≤ thin_wall_max < 0.5");
+        }
+        if !(self.train.thin_noise_max >= 0.0 && self.train.thin_noise_max.is_finite()) {
+            return inv("train.thin_noise_max", self.train.thin_noise_max.to_string(), "must be a finite number ≥ 0 (0: no cap)");
+        }
         if self.pipeline.max_tile_evaluations == 0 {
             return inv("pipeline.max_tile_evaluations", "0".into(), "must be positive");
         }
@@ -542,5 +559,26 @@ mod tests {
                 other => panic!("{bad}: {other:?}"),
             }
         }
+    }
+
+    #[test]
+    fn thin_walls_need_an_ordered_positive_range_and_the_noise_cap_a_finite_sigma() {
+        let key_of = |c: &Config| match c.validate() {
+            Err(ConfigError::Invalid { key, .. }) => key,
+            other => panic!("{other:?}"),
+        };
+        for (w0, w1) in [(0.0, 0.01), (0.02, 0.01), (0.01, 0.6), (f64::NAN, 0.01)] {
+            let mut c = Config::default();
+            (c.train.thin_wall_min, c.train.thin_wall_max) = (w0, w1);
+            assert_eq!(key_of(&c), "train.thin_wall_min", "{w0}..{w1}");
+        }
+        for bad in [-0.001, f64::INFINITY, f64::NAN] {
+            let mut c = Config::default();
+            c.train.thin_noise_max = bad;
+            assert_eq!(key_of(&c), "train.thin_noise_max", "{bad}");
+        }
+        let mut c = Config::default();
+        (c.train.thin_wall_min, c.train.thin_wall_max, c.train.thin_noise_max) = (0.005, 0.005, 0.005);
+        assert!(c.validate().is_ok());
     }
 }

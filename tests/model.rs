@@ -110,6 +110,38 @@ mod model_io {
         assert!(weights::load(&path, None, &d).unwrap_err().to_string().contains("bad magic"));
     }
 
+    /// `model average`: the parameter-wise mean of checkpoints; a file of other sizes fails
+    /// naming that file.
+    #[test]
+    fn averaged_weights_are_the_parameter_wise_mean() {
+        let d = Device::flex();
+        let cfg = tiny();
+        let dir = tempfile::tempdir().unwrap();
+        let header =
+            weights::WeightsHeader { format_version: 0, profile: "tiny".into(), net: cfg.clone(), parameters: 0, note: "t".into() };
+        let (a, b) = (PpsurfNet::new(&cfg, &d), PpsurfNet::new(&cfg, &d));
+        let (pa, pb) = (dir.path().join("a.ppsw"), dir.path().join("b.ppsw"));
+        weights::save(&pa, &a, header.clone()).unwrap();
+        weights::save(&pb, &b, header.clone()).unwrap();
+        let w = |n: &PpsurfNet| n.decoder.fc1.weight.val().into_data().convert::<f32>().try_to_vec::<f32>().unwrap();
+        assert_ne!(w(&a), w(&b), "two initialisations should differ");
+        let (m, h) = weights::average(&[pa.as_path(), pb.as_path()], &d).unwrap();
+        assert_eq!(h.net, cfg);
+        assert!(h.note.contains("a.ppsw") && h.note.contains("b.ppsw"), "{}", h.note);
+        for ((x, y), z) in w(&a).iter().zip(w(&b)).zip(w(&m)) {
+            assert!((0.5 * (x + y) - z).abs() <= 1e-6, "{x} {y} -> {z}");
+        }
+        let (same, _) = weights::average(&[pa.as_path(), pa.as_path(), pa.as_path()], &d).unwrap();
+        for (x, z) in w(&a).iter().zip(w(&same)) {
+            assert!((x - z).abs() <= 1e-6 * x.abs().max(1.0), "{x} -> {z}");
+        }
+        let other = NetConfig { latent: 24, ..cfg.clone() };
+        let pc = dir.path().join("c.ppsw");
+        weights::save(&pc, &PpsurfNet::new(&other, &d), weights::WeightsHeader { net: other, ..header }).unwrap();
+        let e = weights::average(&[pa.as_path(), pc.as_path()], &d).unwrap_err().to_string();
+        assert!(e.contains("c.ppsw"), "{e}");
+    }
+
     #[test]
     fn moving_points_outside_a_patch_keeps_the_local_feature_and_changes_the_global_one() {
         use ppsurf_stream::model::batch::{Sample, prepare_training};

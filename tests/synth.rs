@@ -87,6 +87,7 @@ fn crops_cut_the_cloud_and_keep_queries_in_the_box() {
 fn thin_shapes_are_thin_and_leave_the_default_stream_alone() {
     use ppsurf_stream::model::knn::Rng;
     use ppsurf_stream::synth::shapes::{Solid, random_shape, thin_shape};
+    const WALL: (f64, f64) = (0.015, 0.06);
     let cfg = ScanConfig { scans: (3, 5), ..ScanConfig::default() };
     for index in 0..4u64 {
         let whole = generate(7, index, &cfg, 300);
@@ -112,14 +113,57 @@ fn thin_shapes_are_thin_and_leave_the_default_stream_alone() {
     };
     let (mut thin_max, mut default_max) = (0f64, 0f64);
     for seed in 0..12u64 {
-        thin_max = thin_max.max(depth(&thin_shape(&mut Rng(seed), 0.5)));
+        thin_max = thin_max.max(depth(&thin_shape(&mut Rng(seed), 0.5, WALL)));
         default_max = default_max.max(depth(&random_shape(&mut Rng(seed))));
     }
     assert!(thin_max > 0.005 && thin_max <= 0.1, "thin shapes reach {thin_max} deep");
     // The shell share picks the family: tubes are a union of parts, shells one rotated body.
     for seed in 0..8u64 {
-        assert!(matches!(thin_shape(&mut Rng(seed), 0.0), Solid::Union(_)), "seed {seed}: share 0 gave a shell");
-        assert!(matches!(thin_shape(&mut Rng(seed), 1.0), Solid::Xf { .. }), "seed {seed}: share 1 gave tubes");
+        assert!(matches!(thin_shape(&mut Rng(seed), 0.0, WALL), Solid::Union(_)), "seed {seed}: share 0 gave a shell");
+        assert!(matches!(thin_shape(&mut Rng(seed), 1.0, WALL), Solid::Xf { .. }), "seed {seed}: share 1 gave tubes");
     }
     assert!(default_max > 0.15, "the default families reach only {default_max}");
+}
+
+/// The shells' wall range and the thin shapes' noise cap: thinner walls give thinner shells
+/// (the same draws otherwise), and the cap changes a thin shape's points only (the queries and
+/// labels come from the clean hits), and nothing when no shape is thin.
+#[test]
+fn thin_walls_and_the_thin_noise_cap() {
+    use ppsurf_stream::model::knn::Rng;
+    use ppsurf_stream::synth::shapes::{Solid, thin_shape};
+    // The deepest inside point over a 64³ grid of [-0.6, 0.6]³.
+    let depth = |s: &Solid| {
+        let mut d = 0f64;
+        for i in 0..64 {
+            for j in 0..64 {
+                for k in 0..64 {
+                    d = d.max(-s.sdf([i, j, k].map(|c| -0.6 + 1.2 * (c as f64 + 0.5) / 64.0)));
+                }
+            }
+        }
+        d
+    };
+    let mut much_thinner = 0;
+    for seed in 0..8u64 {
+        let (thin, thick) = (depth(&thin_shape(&mut Rng(seed), 1.0, (0.01, 0.01))), depth(&thin_shape(&mut Rng(seed), 1.0, (0.06, 0.06))));
+        assert!(thin <= thick + 1e-12, "seed {seed}: wall 0.01 reaches {thin}, wall 0.06 {thick}");
+        much_thinner += usize::from(thin < 0.5 * thick);
+    }
+    // A rim's hub is as deep whatever the wall; pipes, cups and bowls are not.
+    assert!(much_thinner >= 3, "only {much_thinner} of 8 shells got much thinner");
+    let cfg = ScanConfig { scans: (3, 5), ..ScanConfig::default() };
+    let capped = Variation { thin_noise_max: 1e-9, ..Variation::default() };
+    let mut changed = 0;
+    for index in 0..4u64 {
+        assert_eq!(generate_with(7, index, &cfg, 200, capped).sample.points, generate(7, index, &cfg, 200).sample.points, "index {index}");
+        let all_thin = Variation { thin_fraction: 1.0, ..Variation::default() };
+        let (a, b) =
+            (generate_with(7, index, &cfg, 200, all_thin), generate_with(7, index, &cfg, 200, Variation { thin_fraction: 1.0, ..capped }));
+        assert_eq!(a.sample.queries, b.sample.queries, "index {index}");
+        assert_eq!(a.sample.labels, b.sample.labels, "index {index}");
+        assert_eq!(a.sample.points.len(), b.sample.points.len(), "index {index}");
+        changed += usize::from(a.sample.points != b.sample.points);
+    }
+    assert!(changed >= 3, "the cap changed only {changed} of 4 thin clouds");
 }

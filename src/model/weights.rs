@@ -88,6 +88,62 @@ pub fn save(path: &Path, model: &PpsurfNet, mut header: WeightsHeader) -> Result
     })
 }
 
+/// The parameter-wise mean of weights files of one network (checkpoints of one run: averaging
+/// them smooths the step-to-step noise of a small-batch fine-tune), buffers (batch-norm
+/// statistics) included. The header is the first file's, its note extended. Errors name the
+/// file whose sizes differ from the first's.
+pub fn average(paths: &[&Path], device: &Device) -> Result<(PpsurfNet, WeightsHeader), ModelError> {
+    use burn::module::{ModuleMapper, ModuleVisitor, Param};
+    use burn::tensor::{Tensor, TensorData};
+    struct Sum {
+        sums: Vec<Vec<f64>>,
+        i: usize,
+    }
+    impl ModuleVisitor for Sum {
+        fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
+            let v: Vec<f32> = p.val().into_data().convert::<f32>().try_to_vec::<f32>().unwrap_or_default();
+            if self.sums.len() <= self.i {
+                self.sums.push(vec![0.0; v.len()]);
+            }
+            for (s, x) in self.sums[self.i].iter_mut().zip(&v) {
+                *s += f64::from(*x);
+            }
+            self.i += 1;
+        }
+    }
+    struct Put {
+        sums: Vec<Vec<f64>>,
+        n: f64,
+        i: usize,
+    }
+    impl ModuleMapper for Put {
+        fn map_float<const D: usize>(&mut self, p: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            let mean: Vec<f32> = self.sums[self.i].iter().map(|s| (s / self.n) as f32).collect();
+            self.i += 1;
+            p.map(|t| Tensor::from_data(TensorData::new(mean, t.shape()), &t.device()))
+        }
+    }
+    let Some((first, rest)) = paths.split_first() else {
+        return Err(ModelError::Other("no weights files to average".into()));
+    };
+    let (model, mut header) = load(first, None, device)?;
+    let mut sum = Sum { sums: Vec::new(), i: 0 };
+    model.visit(&mut sum);
+    for p in rest {
+        let (m, h) = load(p, Some(&header.net), device)?;
+        if h.net != header.net {
+            return Err(ModelError::Mismatch { path: p.to_path_buf(), what: format!("network sizes differ from {}'s", first.display()) });
+        }
+        sum.i = 0;
+        m.visit(&mut sum);
+    }
+    let mut put = Put { sums: sum.sums, n: paths.len() as f64, i: 0 };
+    let model = model.map(&mut put);
+    let names: Vec<String> = paths.iter().map(|p| p.file_name().map_or_else(String::new, |n| n.to_string_lossy().into_owned())).collect();
+    header.note = format!("mean of {} weights files ({}); the first's note: {}", paths.len(), names.join(", "), header.note);
+    Ok((model, header))
+}
+
 /// Tensor names and shapes, in module order.
 pub type ShapeTable = Vec<(String, Vec<usize>)>;
 

@@ -50,6 +50,10 @@ pub struct Variation {
     pub thin_fraction: f64,
     /// Share of the thin shapes that are shells (the rest are tubes).
     pub thin_shell_share: f64,
+    /// Wall thickness range of the shells.
+    pub thin_wall: (f64, f64),
+    /// Cap on a thin shape's scan noise σ (0: none).
+    pub thin_noise_max: f64,
 }
 
 impl Default for Variation {
@@ -62,7 +66,13 @@ impl Default for Variation {
 impl Variation {
     /// The variation a training run's `[train]` settings ask for.
     pub fn of_run(cfg: &crate::config::TrainConfig) -> Variation {
-        Variation { crop_fraction: cfg.crop_fraction, thin_fraction: cfg.thin_fraction, thin_shell_share: cfg.thin_shell_share }
+        Variation {
+            crop_fraction: cfg.crop_fraction,
+            thin_fraction: cfg.thin_fraction,
+            thin_shell_share: cfg.thin_shell_share,
+            thin_wall: (cfg.thin_wall_min, cfg.thin_wall_max),
+            thin_noise_max: cfg.thin_noise_max,
+        }
     }
 }
 
@@ -84,12 +94,19 @@ pub fn generate_with(seed: u64, index: u64, scan_cfg: &ScanConfig, num_queries: 
     let crop_fraction = variation.crop_fraction;
     let mut rng = Rng(mix_seed(seed, index));
     let mut solid = random_shape(&mut rng);
+    let mut scan_cfg = scan_cfg.clone();
     if variation.thin_fraction > 0.0 {
         let mut thin = Rng(mix_seed(seed ^ THIN_SALT, index));
         if thin.f64() < variation.thin_fraction {
-            solid = shapes::thin_shape(&mut thin, variation.thin_shell_share);
+            solid = shapes::thin_shape(&mut thin, variation.thin_shell_share, variation.thin_wall);
+            if variation.thin_noise_max > 0.0 {
+                // Same draws, a narrower range: the rest of the stream is unchanged.
+                let m = variation.thin_noise_max;
+                scan_cfg.noise = (scan_cfg.noise.0.min(m), scan_cfg.noise.1.min(m));
+            }
         }
     }
+    let scan_cfg = &scan_cfg;
     let (mut noisy, mut clean) = scan(&solid, 0.9, scan_cfg, &mut rng);
     if clean.len() < 200 {
         // A shape that the scans barely saw (tiny or thin): use a sphere instead.

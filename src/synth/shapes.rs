@@ -342,8 +342,8 @@ pub fn tubes(rng: &mut Rng) -> Solid {
 
 /// Thin-walled solids whose inside is open to the scanner (pipes, cups, bowls, a rim on
 /// spokes, as rotors and housings): walls 0.015–0.06 of the object thick.
-pub fn shells(rng: &mut Rng) -> Solid {
-    let t = u(rng, 0.015, 0.06);
+pub fn shells(rng: &mut Rng, wall: (f64, f64)) -> Solid {
+    let t = u(rng, wall.0, wall.1);
     let r = u(rng, 0.15, 0.4);
     let h = u(rng, 0.05, 0.3);
     let shifted = |s: Solid, z: f64| Solid::Xf { rot: ident(), t: [0.0, 0.0, z], inner: Box::new(s) };
@@ -380,9 +380,9 @@ pub fn shells(rng: &mut Rng) -> Solid {
 
 /// A thin shape: shells with probability `shell_share`, tubes otherwise (the families the
 /// variation [`crate::synth::Variation::thin_fraction`] mixes in).
-pub fn thin_shape(rng: &mut Rng, shell_share: f64) -> Solid {
+pub fn thin_shape(rng: &mut Rng, shell_share: f64, wall: (f64, f64)) -> Solid {
     // Tubes below the draw's threshold, as the first thin run (`tools/train_thin.toml`) drew them.
-    if rng.f64() < 1.0 - shell_share { tubes(rng) } else { shells(rng) }
+    if rng.f64() < 1.0 - shell_share { tubes(rng) } else { shells(rng, wall) }
 }
 
 fn ident() -> Mat3 {
