@@ -341,7 +341,8 @@ pub fn tubes(rng: &mut Rng) -> Solid {
 }
 
 /// Thin-walled solids whose inside is open to the scanner (pipes, cups, bowls, a rim on
-/// spokes, as rotors and housings): walls 0.015–0.06 of the object thick.
+/// spokes, as rotors and housings): walls `wall` thick, object units (the default runs':
+/// 0.015–0.06, `train.thin_wall_min/max`).
 pub fn shells(rng: &mut Rng, wall: (f64, f64)) -> Solid {
     let t = u(rng, wall.0, wall.1);
     let r = u(rng, 0.15, 0.4);
