@@ -214,8 +214,12 @@ pub struct ModelConfig {
     /// Test-time augmentation: every point is encoded in at least this many random subsamples;
     /// 0 (the default) = [`TTA_ROUNDS_RECON`] for `recon`, [`TTA_ROUNDS_TILED`] for tiled runs.
     pub tta_rounds: u32,
-    /// Seed of the subsampling.
+    /// Seed of the subsampling (and of the rotations of `rotations`).
     pub seed: u64,
+    /// `recon`: the field is the mean over this many encodings of the cloud, each in its own
+    /// rotation (the first unrotated; [`crate::model::engine::Ensemble`]); the TTA rounds are
+    /// shared out among them. 1 = one frame; N costs N times the decoder work.
+    pub rotations: u32,
     /// Tiled runs: edge of the encoder blocks in model units (the latents of a point come from
     /// the block of a fixed world grid that owns it, whatever the tiling; 0 = encode each tile
     /// on its own points, as before).
@@ -238,6 +242,7 @@ impl Default for ModelConfig {
             weights: String::new(),
             tta_rounds: 0,
             seed: 42,
+            rotations: 1,
             block_units: 4.0,
             block_halo_units: 1.0,
             block_max_points: 1_000_000,
@@ -262,6 +267,11 @@ impl ModelConfig {
     /// TTA rounds of `recon`.
     pub fn tta_rounds_recon(&self) -> u32 {
         if self.tta_rounds == 0 { TTA_ROUNDS_RECON } else { self.tta_rounds }
+    }
+
+    /// Rotations of `recon`'s ensemble (at least one).
+    pub fn rotations_recon(&self) -> u32 {
+        self.rotations.max(1)
     }
 
     /// TTA rounds of tiled runs (`run`, `tile`, `stitch`).
@@ -436,6 +446,9 @@ impl Config {
         if self.model.block_units > 0.0 && !(self.model.block_halo_units >= 0.0 && self.model.block_halo_units.is_finite()) {
             return inv("model.block_halo_units", self.model.block_halo_units.to_string(), "must be a finite number ≥ 0");
         }
+        if !(1..=64).contains(&self.model.rotations) {
+            return inv("model.rotations", self.model.rotations.to_string(), "must be in 1..=64");
+        }
         if !["", "balls"].contains(&self.model.stand_in.as_str()) {
             return inv("model.stand_in", self.model.stand_in.clone(), "must be \"\" (the network) or \"balls\"");
         }
@@ -580,5 +593,22 @@ mod tests {
         let mut c = Config::default();
         (c.train.thin_wall_min, c.train.thin_wall_max, c.train.thin_noise_max) = (0.005, 0.005, 0.005);
         assert!(c.validate().is_ok());
+    }
+
+    #[test]
+    fn rotations_must_be_one_to_sixty_four_and_zero_is_not_silently_one() {
+        for (n, ok) in [(0, false), (1, true), (8, true), (64, true), (65, false)] {
+            let mut c = Config::default();
+            c.model.rotations = n;
+            match c.validate() {
+                Ok(()) => assert!(ok, "{n} accepted"),
+                Err(ConfigError::Invalid { key, .. }) => {
+                    assert!(!ok, "{n} refused");
+                    assert_eq!(key, "model.rotations");
+                }
+                Err(e) => panic!("{n}: {e:?}"),
+            }
+        }
+        assert_eq!(Config::default().model.rotations_recon(), 1);
     }
 }

@@ -13,7 +13,7 @@ use crate::io::{self, ReadOptions, ply_writer::PlyWriteOptions};
 use crate::mesh::grow::{GrowConfig, reconstruct};
 use crate::mesh::support::remove_unsupported;
 use crate::mesh::{Lattice, Occupancy, validate::validate};
-use crate::model::engine::Engine;
+use crate::model::engine::Ensemble;
 use crate::model::weights;
 
 /// A shipped weights file `name` (under `models/`): next to the executable's crate, or beside
@@ -59,7 +59,7 @@ fn chosen(cfg: &Config, shipped: Option<PathBuf>) -> Result<PathBuf> {
 }
 
 struct EngineField<'a> {
-    engine: &'a mut Engine,
+    engine: &'a mut Ensemble,
     batch: usize,
     buf: Vec<[f32; 3]>,
 }
@@ -102,8 +102,10 @@ pub fn run(input: &Path, output: &Path, cfg: &Config) -> Result<ExitCode> {
     let (model_pts, centre, scale) = normalise(&batch.positions);
     let wpath = recon_weights_path(cfg)?;
     let (model, header) = weights::load(&wpath, None, &burn::tensor::Device::flex())?;
-    tracing::info!(points = model_pts.len(), dropped = stats.dropped_class + stats.dropped_withheld + stats.dropped_nonfinite, weights = %wpath.display(), profile = %header.profile, "encoding");
-    let mut engine = Engine::new(&model, &header.net, model_pts.clone(), cfg.model.tta_rounds_recon() as usize, cfg.model.seed);
+    let dropped = stats.dropped_class + stats.dropped_withheld + stats.dropped_nonfinite;
+    let rotations = cfg.model.rotations_recon() as usize;
+    tracing::info!(points = model_pts.len(), dropped, rotations, weights = %wpath.display(), profile = %header.profile, "encoding");
+    let mut engine = Ensemble::new(&model, &header.net, &model_pts, rotations, cfg.model.tta_rounds_recon() as usize, cfg.model.seed);
     let t_enc = t0.elapsed().as_secs_f64();
     let res = cfg.mesh.resolution as i64;
     let h = 1.0 / res as f64;

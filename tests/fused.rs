@@ -287,3 +287,58 @@ fn stored_rows_are_the_latents_projected_by_the_decoders_first_layer() {
     }
     assert!(worst < 1e-5, "projection differs by {worst}");
 }
+
+#[test]
+fn rotation_ensemble_is_the_mean_of_its_rotated_members_and_of_one_is_the_engine() {
+    use ppsurf_stream::model::engine::Ensemble;
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/default.ppsw");
+    let (net, header) = weights::load(&path, None, &Device::flex()).expect("shipped model");
+    let cfg = header.net;
+    let (pts, qs) = (sphere(2000, 3), queries(200, 4));
+    let (mut want, mut got) = (Vec::new(), Vec::new());
+    // One rotation: the plain engine, bit for bit (recon's default is unchanged by the ensemble).
+    Engine::new(&net, &cfg, pts.clone(), 3, 9).occupancy(&qs, &mut want, 64);
+    Ensemble::new(&net, &cfg, &pts, 1, 3, 9).occupancy(&qs, &mut got, 64);
+    assert!(want == got, "one-member ensemble differs from the engine");
+    // Three rotations: identity first, then proper rotations, all different; the value is the
+    // mean of engines built on the rotated cloud (rounds shared out: ceil(5 / 3) = 2 each, seed
+    // + member) and queried at the rotated queries.
+    let mut ens = Ensemble::new(&net, &cfg, &pts, 3, 5, 9);
+    let rots = ens.rotations();
+    assert_eq!(rots.len(), 3);
+    assert_eq!(rots[0], [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]);
+    for m in &rots[1..] {
+        let det = m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1]) - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+            + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0]);
+        assert!((det - 1.0).abs() < 1e-9, "not a rotation: det {det}");
+        for i in 0..3 {
+            for j in 0..3 {
+                let dot: f64 = (0..3).map(|k| m[i][k] * m[j][k]).sum();
+                assert!((dot - f64::from(u8::from(i == j))).abs() < 1e-9, "not orthonormal");
+            }
+        }
+    }
+    assert!(rots[1] != rots[2]);
+    let rot = |m: &[[f64; 3]; 3], p: [f32; 3]| {
+        [0, 1, 2].map(|r| (m[r][0] * f64::from(p[0]) + m[r][1] * f64::from(p[1]) + m[r][2] * f64::from(p[2])) as f32)
+    };
+    let mut mean = vec![0f32; qs.len()];
+    let mut member = Vec::new();
+    for (r, m) in rots.iter().enumerate() {
+        let rp: Vec<[f32; 3]> = pts.iter().map(|&p| rot(m, p)).collect();
+        let rq: Vec<[f32; 3]> = qs.iter().map(|&q| rot(m, q)).collect();
+        Engine::new(&net, &cfg, rp, 2, 9 + r as u64).occupancy(&rq, &mut member, 64);
+        for (a, v) in mean.iter_mut().zip(&member) {
+            *a += v / 3.0;
+        }
+    }
+    ens.occupancy(&qs, &mut got, 64);
+    assert_eq!(ens.evaluations(), 3 * qs.len() as u64);
+    let spread = mean.iter().fold(0f32, |m, v| m.max(v.abs()));
+    assert!(spread > 1e-2, "flat field");
+    for (i, (g, w)) in got.iter().zip(&mean).enumerate() {
+        assert!((g - w).abs() <= 1e-5 * (1.0 + spread), "query {i}: ensemble {g} vs mean of members {w}");
+    }
+    // The members differ (else the ensemble would average nothing).
+    assert!(want.iter().zip(&member).any(|(a, b)| (a - b).abs() > 1e-3));
+}

@@ -16,6 +16,74 @@ use super::fused_encoder::FusedEncoder;
 use super::knn::Rng;
 use super::net::{NetConfig, PpsurfNet};
 
+/// A rotation ensemble of one point set (`recon`, `model.rotations`): the field is the mean of
+/// the fields of `R` engines, each encoding the cloud in its own rotation (the first the
+/// identity, the others uniform random rotations from the seed), each query rotated into each
+/// member's frame. Training rotates every sample at random, so every frame is one the network
+/// was trained in; the members' errors differ, and their mean is smoother where one frame is
+/// rough: fewer holes in thin walls (BENCHMARKS.md, session 42). Costs `R` times the decoder
+/// work.
+pub struct Ensemble {
+    members: Vec<(Mat3, Engine)>,
+    buf: Vec<[f32; 3]>,
+    tmp: Vec<f32>,
+}
+
+/// 3×3 rotation, row-major (the type of [`crate::synth::shapes::random_rotation`]).
+pub type Mat3 = [[f64; 3]; 3];
+
+impl Ensemble {
+    /// `rotations` engines (at least one) over `points`; each member encodes every point in at
+    /// least `ceil(rounds / rotations)` random subsamples, so the encoder work stays that of
+    /// one engine with `rounds` rounds. Member `r` takes the seed `seed + r`.
+    pub fn new(model: &PpsurfNet, cfg: &NetConfig, points: &[[f32; 3]], rotations: usize, rounds: usize, seed: u64) -> Ensemble {
+        let rotations = rotations.max(1);
+        let per = rounds.max(1).div_ceil(rotations);
+        let mut rng = Rng(super::knn::mix_seed(seed, 0x0e75_e3b1));
+        let members = (0..rotations)
+            .map(|r| {
+                let rot = if r == 0 { IDENTITY } else { crate::synth::shapes::random_rotation(&mut rng) };
+                let pts = points.iter().map(|&p| rotate(&rot, p)).collect();
+                (rot, Engine::new(model, cfg, pts, per, seed.wrapping_add(r as u64)))
+            })
+            .collect();
+        Ensemble { members, buf: Vec::new(), tmp: Vec::new() }
+    }
+
+    /// The members' rotations (model frame → member frame), the identity first.
+    pub fn rotations(&self) -> Vec<Mat3> {
+        self.members.iter().map(|m| m.0).collect()
+    }
+
+    /// Mean of the members' [`Engine::occupancy`] at `queries` (model frame), written to `out`
+    /// after clearing it.
+    pub fn occupancy(&mut self, queries: &[[f32; 3]], out: &mut Vec<f32>, batch: usize) {
+        out.clear();
+        out.resize(queries.len(), 0.0);
+        let w = 1.0 / self.members.len() as f32;
+        for (rot, engine) in &mut self.members {
+            self.buf.clear();
+            self.buf.extend(queries.iter().map(|&q| rotate(rot, q)));
+            engine.occupancy(&self.buf, &mut self.tmp, batch);
+            for (o, v) in out.iter_mut().zip(&self.tmp) {
+                *o += w * v;
+            }
+        }
+    }
+
+    /// Queries evaluated so far, over all members.
+    pub fn evaluations(&self) -> u64 {
+        self.members.iter().map(|m| m.1.evaluations).sum()
+    }
+}
+
+const IDENTITY: Mat3 = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+
+/// `rot · p` in f64, rounded once to f32 (the identity returns `p` exactly).
+fn rotate(rot: &Mat3, p: [f32; 3]) -> [f32; 3] {
+    crate::synth::shapes::mul(rot, p.map(f64::from)).map(|c| c as f32)
+}
+
 /// How the points are split into encoder passes.
 #[derive(Clone, Copy)]
 enum Passes<'a> {
