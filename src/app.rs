@@ -64,6 +64,9 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
             if let Some(w) = &args.weights {
                 cfg.model.weights = w.display().to_string();
             }
+            if let Some(n) = args.rotations {
+                cfg.model.rotations = n;
+            }
             if args.allow_open {
                 cfg.mesh.allow_open = true;
             }

@@ -185,6 +185,9 @@ pub struct ReconArgs {
     /// Weights file (default: the shipped single-object model, models/recon.ppsw).
     #[arg(long, value_name = "FILE")]
     pub weights: Option<PathBuf>,
+    /// Mean field over this many encodings in random rotations (model.rotations; N× the time).
+    #[arg(long, value_name = "N")]
+    pub rotations: Option<u32>,
     /// Write the mesh even if it fails validation (exit 0 with a warning).
     #[arg(long)]
     pub allow_open: bool,

@@ -1,6 +1,8 @@
 //! `recon`: one object, no tiling, normalised as the reference does (bounding-box centre,
 //! largest side × 1.05), region growing on a lattice of `resolution` cells per side over the
-//! field's Gaussian low-pass (`mesh.smooth_sigma`, [`crate::mesh::smooth`]), output in input
+//! field's Gaussian low-pass (`mesh.smooth_sigma`, [`crate::mesh::smooth`]) — the field itself
+//! the mean over `model.rotations` rotated encodings ([`crate::model::engine::Ensemble`]; one by
+//! default) —, output in input
 //! coordinates, without the components no input point supports (`mesh.unsupported_radii`,
 //! [`crate::mesh::support`]). This is the path compared with the paper's tables.
 

@@ -29,28 +29,47 @@ fn recon_writes_only_validated_meshes() {
     }
     std::fs::write(&pts, text).unwrap();
     let out = dir.path().join("m.ply");
+    // One frame, then a rotation ensemble of three (`--rotations`): the same contract.
+    for rotations in ["1", "3"] {
+        let _ = std::fs::remove_file(&out);
+        let o = Command::new(env!("CARGO_BIN_EXE_ppsurf-stream"))
+            .arg("recon")
+            .arg(&pts)
+            .arg("-o")
+            .arg(&out)
+            .arg("--weights")
+            .arg(&w)
+            .args(["--resolution", "24", "--rotations", rotations])
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        match o.status.code() {
+            Some(0) => {
+                let m = ppsurf_stream::mesh::meshio::read_mesh(&out).unwrap();
+                let r = ppsurf_stream::mesh::validate::validate(&m);
+                assert!(r.is_valid(), "{}", r.failures());
+                // Output is in input coordinates.
+                assert!(m.positions.iter().all(|p| (p[0] - 100.0).abs() < 1.2 && (p[2] - 5.0).abs() < 1.2));
+            }
+            Some(70) => assert!(!out.exists(), "an invalid mesh was written: {err}"),
+            c => panic!("rotations {rotations}: unexpected exit {c:?}: {err}"),
+        }
+    }
+    // No rotations at all is a usage error naming the key (DESIGN.md §6: 64).
     let o = Command::new(env!("CARGO_BIN_EXE_ppsurf-stream"))
         .arg("recon")
         .arg(&pts)
         .arg("-o")
-        .arg(&out)
+        .arg(dir.path().join("r0.ply"))
         .arg("--weights")
         .arg(&w)
-        .args(["--resolution", "24"])
+        .args(["--rotations", "0"])
         .output()
         .unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
-    match o.status.code() {
-        Some(0) => {
-            let m = ppsurf_stream::mesh::meshio::read_mesh(&out).unwrap();
-            let r = ppsurf_stream::mesh::validate::validate(&m);
-            assert!(r.is_valid(), "{}", r.failures());
-            // Output is in input coordinates.
-            assert!(m.positions.iter().all(|p| (p[0] - 100.0).abs() < 1.2 && (p[2] - 5.0).abs() < 1.2));
-        }
-        Some(70) => assert!(!out.exists(), "an invalid mesh was written: {err}"),
-        c => panic!("unexpected exit {c:?}: {err}"),
-    }
+    assert_eq!(o.status.code(), Some(64), "{err}");
+    assert!(err.contains("model.rotations"), "{err}");
+    assert!(!dir.path().join("r0.ply").exists());
     let o = Command::new(env!("CARGO_BIN_EXE_ppsurf-stream"))
         .arg("recon")
         .arg(&pts)

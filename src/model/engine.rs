@@ -29,8 +29,7 @@ pub struct Ensemble {
     tmp: Vec<f32>,
 }
 
-/// 3×3 rotation, row-major (the type of [`crate::synth::shapes::random_rotation`]).
-pub type Mat3 = [[f64; 3]; 3];
+pub use crate::synth::shapes::Mat3;
 
 impl Ensemble {
     /// `rotations` engines (at least one) over `points`; each member encodes every point in at
