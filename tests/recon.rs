@@ -2,11 +2,26 @@
 //! either writes a mesh that passes the validator (exit 0) or refuses with exit 70 and writes
 //! nothing; a missing weights file is a clear error.
 
-use std::process::Command;
+use std::path::Path;
+use std::process::{Command, Output};
 
 use burn::tensor::Device;
 use ppsurf_stream::model::net::{NetConfig, PpsurfNet};
 use ppsurf_stream::model::weights::{WeightsHeader, save};
+
+/// `ppsurf-stream recon PTS -o OUT --weights W EXTRA...`.
+fn recon(pts: &Path, out: &Path, weights: &Path, extra: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_ppsurf-stream"))
+        .arg("recon")
+        .arg(pts)
+        .arg("-o")
+        .arg(out)
+        .arg("--weights")
+        .arg(weights)
+        .args(extra)
+        .output()
+        .unwrap()
+}
 
 #[test]
 fn recon_writes_only_validated_meshes() {
@@ -32,16 +47,7 @@ fn recon_writes_only_validated_meshes() {
     // One frame, then a rotation ensemble of three (`--rotations`): the same contract.
     for rotations in ["1", "3"] {
         let _ = std::fs::remove_file(&out);
-        let o = Command::new(env!("CARGO_BIN_EXE_ppsurf-stream"))
-            .arg("recon")
-            .arg(&pts)
-            .arg("-o")
-            .arg(&out)
-            .arg("--weights")
-            .arg(&w)
-            .args(["--resolution", "24", "--rotations", rotations])
-            .output()
-            .unwrap();
+        let o = recon(&pts, &out, &w, &["--resolution", "24", "--rotations", rotations]);
         let err = String::from_utf8_lossy(&o.stderr);
         match o.status.code() {
             Some(0) => {
@@ -56,29 +62,12 @@ fn recon_writes_only_validated_meshes() {
         }
     }
     // No rotations at all is a usage error naming the key (DESIGN.md §6: 64).
-    let o = Command::new(env!("CARGO_BIN_EXE_ppsurf-stream"))
-        .arg("recon")
-        .arg(&pts)
-        .arg("-o")
-        .arg(dir.path().join("r0.ply"))
-        .arg("--weights")
-        .arg(&w)
-        .args(["--rotations", "0"])
-        .output()
-        .unwrap();
+    let o = recon(&pts, &dir.path().join("r0.ply"), &w, &["--rotations", "0"]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(64), "{err}");
     assert!(err.contains("model.rotations"), "{err}");
     assert!(!dir.path().join("r0.ply").exists());
-    let o = Command::new(env!("CARGO_BIN_EXE_ppsurf-stream"))
-        .arg("recon")
-        .arg(&pts)
-        .arg("-o")
-        .arg(&out)
-        .arg("--weights")
-        .arg(dir.path().join("none.ppsw"))
-        .output()
-        .unwrap();
+    let o = recon(&pts, &out, &dir.path().join("none.ppsw"), &[]);
     // A missing weights file is a missing input (DESIGN.md §6: 66), named in the message.
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(66), "{err}");
