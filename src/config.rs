@@ -269,11 +269,6 @@ impl ModelConfig {
         if self.tta_rounds == 0 { TTA_ROUNDS_RECON } else { self.tta_rounds }
     }
 
-    /// Rotations of `recon`'s ensemble (at least one).
-    pub fn rotations_recon(&self) -> u32 {
-        self.rotations.max(1)
-    }
-
     /// TTA rounds of tiled runs (`run`, `tile`, `stitch`).
     pub fn tta_rounds_tiled(&self) -> u32 {
         if self.tta_rounds == 0 { TTA_ROUNDS_TILED } else { self.tta_rounds }
@@ -609,6 +604,6 @@ mod tests {
                 Err(e) => panic!("{n}: {e:?}"),
             }
         }
-        assert_eq!(Config::default().model.rotations_recon(), 1);
+        assert_eq!(Config::default().model.rotations, 1);
     }
 }

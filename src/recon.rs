@@ -105,7 +105,7 @@ pub fn run(input: &Path, output: &Path, cfg: &Config) -> Result<ExitCode> {
     let wpath = recon_weights_path(cfg)?;
     let (model, header) = weights::load(&wpath, None, &burn::tensor::Device::flex())?;
     let dropped = stats.dropped_class + stats.dropped_withheld + stats.dropped_nonfinite;
-    let rotations = cfg.model.rotations_recon() as usize;
+    let rotations = cfg.model.rotations as usize;
     tracing::info!(points = model_pts.len(), dropped, rotations, weights = %wpath.display(), profile = %header.profile, "encoding");
     let mut engine = Ensemble::new(&model, &header.net, &model_pts, rotations, cfg.model.tta_rounds_recon() as usize, cfg.model.seed);
     let t_enc = t0.elapsed().as_secs_f64();

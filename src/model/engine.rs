@@ -41,7 +41,7 @@ impl Ensemble {
         let mut rng = Rng(super::knn::mix_seed(seed, 0x0e75_e3b1));
         let members = (0..rotations)
             .map(|r| {
-                let rot = if r == 0 { IDENTITY } else { crate::synth::shapes::random_rotation(&mut rng) };
+                let rot = if r == 0 { crate::synth::shapes::ident() } else { crate::synth::shapes::random_rotation(&mut rng) };
                 let pts = points.iter().map(|&p| rotate(&rot, p)).collect();
                 (rot, Engine::new(model, cfg, pts, per, seed.wrapping_add(r as u64)))
             })
@@ -55,12 +55,19 @@ impl Ensemble {
     }
 
     /// Mean of the members' [`Engine::occupancy`] at `queries` (model frame), written to `out`
-    /// after clearing it.
+    /// after clearing it. The first member's frame is the model's, so its queries go in as they
+    /// are and one member is exactly [`Engine::occupancy`].
     pub fn occupancy(&mut self, queries: &[[f32; 3]], out: &mut Vec<f32>, batch: usize) {
-        out.clear();
-        out.resize(queries.len(), 0.0);
         let w = 1.0 / self.members.len() as f32;
-        for (rot, engine) in &mut self.members {
+        let (first, rest) = self.members.split_first_mut().expect("an ensemble has a member");
+        first.1.occupancy(queries, out, batch);
+        if rest.is_empty() {
+            return;
+        }
+        for o in out.iter_mut() {
+            *o *= w;
+        }
+        for (rot, engine) in rest {
             self.buf.clear();
             self.buf.extend(queries.iter().map(|&q| rotate(rot, q)));
             engine.occupancy(&self.buf, &mut self.tmp, batch);
@@ -76,9 +83,7 @@ impl Ensemble {
     }
 }
 
-const IDENTITY: Mat3 = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
-
-/// `rot · p` in f64, rounded once to f32 (the identity returns `p` exactly).
+/// `rot · p` in f64, rounded once to f32.
 fn rotate(rot: &Mat3, p: [f32; 3]) -> [f32; 3] {
     crate::synth::shapes::mul(rot, p.map(f64::from)).map(|c| c as f32)
 }

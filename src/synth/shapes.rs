@@ -386,7 +386,8 @@ pub fn thin_shape(rng: &mut Rng, shell_share: f64, wall: (f64, f64)) -> Solid {
     if rng.f64() < 1.0 - shell_share { tubes(rng) } else { shells(rng, wall) }
 }
 
-fn ident() -> Mat3 {
+/// The identity rotation.
+pub fn ident() -> Mat3 {
     [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
 }
 
