@@ -111,6 +111,13 @@ pub struct MeshConfig {
     /// no largest one 0.64 (BENCHMARKS.md, session 40). Not applied by the tiled pipeline, whose components span
     /// tiles.
     pub unsupported_radii: f64,
+    /// `recon`: holes through the surface across which the field stays below this logit are
+    /// closed by a one-point-thick membrane, without adding any component or handle and
+    /// without moving the surface elsewhere ([`crate::mesh::topology`]); 0 = off. The default,
+    /// 1, left 18 of the 20 test scans' meshes as they were and closed a handle on an abc shape
+    /// and on rotor and a void of fandisk at high noise (means: genus 1.0 → 0.9, components
+    /// 1.4 → 1.35, Chamfer×100 0.659 → 0.658; BENCHMARKS.md, session 43).
+    pub tunnel_logit: f64,
 }
 
 impl Default for MeshConfig {
@@ -123,6 +130,7 @@ impl Default for MeshConfig {
             batch_queries: 16384,
             smooth_sigma: 2.0 / 256.0,
             unsupported_radii: 1.25,
+            tunnel_logit: 1.0,
         }
     }
 }
@@ -411,6 +419,9 @@ impl Config {
                 "must be a finite number >= 0 (local radii; 0 = keep all)",
             );
         }
+        if !(self.mesh.tunnel_logit.is_finite() && (0.0..=10.0).contains(&self.mesh.tunnel_logit)) {
+            return inv("mesh.tunnel_logit", self.mesh.tunnel_logit.to_string(), "must be in 0..=10 (a logit)");
+        }
         if !(self.mesh.smooth_sigma.is_finite() && (0.0..=0.05).contains(&self.mesh.smooth_sigma)) {
             return inv("mesh.smooth_sigma", self.mesh.smooth_sigma.to_string(), "must be in 0..=0.05 (of the object's size)");
         }
@@ -605,5 +616,21 @@ mod tests {
             }
         }
         assert_eq!(Config::default().model.rotations, 1);
+    }
+
+    #[test]
+    fn tunnel_logit_must_be_a_finite_logit_from_zero_to_ten() {
+        for (v, ok) in [(-0.5, false), (0.0, true), (1.0, true), (10.0, true), (10.5, false), (f64::NAN, false)] {
+            let mut c = Config::default();
+            c.mesh.tunnel_logit = v;
+            match c.validate() {
+                Ok(()) => assert!(ok, "{v} accepted"),
+                Err(ConfigError::Invalid { key, .. }) => {
+                    assert!(!ok, "{v} refused");
+                    assert_eq!(key, "mesh.tunnel_logit");
+                }
+                Err(e) => panic!("{v}: {e:?}"),
+            }
+        }
     }
 }

@@ -3,8 +3,10 @@
 //! field's Gaussian low-pass (`mesh.smooth_sigma`, [`crate::mesh::smooth`]) — the field itself
 //! the mean over `model.rotations` rotated encodings ([`crate::model::engine::Ensemble`]; one by
 //! default) —, output in input
-//! coordinates, without the components no input point supports (`mesh.unsupported_radii`,
-//! [`crate::mesh::support`]). This is the path compared with the paper's tables.
+//! coordinates, with the holes the field nearly closes closed by membranes (`mesh.tunnel_logit`,
+//! [`crate::mesh::topology`]) and without the components no input point supports
+//! (`mesh.unsupported_radii`, [`crate::mesh::support`]). This is the path compared with the
+//! paper's tables.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -119,6 +121,7 @@ pub fn run(input: &Path, output: &Path, cfg: &Config) -> Result<ExitCode> {
         max_evaluations: 50_000_000,
         domain: Some(([0; 3], [res; 3])),
         smooth_sigma_voxels: cfg.mesh.smooth_sigma * res as f64,
+        tunnel_logit: cfg.mesh.tunnel_logit as f32,
     };
     let seeds: Vec<[f64; 3]> = model_pts.iter().map(|p| p.map(f64::from)).collect();
     let mut field = EngineField { engine: &mut engine, batch: cfg.mesh.batch_queries as usize, buf: Vec::new() };
@@ -135,6 +138,8 @@ pub fn run(input: &Path, output: &Path, cfg: &Config) -> Result<ExitCode> {
         faces = mesh.triangles.len(),
         unsupported_components = support.removed_components,
         unsupported_faces = support.removed_faces,
+        tunnel_points = gs.tunnels.kept,
+        tunnel_voids = gs.tunnels.cavities_removed,
         encode_secs = t_enc,
         total_secs = t0.elapsed().as_secs_f64(),
         "meshed"

@@ -44,10 +44,19 @@ fn recon_writes_only_validated_meshes() {
     }
     std::fs::write(&pts, text).unwrap();
     let out = dir.path().join("m.ply");
-    // One frame, then a rotation ensemble of three (`--rotations`): the same contract.
-    for rotations in ["1", "3"] {
+    // Tunnel closing on (`mesh.tunnel_logit`), from a config file.
+    let tunnels = dir.path().join("tunnels.toml");
+    std::fs::write(&tunnels, "[mesh]\ntunnel_logit = 1.0\n").unwrap();
+    let tunnels = tunnels.to_str().unwrap();
+    // One frame, then a rotation ensemble of three (`--rotations`), then one frame with tunnel
+    // closing: the same contract.
+    for (rotations, config) in [("1", None), ("3", None), ("1", Some(tunnels))] {
         let _ = std::fs::remove_file(&out);
-        let o = recon(&pts, &out, &w, &["--resolution", "24", "--rotations", rotations]);
+        let mut extra = vec!["--resolution", "24", "--rotations", rotations];
+        if let Some(c) = config {
+            extra.extend(["--config", c]);
+        }
+        let o = recon(&pts, &out, &w, &extra);
         let err = String::from_utf8_lossy(&o.stderr);
         match o.status.code() {
             Some(0) => {
@@ -58,7 +67,7 @@ fn recon_writes_only_validated_meshes() {
                 assert!(m.positions.iter().all(|p| (p[0] - 100.0).abs() < 1.2 && (p[2] - 5.0).abs() < 1.2));
             }
             Some(70) => assert!(!out.exists(), "an invalid mesh was written: {err}"),
-            c => panic!("rotations {rotations}: unexpected exit {c:?}: {err}"),
+            c => panic!("rotations {rotations}, config {config:?}: unexpected exit {c:?}: {err}"),
         }
     }
     // No rotations at all is a usage error naming the key (DESIGN.md §6: 64).

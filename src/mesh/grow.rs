@@ -11,6 +11,7 @@ use rustc_hash::FxHashMap;
 use super::grid::{CellSet, SparseField};
 use super::smooth::LatticeSmoothing;
 use super::tables::{EDGE_CORNERS, cases, corner_offset, edge_axis};
+use super::topology::{TunnelStats, close_tunnels, remove_membrane_cavities};
 use super::{Lattice, Occupancy, TriMesh};
 use crate::error::MeshError;
 
@@ -38,6 +39,10 @@ pub struct GrowConfig {
     /// linear interpolation only: refinement would need the whole stencil at every off-lattice
     /// point, so `refine_iterations` is ignored.
     pub smooth_sigma_voxels: f64,
+    /// Tunnels that the field's level set `tunnel_logit` closes are closed by a membrane
+    /// ([`super::topology`]); 0 = off. With it on, vertices are placed by linear interpolation
+    /// only (the membrane's values are not the field's), so `refine_iterations` is ignored.
+    pub tunnel_logit: f32,
 }
 
 impl Default for GrowConfig {
@@ -49,6 +54,7 @@ impl Default for GrowConfig {
             max_evaluations: 2_000_000_000,
             domain: None,
             smooth_sigma_voxels: 0.0,
+            tunnel_logit: 0.0,
         }
     }
 }
@@ -71,6 +77,8 @@ pub struct GrowStats {
     pub removed_components: u64,
     /// Faces removed with them.
     pub removed_faces: u64,
+    /// What tunnel closing did ([`super::topology`]).
+    pub tunnels: TunnelStats,
 }
 
 fn in_domain(d: &Option<([i64; 3], [i64; 3])>, p: [i64; 3]) -> bool {
@@ -130,12 +138,14 @@ pub struct GrownField {
     pub cells: CellSet,
     /// Domain.
     pub domain: Option<([i64; 3], [i64; 3])>,
+    /// Lattice points that tunnel closing turned inside ([`super::topology`]), sorted.
+    pub membrane: Vec<[i64; 3]>,
 }
 
 impl GrownField {
     /// An empty field.
     pub fn new(lattice: Lattice, domain: Option<([i64; 3], [i64; 3])>) -> GrownField {
-        GrownField { lattice, field: SparseField::default(), cells: CellSet::default(), domain }
+        GrownField { lattice, field: SparseField::default(), cells: CellSet::default(), domain, membrane: Vec::new() }
     }
 
     /// Value at a lattice point (outside the domain: [`OUTSIDE`]).
@@ -240,6 +250,8 @@ pub fn grow(
             stats.smoothing_evaluations = s.raw_evaluations();
         }
     }
+    stats.tunnels = close_tunnels(&mut g, cfg.tunnel_logit);
+    stats.cells = g.cells.len() as u64;
     Ok(g)
 }
 
@@ -584,10 +596,13 @@ pub fn polygonise(g: &GrownField, with_cells: bool) -> Result<Polygons, MeshErro
 pub fn extract(g: &GrownField, occ: &mut dyn Occupancy, cfg: &GrowConfig, stats: &mut GrowStats) -> Result<TriMesh, MeshError> {
     // A low-pass's values exist on the lattice only: refining edge vertices and loop centres
     // would need its whole stencil at every off-lattice point, so both are skipped with one.
-    let cfg = &GrowConfig { refine_iterations: if cfg.smooth_sigma_voxels > 0.0 { 0 } else { cfg.refine_iterations }, ..cfg.clone() };
+    // A tunnel membrane's values are not the field's either.
+    let off = cfg.smooth_sigma_voxels > 0.0 || cfg.tunnel_logit > 0.0;
+    let cfg = &GrowConfig { refine_iterations: if off { 0 } else { cfg.refine_iterations }, ..cfg.clone() };
     let p = polygonise(g, true)?;
     let ts = refine(&p.vertices(g), cfg.refine_iterations, occ, cfg.batch_queries, stats)?;
-    assemble(g, p, &ts, Some(occ), cfg, stats)
+    let mesh = assemble(g, p, &ts, Some(occ), cfg, stats)?;
+    Ok(remove_membrane_cavities(mesh, g, &mut stats.tunnels))
 }
 
 /// Places the vertices at their edge parameters `ts`, adds loop centres (moved onto the surface

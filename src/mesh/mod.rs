@@ -13,6 +13,7 @@ pub mod meshio;
 pub mod smooth;
 pub mod support;
 pub mod tables;
+pub mod topology;
 pub mod validate;
 
 use crate::error::MeshError;

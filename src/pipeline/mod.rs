@@ -529,6 +529,8 @@ fn grow_config(cfg: &Config) -> GrowConfig {
         domain: None,
         // The low-pass is `recon`'s only: a tile's values would need its neighbours' raw field.
         smooth_sigma_voxels: 0.0,
+        // So is tunnel closing: a tile sees only part of a tunnel's rim.
+        tunnel_logit: 0.0,
     }
 }
 
