@@ -601,19 +601,24 @@ mod tests {
         assert!(c.validate().is_ok());
     }
 
+    /// Whether a default config changed by `set` validates; a refusal must name `key`.
+    fn accepted(set: impl FnOnce(&mut Config), key: &str) -> bool {
+        let mut c = Config::default();
+        set(&mut c);
+        match c.validate() {
+            Ok(()) => true,
+            Err(ConfigError::Invalid { key: k, .. }) => {
+                assert_eq!(k, key);
+                false
+            }
+            Err(e) => panic!("{key}: {e:?}"),
+        }
+    }
+
     #[test]
     fn rotations_must_be_one_to_sixty_four_and_zero_is_not_silently_one() {
         for (n, ok) in [(0, false), (1, true), (8, true), (64, true), (65, false)] {
-            let mut c = Config::default();
-            c.model.rotations = n;
-            match c.validate() {
-                Ok(()) => assert!(ok, "{n} accepted"),
-                Err(ConfigError::Invalid { key, .. }) => {
-                    assert!(!ok, "{n} refused");
-                    assert_eq!(key, "model.rotations");
-                }
-                Err(e) => panic!("{n}: {e:?}"),
-            }
+            assert_eq!(accepted(|c| c.model.rotations = n, "model.rotations"), ok, "{n}");
         }
         assert_eq!(Config::default().model.rotations, 1);
     }
@@ -621,16 +626,7 @@ mod tests {
     #[test]
     fn tunnel_logit_must_be_a_finite_logit_from_zero_to_ten() {
         for (v, ok) in [(-0.5, false), (0.0, true), (1.0, true), (10.0, true), (10.5, false), (f64::NAN, false)] {
-            let mut c = Config::default();
-            c.mesh.tunnel_logit = v;
-            match c.validate() {
-                Ok(()) => assert!(ok, "{v} accepted"),
-                Err(ConfigError::Invalid { key, .. }) => {
-                    assert!(!ok, "{v} refused");
-                    assert_eq!(key, "mesh.tunnel_logit");
-                }
-                Err(e) => panic!("{v}: {e:?}"),
-            }
+            assert_eq!(accepted(|c| c.mesh.tunnel_logit = v, "mesh.tunnel_logit"), ok, "{v}");
         }
     }
 }

@@ -3,16 +3,18 @@
 //! component or handle, and without moving the surface anywhere else.
 //!
 //! Why: a learned field inside a thin wall is only weakly inside (both faces are close), and
-//! where the wall thins further (rotor's grooves) it tips over to weakly outside: each such spot
-//! is a hole through the wall, one handle more (BENCHMARKS.md, Meshing, session 43). Meshing a
-//! higher level set closes those holes but inflates the whole surface and bridges close sheets.
-//! Here only topology comes from the higher level: the lattice points just outside
-//! (`0 ≤ f < τ`, "candidates") are added to the inside in increasing `f`, each only when it
-//! touches exactly one local inside component (so no component is created or merged and no
-//! handle closed: it can only fill a cavity or cut a tunnel), then every candidate that is a
-//! simple point (its removal changes no topology) is taken out again in decreasing `f`. What
-//! stays are the points that close a tunnel. Their values become `f − τ` (negative), so the
-//! membrane sits where the level set `τ` would close the hole.
+//! where the wall thins further it tips over to weakly outside: a hole through the wall, one
+//! handle more. Meshing a higher level set closes such holes (the thin-wall checkpoint's rotor
+//! is genus 1 at the level 0.5 against 6 at 0) but moves the whole surface out (its Chamfer
+//! distance +13 %; BENCHMARKS.md, Meshing, session 43) and would bridge close sheets. Here only
+//! topology comes from the higher level: the lattice points just outside (`0 ≤ f < τ`,
+//! "candidates") are added to the inside in increasing `f`, each only when it touches exactly
+//! one local inside component (so no component is created or merged and no handle closed: it
+//! can only fill a cavity or cut a tunnel), then every candidate that is a simple point (its
+//! removal changes no topology) is taken out again in decreasing `f`. What stays are the points
+//! that close a tunnel. Their values become `f − τ` (negative), so the membrane sits where the
+//! level set `τ` would close the hole. A tunnel closed at both mouths encloses a void, which
+//! [`remove_membrane_cavities`] drops from the mesh.
 //!
 //! Digital topology is that of the marching cubes of [`super::tables`]: inside corners are
 //! separated on ambiguous faces, so the inside is 6-connected and the outside 18-connected; the
