@@ -79,6 +79,25 @@ proptest! {
     }
 }
 
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 300, ..ProptestConfig::default() })]
+    /// On random fields (many points between the two levels), tunnel closing writes a valid
+    /// mesh with no more components and no higher genus than without it.
+    #[test]
+    fn tunnel_closing_never_adds_a_component_or_a_handle(
+        raw in proptest::collection::vec(prop_oneof![Just(-1.0f32), Just(0.5f32), Just(2.0f32), -1.0f32..2.0], 512),
+    ) {
+        let field = |raw: Vec<f32>| move |p: [f64; 3]| {
+            let i = p.map(|c| (c * 7.0).round() as usize);
+            raw[i[0] + 8 * (i[1] + 8 * i[2])]
+        };
+        let (c0, g0) = topology(&mesh(field(raw.clone()), 7, 0.0).0);
+        let (m, _) = mesh(field(raw), 7, 1.0);
+        let (c1, g1) = topology(&m);
+        prop_assert!(c1 <= c0 && g1 <= g0, "{c0} / {g0} -> {c1} / {g1}");
+    }
+}
+
 /// Whether exactly one of the two topological numbers differs from 1 (then a flip always shows
 /// in components or genus; with both off, changes may cancel).
 fn single_deviation(mask: u32) -> bool {
