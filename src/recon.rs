@@ -1,12 +1,11 @@
 //! `recon`: one object, no tiling, normalised as the reference does (bounding-box centre,
-//! largest side × 1.05), region growing on a lattice of `resolution` cells per side over the
-//! field's Gaussian low-pass (`mesh.smooth_sigma`, [`crate::mesh::smooth`]) — the field itself
-//! the mean over `model.rotations` rotated encodings ([`crate::model::engine::Ensemble`]; one by
-//! default) —, output in input
-//! coordinates, with the holes the field nearly closes closed by membranes (`mesh.tunnel_logit`,
-//! [`crate::mesh::topology`]) and without the components no input point supports
-//! (`mesh.unsupported_radii`, [`crate::mesh::support`]). This is the path compared with the
-//! paper's tables.
+//! largest side × 1.05). The field is the mean over `model.rotations` rotated encodings
+//! ([`crate::model::engine::Ensemble`]; one by default); region growing runs on a lattice of
+//! `resolution` cells per side over its Gaussian low-pass (`mesh.smooth_sigma`,
+//! [`crate::mesh::smooth`]); the holes the field nearly closes are closed by membranes
+//! (`mesh.tunnel_logit`, [`crate::mesh::topology`]) and the components no input point supports
+//! removed (`mesh.unsupported_radii`, [`crate::mesh::support`]); output in input coordinates.
+//! This is the path compared with the paper's tables.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;

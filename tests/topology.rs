@@ -3,7 +3,7 @@
 
 use ppsurf_stream::error::MeshError;
 use ppsurf_stream::mesh::grow::{GrowConfig, GrowStats, reconstruct};
-use ppsurf_stream::mesh::topology::{is_simple, neighbour_offsets};
+use ppsurf_stream::mesh::topology::{is_simple, neighbour_offsets, topological_numbers};
 use ppsurf_stream::mesh::validate::validate;
 use ppsurf_stream::mesh::{Lattice, Occupancy, TriMesh};
 use proptest::prelude::*;
@@ -101,7 +101,6 @@ proptest! {
 /// Whether exactly one of the two topological numbers differs from 1 (then a flip always shows
 /// in components or genus; with both off, changes may cancel).
 fn single_deviation(mask: u32) -> bool {
-    use ppsurf_stream::mesh::topology::topological_numbers;
     let (t, tb) = topological_numbers(mask);
     (t == 1) != (tb == 1)
 }

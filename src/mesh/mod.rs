@@ -155,6 +155,17 @@ impl TriMesh {
         out
     }
 
+    /// Signed volume of each component (`comps`: the ids of [`TriMesh::triangle_components`],
+    /// `n` of them), each summed about the mesh's first vertex.
+    pub fn component_volumes(&self, comps: &[u32], n: usize) -> Vec<f64> {
+        let o = self.positions.first().copied().unwrap_or([0.0; 3]);
+        let mut vol = vec![0f64; n];
+        for (t, &c) in self.triangles.iter().zip(comps) {
+            vol[c as usize] += tet_volume(t.map(|v| self.positions[v as usize]), o);
+        }
+        vol
+    }
+
     /// Signed volume (positive for an outward-oriented closed mesh).
     pub fn signed_volume(&self) -> f64 {
         let o = self.positions.first().copied().unwrap_or([0.0; 3]);

@@ -27,8 +27,9 @@ use std::collections::BinaryHeap;
 
 use rustc_hash::FxHashMap;
 
+use super::TriMesh;
 use super::grow::{GrownField, add};
-use super::{TriMesh, tet_volume};
+use super::tables::corner_offset;
 
 /// Offsets of the 26 neighbours, in the order of their bit in a neighbourhood mask.
 const OFFSETS: [[i64; 3]; 26] = {
@@ -141,7 +142,7 @@ impl Tables {
 /// is a simple point of the (6, 18) topology of the meshes: adding or removing it changes no
 /// component, cavity or handle of either side.
 pub fn is_simple(inside: u32) -> bool {
-    Tables::new().simple(inside)
+    topological_numbers(inside) == (1, 1)
 }
 
 /// The topological numbers (T6 of the inside, T̄18 of the outside) of a 26-neighbourhood's
@@ -271,8 +272,10 @@ pub fn close_tunnels(g: &mut GrownField, tau: f32) -> TunnelStats {
             stats.kept += 1;
             g.membrane.push(p);
             g.field.set(p, v - tau);
+            // The eight cells with `p` as a corner.
             for k in 0..8 {
-                g.cells.insert([p[0] - (k & 1), p[1] - ((k >> 1) & 1), p[2] - ((k >> 2) & 1)]);
+                let o = corner_offset(k);
+                g.cells.insert([p[0] - o[0], p[1] - o[1], p[2] - o[2]]);
             }
         }
     }
@@ -289,18 +292,13 @@ pub fn remove_membrane_cavities(mesh: TriMesh, g: &GrownField, stats: &mut Tunne
     }
     let comps = mesh.triangle_components();
     let n = comps.iter().map(|&c| c as usize + 1).max().unwrap_or(0);
-    let mut volume = vec![0.0f64; n];
-    let mut origin: Vec<Option<[f64; 3]>> = vec![None; n];
+    let volume = mesh.component_volumes(&comps, n);
     let mut touches = vec![false; n];
-    let membrane: rustc_hash::FxHashSet<[i64; 3]> = g.membrane.iter().copied().collect();
     for (t, &c) in mesh.triangles.iter().zip(&comps) {
-        let tri = t.map(|i| mesh.positions[i as usize]);
-        let o = *origin[c as usize].get_or_insert(tri[0]);
-        volume[c as usize] += tet_volume(tri, o);
         if !touches[c as usize] {
-            let cell = g.lattice.cell_of(tri[0]);
-            touches[c as usize] =
-                (0..8).any(|k| membrane.contains(&[cell[0] + (k & 1), cell[1] + ((k >> 1) & 1), cell[2] + ((k >> 2) & 1)]));
+            let cell = g.lattice.cell_of(mesh.positions[t[0] as usize]);
+            // The membrane is sorted (lattice order).
+            touches[c as usize] = (0..8).any(|k| g.membrane.binary_search(&add(cell, corner_offset(k))).is_ok());
         }
     }
     let gone: Vec<bool> = (0..n).map(|c| touches[c] && volume[c] < 0.0).collect();

@@ -428,13 +428,10 @@ fn ray_hits(o: V3, d: V3, a: V3, b: V3, c: V3) -> bool {
 /// Each shell's signed volume sign must match its nesting parity (cavities are negative).
 fn outward(mesh: &TriMesh, comps: &[u32], n: usize) -> bool {
     let mut faces: Vec<Vec<u32>> = vec![Vec::new(); n];
-    let mut vol = vec![0f64; n];
-    let o = mesh.positions.first().copied().unwrap_or([0.0; 3]);
-    for (i, t) in mesh.triangles.iter().enumerate() {
-        let c = comps[i] as usize;
-        faces[c].push(i as u32);
-        vol[c] += super::tet_volume(t.map(|v| mesh.positions[v as usize]), o);
+    for (i, &c) in comps.iter().enumerate() {
+        faces[c as usize].push(i as u32);
     }
+    let vol = mesh.component_volumes(comps, n);
     if n > 256 {
         // Too many shells for pairwise tests: fall back to the total.
         return vol.iter().sum::<f64>() > 0.0;
