@@ -118,6 +118,23 @@ pub struct MeshConfig {
     /// and on rotor and a void of fandisk at high noise (means: genus 1.0 → 0.9, components
     /// 1.4 → 1.35, Chamfer×100 0.659 → 0.658; BENCHMARKS.md, session 43).
     pub tunnel_logit: f64,
+    /// `recon`: a lattice point outside the input's blocking band (voxels of half a local
+    /// radius, the band 2 voxels wide) from which at least this share of 64 straight rays
+    /// leaves the object's box unblocked is outside, whatever the network says
+    /// ([`crate::mesh::visibility`]); 0 = off. It empties the open containers the network fills
+    /// (rotor's thin-walled cup: Chamfer×100 3.302 → 1.121, IoU 0.260 → 0.576; BENCHMARKS.md,
+    /// session 44).
+    pub carve_escape: f64,
+    /// `recon`: a lattice point outside that band from which every one of the 64 rays is
+    /// blocked is inside, whatever the network says ([`crate::mesh::visibility`]): no scanner
+    /// sees into a closed hollow (rotor's flange: with it rotor's IoU 0.576 → 0.710). Off by
+    /// default: where a narrow pocket's mouth is closed by the band it fills the pocket's core
+    /// and leaves a shell of outside round it (abc 00010071: genus 3 → 25; session 44).
+    pub fill_enclosed: bool,
+    /// `recon`: closed components facing inward (voids inside the object) are removed
+    /// ([`crate::mesh::visibility::remove_voids`]): no scan sees into a closed hollow, so a
+    /// void is the network's (fandisk at high noise: 6 components → 1; session 44).
+    pub remove_voids: bool,
 }
 
 impl Default for MeshConfig {
@@ -131,6 +148,9 @@ impl Default for MeshConfig {
             smooth_sigma: 2.0 / 256.0,
             unsupported_radii: 1.25,
             tunnel_logit: 1.0,
+            carve_escape: 0.1,
+            fill_enclosed: false,
+            remove_voids: true,
         }
     }
 }
@@ -422,6 +442,9 @@ impl Config {
         if !(self.mesh.tunnel_logit.is_finite() && (0.0..=10.0).contains(&self.mesh.tunnel_logit)) {
             return inv("mesh.tunnel_logit", self.mesh.tunnel_logit.to_string(), "must be in 0..=10 (a logit)");
         }
+        if !(self.mesh.carve_escape.is_finite() && (0.0..=1.0).contains(&self.mesh.carve_escape)) {
+            return inv("mesh.carve_escape", self.mesh.carve_escape.to_string(), "must be in 0..=1 (a share of the rays; 0 = off)");
+        }
         if !(self.mesh.smooth_sigma.is_finite() && (0.0..=0.05).contains(&self.mesh.smooth_sigma)) {
             return inv("mesh.smooth_sigma", self.mesh.smooth_sigma.to_string(), "must be in 0..=0.05 (of the object's size)");
         }
@@ -627,6 +650,13 @@ mod tests {
     fn tunnel_logit_must_be_a_finite_logit_from_zero_to_ten() {
         for (v, ok) in [(-0.5, false), (0.0, true), (1.0, true), (10.0, true), (10.5, false), (f64::NAN, false)] {
             assert_eq!(accepted(|c| c.mesh.tunnel_logit = v, "mesh.tunnel_logit"), ok, "{v}");
+        }
+    }
+
+    #[test]
+    fn carve_escape_must_be_a_share_of_the_rays() {
+        for (v, ok) in [(-0.1, false), (0.0, true), (0.1, true), (1.0, true), (1.01, false), (f64::NAN, false), (f64::INFINITY, false)] {
+            assert_eq!(accepted(|c| c.mesh.carve_escape = v, "mesh.carve_escape"), ok, "{v}");
         }
     }
 }

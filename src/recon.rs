@@ -15,6 +15,7 @@ use crate::error::{Error, ExitCode, MeshError, ModelError, Result};
 use crate::io::{self, ReadOptions, ply_writer::PlyWriteOptions};
 use crate::mesh::grow::{GrowConfig, reconstruct};
 use crate::mesh::support::remove_unsupported;
+use crate::mesh::visibility::{Visibility, remove_voids};
 use crate::mesh::{Lattice, Occupancy, validate::validate};
 use crate::model::engine::Ensemble;
 use crate::model::weights;
@@ -65,6 +66,10 @@ struct EngineField<'a> {
     engine: &'a mut Ensemble,
     batch: usize,
     buf: Vec<[f32; 3]>,
+    carve: Option<&'a Visibility>,
+    fill: bool,
+    carved: u64,
+    filled: u64,
 }
 
 impl Occupancy for EngineField<'_> {
@@ -72,6 +77,11 @@ impl Occupancy for EngineField<'_> {
         self.buf.clear();
         self.buf.extend(points.iter().map(|p| p.map(|c| c as f32)));
         self.engine.occupancy(&self.buf, out, self.batch);
+        if let Some(v) = self.carve {
+            let (c, f) = v.carve(points, out, self.fill);
+            self.carved += c;
+            self.filled += f;
+        }
         Ok(())
     }
 }
@@ -123,9 +133,22 @@ pub fn run(input: &Path, output: &Path, cfg: &Config) -> Result<ExitCode> {
         tunnel_logit: cfg.mesh.tunnel_logit as f32,
     };
     let seeds: Vec<[f64; 3]> = model_pts.iter().map(|p| p.map(f64::from)).collect();
-    let mut field = EngineField { engine: &mut engine, batch: cfg.mesh.batch_queries as usize, buf: Vec::new() };
+    let carve = (cfg.mesh.carve_escape > 0.0 || cfg.mesh.fill_enclosed)
+        .then(|| Visibility::new(&seeds, [-0.5; 3], 1.0, cfg.mesh.carve_escape))
+        .flatten();
+    let mut field = EngineField {
+        engine: &mut engine,
+        batch: cfg.mesh.batch_queries as usize,
+        buf: Vec::new(),
+        carve: carve.as_ref(),
+        fill: cfg.mesh.fill_enclosed,
+        carved: 0,
+        filled: 0,
+    };
     let (mesh, gs) = reconstruct(lattice, &seeds, &mut field, &gcfg)?;
-    let (mut mesh, support) = remove_unsupported(mesh, &seeds, cfg.mesh.unsupported_radii);
+    let (carved, filled) = (field.carved, field.filled);
+    let (mesh, support) = remove_unsupported(mesh, &seeds, cfg.mesh.unsupported_radii);
+    let (mut mesh, voids, _) = if cfg.mesh.remove_voids { remove_voids(mesh) } else { (mesh, 0, 0) };
     for p in &mut mesh.positions {
         *p = [0, 1, 2].map(|a| p[a] * scale + centre[a]);
     }
@@ -139,6 +162,9 @@ pub fn run(input: &Path, output: &Path, cfg: &Config) -> Result<ExitCode> {
         unsupported_faces = support.removed_faces,
         tunnel_points = gs.tunnels.kept,
         tunnel_voids = gs.tunnels.cavities_removed,
+        carved_points = carved,
+        filled_points = filled,
+        voids_removed = voids,
         encode_secs = t_enc,
         total_secs = t0.elapsed().as_secs_f64(),
         "meshed"

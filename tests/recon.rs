@@ -44,12 +44,13 @@ fn recon_writes_only_validated_meshes() {
     }
     std::fs::write(&pts, text).unwrap();
     let out = dir.path().join("m.ply");
-    // Tunnel closing on (`mesh.tunnel_logit`), from a config file.
-    let tunnels = dir.path().join("tunnels.toml");
-    std::fs::write(&tunnels, "[mesh]\ntunnel_logit = 1.0\n").unwrap();
+    // The defaults close tunnels, carve by visibility and remove voids (`mesh.tunnel_logit`,
+    // `mesh.carve_escape`, `mesh.remove_voids`); a config file turns all three off.
+    let tunnels = dir.path().join("off.toml");
+    std::fs::write(&tunnels, "[mesh]\ntunnel_logit = 0.0\ncarve_escape = 0.0\nremove_voids = false\n").unwrap();
     let tunnels = tunnels.to_str().unwrap();
-    // One frame, then a rotation ensemble of three (`--rotations`), then one frame with tunnel
-    // closing: the same contract.
+    // One frame, then a rotation ensemble of three (`--rotations`), then one frame without
+    // those steps: the same contract.
     for (rotations, config) in [("1", None), ("3", None), ("1", Some(tunnels))] {
         let _ = std::fs::remove_file(&out);
         let mut extra = vec!["--resolution", "24", "--rotations", rotations];

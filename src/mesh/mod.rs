@@ -15,6 +15,7 @@ pub mod support;
 pub mod tables;
 pub mod topology;
 pub mod validate;
+pub mod visibility;
 
 use crate::error::MeshError;
 

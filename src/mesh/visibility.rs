@@ -1,0 +1,328 @@
+//! What the scan's free space says (`mesh.carve_escape`, `mesh.remove_voids`,
+//! `mesh.fill_enclosed`; `recon`): a lattice point outside the input's blocking band from which
+//! a share of straight rays leaves the object's box without passing within about a local radius
+//! of an input point lies in open space; one from which every ray is blocked lies in space the
+//! input encloses, which no scanner sees into. The learned field is overruled at such points:
+//! carved to outside, filled to inside. Its mistakes there are the insides of open containers it fills — rotor's thin-walled
+//! cup, whose two wall sides its patches cannot tell apart — and hollows it leaves in thick
+//! parts (rotor's flange, fandisk's voids at high noise). Near the input (within the band) the
+//! network decides, so the surface stays where it puts it. The fill is off by default: where
+//! the band closes a narrow pocket's mouth it fills the pocket's core and leaves a shell of
+//! outside round it, full of handles (abc 00010071: genus 3 → 25); removing whole voids
+//! ([`remove_voids`]) is safe and on.
+//!
+//! Why rays and not a flood fill from the box: a flood reaches the inside of a solid through any
+//! scan shadow wider than the band, while a ray test needs the opening to fill a share of the
+//! sphere of directions. Measured on dense lattices of the field (BENCHMARKS.md, Meshing,
+//! "Carving what the scan saw", session 44): in a sample of the points outside the band that
+//! the network and the ground truth both put inside, on 20 scans and 10 abc scans with scan
+//! shadows, none saw 10 % of the rays escape but on one abc shape (87 of 210 there), while 99 %
+//! of rotor's wrongly filled cup did; of the points both put outside, 0–0.5 % were enclosed.
+
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use std::sync::atomic::{AtomicU8, Ordering};
+
+use rayon::prelude::*;
+
+use super::TriMesh;
+
+/// Rays cast from each tested point (a Fibonacci sphere: even spread, deterministic).
+pub const DIRECTIONS: usize = 64;
+/// A voxel within this many voxels (Chebyshev) of one holding an input point blocks rays, and
+/// points in it are not judged: near the surface the network decides.
+pub const BLOCK_VOXELS: usize = 2;
+/// The voxel is half the median local radius (distance to the 8th nearest input point, itself
+/// included: [`super::support::RADIUS_NEIGHBOURS`]), so that the blocking band, ±2 voxels, is
+/// one local radius and the sampled surface stops rays; at most this many voxels per side.
+pub const MAX_VOXELS_PER_SIDE: usize = 256;
+/// The value a carved point gets: plainly outside, of the size the network gives open space
+/// near a surface.
+pub const CARVED_LOGIT: f32 = 2.0;
+
+/// The blocking voxels over a cube and the ray test on them: at most 256³ voxels, two bytes
+/// each (blocked, cached answer), so 34 MB at most whatever the input.
+pub struct Visibility {
+    g: usize,
+    lo: [f64; 3],
+    voxel: f64,
+    blocked: Vec<bool>,
+    dirs: Vec<[f64; 3]>,
+    need: usize,
+    /// What each voxel's centre sees, once computed (0 = not yet): a lattice point is judged
+    /// by its voxel (a voxel holds about 8 lattice points at the default resolution).
+    cache: Vec<AtomicU8>,
+}
+
+impl Visibility {
+    /// Flags for `points` within the cube `lo .. lo + side`; a point is open when at least
+    /// `min_escape` of the rays leave the cube (0: never). `None` with no points or
+    /// `min_escape` not in [0, 1].
+    pub fn new(points: &[[f64; 3]], lo: [f64; 3], side: f64, min_escape: f64) -> Option<Self> {
+        if points.is_empty() || !(0.0..=1.0).contains(&min_escape) || side.is_nan() || side <= 0.0 {
+            return None;
+        }
+        let radius = median_local_radius(points);
+        let g = ((side / (0.5 * radius)).ceil() as usize).clamp(16, MAX_VOXELS_PER_SIDE);
+        let voxel = side / g as f64;
+        let mut raw = vec![false; g * g * g];
+        for p in points {
+            if let Some(i) = voxel_of(p, lo, voxel, g) {
+                raw[i] = true;
+            }
+        }
+        let blocked = dilate(&raw, g, BLOCK_VOXELS);
+        let dirs = (0..DIRECTIONS)
+            .map(|i| {
+                let t = (i as f64 + 0.5) / DIRECTIONS as f64;
+                let phi = (1.0 - 2.0 * t).acos();
+                let theta = std::f64::consts::PI * (1.0 + 5f64.sqrt()) * (i as f64 + 0.5);
+                [theta.cos() * phi.sin(), theta.sin() * phi.sin(), phi.cos()]
+            })
+            .collect();
+        let need = if min_escape > 0.0 { ((min_escape * DIRECTIONS as f64).ceil() as usize).clamp(1, DIRECTIONS) } else { usize::MAX };
+        let cache = (0..blocked.len()).map(|_| AtomicU8::new(0)).collect();
+        Some(Visibility { g, lo, voxel, blocked, dirs, need, cache })
+    }
+
+    /// Edge length of one voxel.
+    pub fn voxel_size(&self) -> f64 {
+        self.voxel
+    }
+
+    /// What the rays from the centre of `p`'s voxel see: [`Seen::Open`] when the voxel lies
+    /// outside the blocking band and at least the threshold's share of the rays leave the cube
+    /// unblocked, [`Seen::Enclosed`] when it lies outside the band and every ray is blocked,
+    /// else [`Seen::Near`] or [`Seen::Between`]. Points outside the cube are [`Seen::Near`]
+    /// (not judged).
+    pub fn seen(&self, p: &[f64; 3]) -> Seen {
+        let Some(i) = voxel_of(p, self.lo, self.voxel, self.g) else { return Seen::Near };
+        if self.blocked[i] {
+            return Seen::Near;
+        }
+        let known = self.cache[i].load(Ordering::Relaxed);
+        if known != 0 {
+            return Seen::from_code(known);
+        }
+        let (x, y, z) = (i % self.g, (i / self.g) % self.g, i / (self.g * self.g));
+        let c = [x, y, z].map(|k| k as f64 + 0.5);
+        let seen = self.rays_from([0, 1, 2].map(|a| self.lo[a] + c[a] * self.voxel));
+        // Racing threads compute the same value: the store is idempotent.
+        self.cache[i].store(seen as u8, Ordering::Relaxed);
+        seen
+    }
+
+    /// The ray test from `p` (not in a blocked voxel).
+    fn rays_from(&self, p: [f64; 3]) -> Seen {
+        let mut escaped = 0;
+        let step = 0.5 * self.voxel;
+        for d in &self.dirs {
+            let mut x = p;
+            let out = loop {
+                x = [0, 1, 2].map(|a| x[a] + step * d[a]);
+                match voxel_of(&x, self.lo, self.voxel, self.g) {
+                    None => break true,
+                    Some(j) if self.blocked[j] => break false,
+                    Some(_) => {}
+                }
+            };
+            if out {
+                escaped += 1;
+                if escaped >= self.need {
+                    return Seen::Open;
+                }
+            }
+        }
+        if escaped == 0 { Seen::Enclosed } else { Seen::Between }
+    }
+
+    /// Whether `p` lies in open space ([`Seen::Open`]).
+    pub fn is_exterior(&self, p: &[f64; 3]) -> bool {
+        self.seen(p) == Seen::Open
+    }
+
+    /// Sets every inside value (`< 0`) whose point is [`Seen::Open`] to [`CARVED_LOGIT`] and,
+    /// with `fill`, every outside value whose point is [`Seen::Enclosed`] to
+    /// −[`CARVED_LOGIT`]; returns how many of each.
+    pub fn carve(&self, points: &[[f64; 3]], values: &mut [f32], fill: bool) -> (u64, u64) {
+        values
+            .par_iter_mut()
+            .zip(points.par_iter())
+            .map(|(v, p)| {
+                if *v < 0.0 {
+                    if self.seen(p) == Seen::Open {
+                        *v = CARVED_LOGIT;
+                        return (1, 0);
+                    }
+                } else if fill && self.seen(p) == Seen::Enclosed {
+                    *v = -CARVED_LOGIT;
+                    return (0, 1);
+                }
+                (0, 0)
+            })
+            .reduce(|| (0, 0), |a, b| (a.0 + b.0, a.1 + b.1))
+    }
+}
+
+/// What a point's rays see ([`Visibility::seen`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u8)]
+pub enum Seen {
+    /// Within the blocking band of the input, or outside the cube: not judged.
+    Near = 1,
+    /// Enough rays leave the cube: open space.
+    Open,
+    /// Every ray is blocked by the input.
+    Enclosed,
+    /// Some rays leave, too few.
+    Between,
+}
+
+impl Seen {
+    fn from_code(c: u8) -> Seen {
+        match c {
+            1 => Seen::Near,
+            2 => Seen::Open,
+            3 => Seen::Enclosed,
+            _ => Seen::Between,
+        }
+    }
+}
+
+/// Removes every closed component of negative volume — the wall of a void inside the object:
+/// no scan sees into a closed hollow, so with [`Seen::Enclosed`] space filled, a void left is
+/// the network's (the part of it within the blocking band, which the fill cannot judge).
+/// Returns the mesh and how many components and faces went.
+pub fn remove_voids(mesh: TriMesh) -> (TriMesh, u64, u64) {
+    let comps = mesh.triangle_components();
+    let n = comps.iter().map(|&c| c as usize + 1).max().unwrap_or(0);
+    if n <= 1 {
+        return (mesh, 0, 0);
+    }
+    let void: Vec<bool> = mesh.component_volumes(&comps, n).iter().map(|&v| v < 0.0).collect();
+    let removed = void.iter().filter(|&&v| v).count() as u64;
+    if removed == 0 {
+        return (mesh, 0, 0);
+    }
+    let faces = comps.iter().filter(|&&c| void[c as usize]).count() as u64;
+    (mesh.retain_triangles(|i| !void[comps[i] as usize]), removed, faces)
+}
+
+fn voxel_of(p: &[f64; 3], lo: [f64; 3], voxel: f64, g: usize) -> Option<usize> {
+    let mut i = [0usize; 3];
+    for a in 0..3 {
+        let c = ((p[a] - lo[a]) / voxel).floor();
+        if c.is_nan() || c < 0.0 || c >= g as f64 {
+            return None;
+        }
+        i[a] = c as usize;
+    }
+    Some((i[2] * g + i[1]) * g + i[0])
+}
+
+/// Chebyshev dilation by `k` voxels: a 1-D running OR along each axis in turn.
+fn dilate(grid: &[bool], g: usize, k: usize) -> Vec<bool> {
+    let mut cur = grid.to_vec();
+    for stride in [1, g, g * g] {
+        let mut next = vec![false; cur.len()];
+        for (i, out) in next.iter_mut().enumerate() {
+            let c = (i / stride) % g;
+            let (a, b) = (c.saturating_sub(k), (c + k).min(g - 1));
+            let base = i - c * stride;
+            *out = (a..=b).any(|t| cur[base + t * stride]);
+        }
+        cur = next;
+    }
+    cur
+}
+
+/// Median over (a stride sample of at most 20,000) points of the distance to the 8th nearest.
+fn median_local_radius(points: &[[f64; 3]]) -> f64 {
+    let Ok(tree) = ImmutableKdTree::<f64, 3>::new_from_slice(points) else { return 0.0 };
+    let k = std::num::NonZero::new(super::support::RADIUS_NEIGHBOURS.min(points.len())).expect("points is not empty");
+    let stride = points.len().div_ceil(20_000).max(1);
+    let mut r: Vec<f64> = points
+        .par_iter()
+        .step_by(stride)
+        .map(|p| tree.query(p).nearest_n::<SquaredEuclidean<f64>>(k).execute().iter().map(|n| n.distance).fold(0.0, f64::max).sqrt())
+        .collect();
+    let m = r.len() / 2;
+    r.select_nth_unstable_by(m, f64::total_cmp);
+    r[m]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Points on a sphere of radius `r` (Fibonacci), minus a polar cap above `cap_z` (an open
+    /// bowl when `cap_z < r`).
+    fn sphere(r: f64, n: usize, cap_z: f64) -> Vec<[f64; 3]> {
+        (0..n)
+            .map(|i| {
+                let t = (i as f64 + 0.5) / n as f64;
+                let phi = (1.0 - 2.0 * t).acos();
+                let th = std::f64::consts::PI * (1.0 + 5f64.sqrt()) * i as f64;
+                [r * th.cos() * phi.sin(), r * th.sin() * phi.sin(), r * phi.cos()]
+            })
+            .filter(|p| p[2] <= cap_z)
+            .collect()
+    }
+
+    #[test]
+    fn a_closed_sphere_hides_its_inside_and_an_open_bowl_shows_it() {
+        let closed = sphere(0.3, 40_000, 1.0);
+        let v = Visibility::new(&closed, [-0.5; 3], 1.0, 0.25).unwrap();
+        assert_eq!(v.seen(&[0.0, 0.0, 0.0]), Seen::Enclosed);
+        assert_eq!(v.seen(&[0.1, -0.1, 0.05]), Seen::Enclosed);
+        // Outside, far from the surface, most rays leave.
+        assert!(v.is_exterior(&[0.42, 0.42, 0.0]));
+        // Near the surface nothing is judged.
+        assert_eq!(v.seen(&[0.0, 0.0, 0.305]), Seen::Near);
+        // The bowl: the cap above z = 0.1 cut away; from its centre the opening fills a third of
+        // the sphere of directions, from near its bottom a ninth.
+        let bowl = sphere(0.3, 40_000, 0.1);
+        let v = Visibility::new(&bowl, [-0.5; 3], 1.0, 0.25).unwrap();
+        assert!(v.is_exterior(&[0.0, 0.0, 0.0]));
+        assert_eq!(v.seen(&[0.0, 0.0, -0.25]), Seen::Between, "deep in the bowl the opening is small");
+    }
+
+    #[test]
+    fn carve_changes_only_inside_values_of_exterior_points() {
+        let bowl = sphere(0.3, 40_000, 0.1);
+        let v = Visibility::new(&bowl, [-0.5; 3], 1.0, 0.25).unwrap();
+        let pts = [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.1, 0.0, -0.1], [0.0, 0.0, -0.25]];
+        let mut vals = [-3.0, 0.5, -1.0, -2.0];
+        let (n, filled) = v.carve(&pts, &mut vals, false);
+        assert_eq!(filled, 0);
+        assert_eq!(vals[1], 0.5, "outside values stay");
+        assert_eq!(vals[0], CARVED_LOGIT);
+        assert_eq!(vals[3], -2.0);
+        assert_eq!(n as usize, vals.iter().filter(|&&x| x == CARVED_LOGIT).count());
+    }
+
+    #[test]
+    fn dilation_is_a_chebyshev_cube() {
+        let g = 9;
+        let mut grid = vec![false; g * g * g];
+        grid[(4 * g + 4) * g + 4] = true;
+        let d = dilate(&grid, g, 2);
+        for z in 0..g {
+            for y in 0..g {
+                for x in 0..g {
+                    let want = [x, y, z].iter().all(|&c| (2..=6).contains(&c));
+                    assert_eq!(d[(z * g + y) * g + x], want, "{x} {y} {z}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn rejects_what_it_cannot_judge() {
+        assert!(Visibility::new(&[], [-0.5; 3], 1.0, 0.25).is_none());
+        let pts = sphere(0.3, 1000, 1.0);
+        assert!(Visibility::new(&pts, [-0.5; 3], 1.0, -0.1).is_none());
+        assert!(Visibility::new(&pts, [-0.5; 3], 1.0, 1.5).is_none());
+        let v = Visibility::new(&pts, [-0.5; 3], 1.0, 0.25).unwrap();
+        assert!(!v.is_exterior(&[2.0, 0.0, 0.0]));
+    }
+}
