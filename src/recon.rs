@@ -1,11 +1,13 @@
 //! `recon`: one object, no tiling, normalised as the reference does (bounding-box centre,
 //! largest side × 1.05). The field is the mean over `model.rotations` rotated encodings
-//! ([`crate::model::engine::Ensemble`]; one by default); region growing runs on a lattice of
-//! `resolution` cells per side over its Gaussian low-pass (`mesh.smooth_sigma`,
-//! [`crate::mesh::smooth`]); the holes the field nearly closes are closed by membranes
-//! (`mesh.tunnel_logit`, [`crate::mesh::topology`]) and the components no input point supports
-//! removed (`mesh.unsupported_radii`, [`crate::mesh::support`]); output in input coordinates.
-//! This is the path compared with the paper's tables.
+//! ([`crate::model::engine::Ensemble`]; one by default), overruled where the scan's free space
+//! is plain (`mesh.carve_escape`, `mesh.fill_enclosed`, [`crate::mesh::visibility`]); region
+//! growing runs on a lattice of `resolution` cells per side over its Gaussian low-pass
+//! (`mesh.smooth_sigma`, [`crate::mesh::smooth`]); the holes the field nearly closes are closed
+//! by membranes (`mesh.tunnel_logit`, [`crate::mesh::topology`]), the components no input point
+//! supports removed (`mesh.unsupported_radii`, [`crate::mesh::support`]) and so are voids
+//! (`mesh.remove_voids`); output in input coordinates. This is the path compared with the
+//! paper's tables.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;

@@ -3,13 +3,13 @@
 //! a share of straight rays leaves the object's box without passing within about a local radius
 //! of an input point lies in open space; one from which every ray is blocked lies in space the
 //! input encloses, which no scanner sees into. The learned field is overruled at such points:
-//! carved to outside, filled to inside. Its mistakes there are the insides of open containers it fills — rotor's thin-walled
-//! cup, whose two wall sides its patches cannot tell apart — and hollows it leaves in thick
-//! parts (rotor's flange, fandisk's voids at high noise). Near the input (within the band) the
-//! network decides, so the surface stays where it puts it. The fill is off by default: where
-//! the band closes a narrow pocket's mouth it fills the pocket's core and leaves a shell of
-//! outside round it, full of handles (abc 00010071: genus 3 → 25); removing whole voids
-//! ([`remove_voids`]) is safe and on.
+//! carved to outside, filled to inside. Its mistakes there are the insides of open containers
+//! it fills — rotor's thin-walled cup, whose two wall sides its patches cannot tell apart — and
+//! hollows it leaves in thick parts (rotor's flange, fandisk's voids at high noise). Near the
+//! input (within the band) the network decides, so the surface stays where it puts it. The
+//! fill is off by default: where the band closes a narrow pocket's mouth it fills the pocket's
+//! core and leaves a shell of outside round it, full of handles (abc 00010071: genus 3 → 25);
+//! removing whole voids ([`remove_voids`]) is safe and on.
 //!
 //! Why rays and not a flood fill from the box: a flood reaches the inside of a solid through any
 //! scan shadow wider than the band, while a ray test needs the opening to fill a share of the
@@ -82,11 +82,6 @@ impl Visibility {
         let need = if min_escape > 0.0 { ((min_escape * DIRECTIONS as f64).ceil() as usize).clamp(1, DIRECTIONS) } else { usize::MAX };
         let cache = (0..blocked.len()).map(|_| AtomicU8::new(0)).collect();
         Some(Visibility { g, lo, voxel, blocked, dirs, need, cache })
-    }
-
-    /// Edge length of one voxel.
-    pub fn voxel_size(&self) -> f64 {
-        self.voxel
     }
 
     /// What the rays from the centre of `p`'s voxel see: [`Seen::Open`] when the voxel lies
