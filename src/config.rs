@@ -126,10 +126,12 @@ pub struct MeshConfig {
     /// session 44).
     pub carve_escape: f64,
     /// `recon`: a lattice point outside that band from which every one of the 64 rays is
-    /// blocked is inside, whatever the network says ([`crate::mesh::visibility`]): no scanner
-    /// sees into a closed hollow (rotor's flange: with it rotor's IoU 0.576 → 0.710). Off by
-    /// default: where a narrow pocket's mouth is closed by the band it fills the pocket's core
-    /// and leaves a shell of outside round it (abc 00010071: genus 3 → 25; session 44).
+    /// blocked is inside, whatever the network says, and so is a point in the band near the
+    /// core of such a hollow ([`crate::mesh::visibility::Visibility::fills`]): no scanner sees
+    /// into a closed hollow. With it all five noise-free genus checks pass (rotor 1 / 6 →
+    /// 1 / 1, IoU 0.576 → 0.721; 20-scan means better but for components); off by default
+    /// because abc 00994122 gains a component (1 → 2, Chamfer×100 0.787 → 0.845) and abc
+    /// 00010071 handles (5 / 3 → 4 / 12; BENCHMARKS.md, session 44).
     pub fill_enclosed: bool,
     /// `recon`: closed components facing inward (voids inside the object) are removed
     /// ([`crate::mesh::visibility::remove_voids`]): no scan sees into a closed hollow, so a

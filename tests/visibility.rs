@@ -158,4 +158,14 @@ fn a_hollow_the_points_enclose_is_filled_only_with_fill_on() {
     assert!((cleaned.signed_volume() - cup_volume()).abs() < 0.1 * cup_volume());
     let (same, removed, _) = remove_voids(filled.clone());
     assert_eq!((same.triangles.len(), removed), (filled.triangles.len(), 0));
+    // A hollow reaching into the blocking band (0.01 from the floor's faces, the band one local
+    // radius): filled whole, the band part with the core, no shell of outside left round it.
+    let wide = |p: [f64; 3]| {
+        let d = (p[0] * p[0] + p[1] * p[1] + (p[2] - Z_LO - 0.5 * FLOOR).powi(2)).sqrt();
+        if in_cup(p) && d > 0.07 { -1.0 } else { 1.0 }
+    };
+    assert_eq!(comps(&mesh(wide, &every, None, false)), 2);
+    let m = mesh(wide, &every, Some(&vis), true);
+    assert_eq!(comps(&m), 1);
+    assert!((m.signed_volume() - cup_volume()).abs() < 0.05 * cup_volume(), "{} against {}", m.signed_volume(), cup_volume());
 }

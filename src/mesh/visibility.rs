@@ -6,10 +6,11 @@
 //! carved to outside, filled to inside. Its mistakes there are the insides of open containers
 //! it fills — rotor's thin-walled cup, whose two wall sides its patches cannot tell apart — and
 //! hollows it leaves in thick parts (rotor's flange, fandisk's voids at high noise). Near the
-//! input (within the band) the network decides, so the surface stays where it puts it. The
-//! fill is off by default: where the band closes a narrow pocket's mouth it fills the pocket's
-//! core and leaves a shell of outside round it, full of handles (abc 00010071: genus 3 → 25);
-//! removing whole voids ([`remove_voids`]) is safe and on.
+//! input (within the band) the network decides, so the surface stays where it puts it — but
+//! for the band round a thick enclosed core, which the fill takes too ([`Visibility::fills`]).
+//! The fill gives rotor its genus and is still off by default: on two abc shapes it adds a
+//! component or handles (00994122: 1 → 2 components; 00010071: genus 3 → 12); removing whole
+//! voids ([`remove_voids`]) is safe and on.
 //!
 //! Why rays and not a flood fill from the box: a flood reaches the inside of a solid through any
 //! scan shadow wider than the band, while a ray test needs the opening to fill a share of the
@@ -94,6 +95,11 @@ impl Visibility {
         if self.blocked[i] {
             return Seen::Near;
         }
+        self.seen_voxel(i)
+    }
+
+    /// [`Visibility::seen`] of voxel `i` (not blocked), cached.
+    fn seen_voxel(&self, i: usize) -> Seen {
         let known = self.cache[i].load(Ordering::Relaxed);
         if known != 0 {
             return Seen::from_code(known);
@@ -130,6 +136,54 @@ impl Visibility {
         if escaped == 0 { Seen::Enclosed } else { Seen::Between }
     }
 
+    /// Whether the fill takes `p`: its voxel is [`Seen::Enclosed`], or it lies in the blocking
+    /// band within [`BLOCK_VOXELS`] + 1 of a voxel that is enclosed with all 26 neighbours
+    /// ([`Visibility::deep`]). The band part of a hollow, between its core and the input, would
+    /// otherwise stay outside as a shell round the filled core, full of handles where channels
+    /// in the band open it (abc 00010071, rotor's flange); only a thick core reaches into the
+    /// band, so the few enclosed voxels beside a noisy surface grow no blobs.
+    pub fn fills(&self, p: &[f64; 3]) -> bool {
+        match self.seen(p) {
+            Seen::Enclosed => true,
+            Seen::Near => {
+                let Some(i) = voxel_of(p, self.lo, self.voxel, self.g) else { return false };
+                let g = self.g;
+                let c = [i % g, (i / g) % g, i / (g * g)];
+                let k = BLOCK_VOXELS + 1;
+                let r = |a: usize| c[a].saturating_sub(k)..=(c[a] + k).min(g - 1);
+                r(2).any(|z| {
+                    r(1).any(|y| {
+                        r(0).any(|x| {
+                            let j = (z * g + y) * g + x;
+                            self.deep(j)
+                        })
+                    })
+                })
+            }
+            _ => false,
+        }
+    }
+
+    /// Voxel `j` and its 26 neighbours are all enclosed (none blocked): the core of a hollow.
+    fn deep(&self, j: usize) -> bool {
+        let g = self.g;
+        let c = [j % g, (j / g) % g, j / (g * g)];
+        if c.iter().any(|&v| v == 0 || v + 1 >= g) {
+            return false;
+        }
+        for dz in 0..3 {
+            for dy in 0..3 {
+                for dx in 0..3 {
+                    let i = ((c[2] + dz - 1) * g + c[1] + dy - 1) * g + c[0] + dx - 1;
+                    if self.blocked[i] || self.seen_voxel(i) != Seen::Enclosed {
+                        return false;
+                    }
+                }
+            }
+        }
+        true
+    }
+
     /// Whether `p` lies in open space ([`Seen::Open`]).
     pub fn is_exterior(&self, p: &[f64; 3]) -> bool {
         self.seen(p) == Seen::Open
@@ -148,7 +202,7 @@ impl Visibility {
                         *v = CARVED_LOGIT;
                         return (1, 0);
                     }
-                } else if fill && self.seen(p) == Seen::Enclosed {
+                } else if fill && self.fills(p) {
                     *v = -CARVED_LOGIT;
                     return (0, 1);
                 }
