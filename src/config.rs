@@ -129,9 +129,9 @@ pub struct MeshConfig {
     /// blocked is inside, whatever the network says, and so is a point in the band near the
     /// core of such a hollow ([`crate::mesh::visibility::Visibility::fills`]): no scanner sees
     /// into a closed hollow. With it all five noise-free genus checks pass (rotor 1 / 6 →
-    /// 1 / 1, IoU 0.576 → 0.721; 20-scan means better but for components); off by default
-    /// because abc 00994122 gains a component (1 → 2, Chamfer×100 0.787 → 0.845) and abc
-    /// 00010071 handles (5 / 3 → 4 / 12; BENCHMARKS.md, session 44).
+    /// 1 / 1, IoU 0.576 → 0.721; 20-scan means better but for components; abc table sums
+    /// 24 / 45 → 14 / 33). Its costs: abc 00994122 gains a component (1 → 2, Chamfer×100
+    /// 0.787 → 0.845) and abc 00010071 handles (5 / 3 → 4 / 12; BENCHMARKS.md, session 44).
     pub fill_enclosed: bool,
     /// `recon`: closed components facing inward (voids inside the object) are removed
     /// ([`crate::mesh::visibility::remove_voids`]): no scan sees into a closed hollow, so a
@@ -151,7 +151,7 @@ impl Default for MeshConfig {
             unsupported_radii: 1.25,
             tunnel_logit: 1.0,
             carve_escape: 0.1,
-            fill_enclosed: false,
+            fill_enclosed: true,
             remove_voids: true,
         }
     }

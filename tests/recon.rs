@@ -44,10 +44,11 @@ fn recon_writes_only_validated_meshes() {
     }
     std::fs::write(&pts, text).unwrap();
     let out = dir.path().join("m.ply");
-    // The defaults close tunnels, carve by visibility and remove voids (`mesh.tunnel_logit`,
-    // `mesh.carve_escape`, `mesh.remove_voids`); a config file turns all three off.
+    // The defaults close tunnels, carve and fill by visibility and remove voids
+    // (`mesh.tunnel_logit`, `mesh.carve_escape`, `mesh.fill_enclosed`, `mesh.remove_voids`); a
+    // config file turns all four off.
     let tunnels = dir.path().join("off.toml");
-    std::fs::write(&tunnels, "[mesh]\ntunnel_logit = 0.0\ncarve_escape = 0.0\nremove_voids = false\n").unwrap();
+    std::fs::write(&tunnels, "[mesh]\ntunnel_logit = 0.0\ncarve_escape = 0.0\nfill_enclosed = false\nremove_voids = false\n").unwrap();
     let tunnels = tunnels.to_str().unwrap();
     // One frame, then a rotation ensemble of three (`--rotations`), then one frame without
     // those steps: the same contract.
