@@ -18,6 +18,12 @@ use super::TriMesh;
 /// noise and duplicates.
 pub const RADIUS_NEIGHBOURS: usize = 8;
 
+/// Distance from `p` to the farthest of its `k` nearest points in `tree` (itself included when
+/// it is one of them): the local radius of [`RADIUS_NEIGHBOURS`] points.
+pub fn local_radius(tree: &ImmutableKdTree<f64, 3>, p: &[f64; 3], k: std::num::NonZero<usize>) -> f64 {
+    tree.query(p).nearest_n::<SquaredEuclidean<f64>>(k).execute().iter().map(|r| r.distance).fold(0.0f64, f64::max).sqrt()
+}
+
 /// What [`remove_unsupported`] removed.
 #[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
 pub struct SupportStats {
@@ -68,13 +74,7 @@ pub fn remove_unsupported(mesh: TriMesh, points: &[[f64; 3]], max_radii: f64) ->
     let mut wanted: Vec<u32> = nearest.iter().map(|n| n.1).collect();
     wanted.sort_unstable();
     wanted.dedup();
-    let radius: FxHashMap<u32, f64> = wanted
-        .par_iter()
-        .map(|&p| {
-            let res = tree.query(&points[p as usize]).nearest_n::<SquaredEuclidean<f64>>(k).execute();
-            (p, res.iter().map(|r| r.distance).fold(0.0f64, f64::max).sqrt())
-        })
-        .collect();
+    let radius: FxHashMap<u32, f64> = wanted.par_iter().map(|&p| (p, local_radius(&tree, &points[p as usize], k))).collect();
     let mut per: Vec<Vec<f64>> = vec![Vec::new(); n];
     for (&v, &(d, p)) in others.iter().zip(&nearest) {
         // A point with all its neighbours on top of it has no radius: only a vertex on it is near.

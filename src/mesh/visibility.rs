@@ -20,7 +20,7 @@
 //! shadows, none saw 10 % of the rays escape but on one abc shape (87 of 210 there), while 99 %
 //! of rotor's wrongly filled cup did; of the points both put outside, 0–0.5 % were enclosed.
 
-use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use kiddo::ImmutableKdTree;
 use std::sync::atomic::{AtomicU8, Ordering};
 
 use rayon::prelude::*;
@@ -184,11 +184,6 @@ impl Visibility {
         true
     }
 
-    /// Whether `p` lies in open space ([`Seen::Open`]).
-    pub fn is_exterior(&self, p: &[f64; 3]) -> bool {
-        self.seen(p) == Seen::Open
-    }
-
     /// Sets every inside value (`< 0`) whose point is [`Seen::Open`] to [`CARVED_LOGIT`] and,
     /// with `fill`, every outside value whose point is [`Seen::Enclosed`] to
     /// −[`CARVED_LOGIT`]; returns how many of each.
@@ -289,11 +284,7 @@ fn median_local_radius(points: &[[f64; 3]]) -> f64 {
     let Ok(tree) = ImmutableKdTree::<f64, 3>::new_from_slice(points) else { return 0.0 };
     let k = std::num::NonZero::new(super::support::RADIUS_NEIGHBOURS.min(points.len())).expect("points is not empty");
     let stride = points.len().div_ceil(20_000).max(1);
-    let mut r: Vec<f64> = points
-        .par_iter()
-        .step_by(stride)
-        .map(|p| tree.query(p).nearest_n::<SquaredEuclidean<f64>>(k).execute().iter().map(|n| n.distance).fold(0.0, f64::max).sqrt())
-        .collect();
+    let mut r: Vec<f64> = points.par_iter().step_by(stride).map(|p| super::support::local_radius(&tree, p, k)).collect();
     let m = r.len() / 2;
     r.select_nth_unstable_by(m, f64::total_cmp);
     r[m]
@@ -324,14 +315,14 @@ mod tests {
         assert_eq!(v.seen(&[0.0, 0.0, 0.0]), Seen::Enclosed);
         assert_eq!(v.seen(&[0.1, -0.1, 0.05]), Seen::Enclosed);
         // Outside, far from the surface, most rays leave.
-        assert!(v.is_exterior(&[0.42, 0.42, 0.0]));
+        assert_eq!(v.seen(&[0.42, 0.42, 0.0]), Seen::Open);
         // Near the surface nothing is judged.
         assert_eq!(v.seen(&[0.0, 0.0, 0.305]), Seen::Near);
         // The bowl: the cap above z = 0.1 cut away; from its centre the opening fills a third of
         // the sphere of directions, from near its bottom a ninth.
         let bowl = sphere(0.3, 40_000, 0.1);
         let v = Visibility::new(&bowl, [-0.5; 3], 1.0, 0.25).unwrap();
-        assert!(v.is_exterior(&[0.0, 0.0, 0.0]));
+        assert_eq!(v.seen(&[0.0, 0.0, 0.0]), Seen::Open);
         assert_eq!(v.seen(&[0.0, 0.0, -0.25]), Seen::Between, "deep in the bowl the opening is small");
     }
 
@@ -372,6 +363,6 @@ mod tests {
         assert!(Visibility::new(&pts, [-0.5; 3], 1.0, -0.1).is_none());
         assert!(Visibility::new(&pts, [-0.5; 3], 1.0, 1.5).is_none());
         let v = Visibility::new(&pts, [-0.5; 3], 1.0, 0.25).unwrap();
-        assert!(!v.is_exterior(&[2.0, 0.0, 0.0]));
+        assert_eq!(v.seen(&[2.0, 0.0, 0.0]), Seen::Near);
     }
 }
