@@ -36,6 +36,12 @@ pub const BLOCK_VOXELS: usize = 2;
 /// included: [`super::support::RADIUS_NEIGHBOURS`]), so that the blocking band, ±2 voxels, is
 /// one local radius and the sampled surface stops rays; at most this many voxels per side.
 pub const MAX_VOXELS_PER_SIDE: usize = 256;
+/// The bits of a cache byte holding a [`Seen`] code.
+const SEEN_BITS: u8 = 0x07;
+/// Cache flag: the voxel's second answer (deep core, or band fill) is known ...
+const KNOWN: u8 = 0x08;
+/// ... and is yes.
+const YES: u8 = 0x10;
 /// The value a carved point gets: plainly outside, of the size the network gives open space
 /// near a surface.
 pub const CARVED_LOGIT: f32 = 2.0;
@@ -49,8 +55,11 @@ pub struct Visibility {
     blocked: Vec<bool>,
     dirs: Vec<[f64; 3]>,
     need: usize,
-    /// What each voxel's centre sees, once computed (0 = not yet): a lattice point is judged
-    /// by its voxel (a voxel holds about 8 lattice points at the default resolution).
+    /// Per voxel, once computed (0 = not yet): what its centre sees ([`SEEN_BITS`]; a lattice
+    /// point is judged by its voxel, which holds about 8 lattice points at the default
+    /// resolution) and, in [`KNOWN`] / [`YES`], [`Visibility::deep`] for a voxel outside the
+    /// band or the band fill ([`Visibility::fills`]) for one in it. Flags are set with
+    /// `fetch_or`: racing threads compute the same bits, so no store undoes another's.
     cache: Vec<AtomicU8>,
 }
 
@@ -100,15 +109,14 @@ impl Visibility {
 
     /// [`Visibility::seen`] of voxel `i` (not blocked), cached.
     fn seen_voxel(&self, i: usize) -> Seen {
-        let known = self.cache[i].load(Ordering::Relaxed);
+        let known = self.cache[i].load(Ordering::Relaxed) & SEEN_BITS;
         if known != 0 {
             return Seen::from_code(known);
         }
         let (x, y, z) = (i % self.g, (i / self.g) % self.g, i / (self.g * self.g));
         let c = [x, y, z].map(|k| k as f64 + 0.5);
         let seen = self.rays_from([0, 1, 2].map(|a| self.lo[a] + c[a] * self.voxel));
-        // Racing threads compute the same value: the store is idempotent.
-        self.cache[i].store(seen as u8, Ordering::Relaxed);
+        self.cache[i].fetch_or(seen as u8, Ordering::Relaxed);
         seen
     }
 
@@ -146,42 +154,52 @@ impl Visibility {
         match self.seen(p) {
             Seen::Enclosed => true,
             Seen::Near => {
+                // Near: outside the cube, or a blocked voxel, whose cache byte holds no code.
                 let Some(i) = voxel_of(p, self.lo, self.voxel, self.g) else { return false };
+                let known = self.cache[i].load(Ordering::Relaxed);
+                if known & KNOWN != 0 {
+                    return known & YES != 0;
+                }
                 let g = self.g;
                 let c = [i % g, (i / g) % g, i / (g * g)];
                 let k = BLOCK_VOXELS + 1;
                 let r = |a: usize| c[a].saturating_sub(k)..=(c[a] + k).min(g - 1);
-                r(2).any(|z| {
+                let fills = r(2).any(|z| {
                     r(1).any(|y| {
                         r(0).any(|x| {
                             let j = (z * g + y) * g + x;
                             self.deep(j)
                         })
                     })
-                })
+                });
+                self.cache[i].fetch_or(KNOWN | if fills { YES } else { 0 }, Ordering::Relaxed);
+                fills
             }
             _ => false,
         }
     }
 
     /// Voxel `j` and its 26 neighbours are all enclosed (none blocked): the core of a hollow.
+    /// Cached per voxel: a lattice point in the band asks about its 7³ voxels, and
+    /// neighbouring points ask about the same ones.
     fn deep(&self, j: usize) -> bool {
-        let g = self.g;
-        let c = [j % g, (j / g) % g, j / (g * g)];
-        if c.iter().any(|&v| v == 0 || v + 1 >= g) {
+        if self.blocked[j] {
             return false;
         }
-        for dz in 0..3 {
-            for dy in 0..3 {
-                for dx in 0..3 {
-                    let i = ((c[2] + dz - 1) * g + c[1] + dy - 1) * g + c[0] + dx - 1;
-                    if self.blocked[i] || self.seen_voxel(i) != Seen::Enclosed {
-                        return false;
-                    }
-                }
-            }
+        let known = self.cache[j].load(Ordering::Relaxed);
+        if known & KNOWN != 0 {
+            return known & YES != 0;
         }
-        true
+        let g = self.g;
+        let c = [j % g, (j / g) % g, j / (g * g)];
+        let deep = c.iter().all(|&v| v > 0 && v + 1 < g)
+            && (0..27).all(|n| {
+                let (dx, dy, dz) = (n % 3, (n / 3) % 3, n / 9);
+                let i = ((c[2] + dz - 1) * g + c[1] + dy - 1) * g + c[0] + dx - 1;
+                !self.blocked[i] && self.seen_voxel(i) == Seen::Enclosed
+            });
+        self.cache[j].fetch_or(KNOWN | if deep { YES } else { 0 }, Ordering::Relaxed);
+        deep
     }
 
     /// Sets every inside value (`< 0`) whose point is [`Seen::Open`] to [`CARVED_LOGIT`] and,
