@@ -8,9 +8,10 @@
 //! hollows it leaves in thick parts (rotor's flange, fandisk's voids at high noise). Near the
 //! input (within the band) the network decides, so the surface stays where it puts it — but
 //! for the band round a thick enclosed core, which the fill takes too ([`Visibility::fills`]).
-//! The fill gives rotor its genus; its cost, on two abc shapes, a component or handles more
-//! (00994122: 1 → 2 components; 00010071: genus 3 → 12). Removing whole voids
-//! ([`remove_voids`]) is safe.
+//! The fill gives rotor its genus and, against the abc shapes' ground truth, IoU +0.10 to +0.12
+//! on three of the ten; its cost, a component or handles more on two (00994122: 1 → 2
+//! components, IoU −0.008; 00010071: genus 3 → 12). Removing whole voids ([`remove_voids`]) is
+//! safe.
 //!
 //! Why rays and not a flood fill from the box: a flood reaches the inside of a solid through any
 //! scan shadow wider than the band, while a ray test needs the opening to fill a share of the
