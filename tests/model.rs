@@ -110,6 +110,25 @@ mod model_io {
         assert!(weights::load(&path, None, &d).unwrap_err().to_string().contains("bad magic"));
     }
 
+    /// Training's first network (`Trainer::new`: seeded device) saved twice, in two networks
+    /// built one after the other: the same bytes (burn's random parameter ids made them differ).
+    #[test]
+    fn one_seed_gives_one_weights_file() {
+        let cfg = tiny();
+        let dir = tempfile::tempdir().unwrap();
+        let header =
+            weights::WeightsHeader { format_version: 0, profile: "tiny".into(), net: cfg.clone(), parameters: 0, note: "t".into() };
+        let file = |name: &str, seed: u64| {
+            let t = ppsurf_stream::model::train::Trainer::new(cfg.clone(), seed);
+            let path = dir.path().join(name);
+            weights::save(&path, &t.model, header.clone()).unwrap();
+            std::fs::read(&path).unwrap()
+        };
+        let (a, b, c) = (file("a.ppsw", 7), file("b.ppsw", 7), file("c.ppsw", 8));
+        assert!(a == b, "one seed, two files");
+        assert!(a != c, "another seed, other weights");
+    }
+
     /// `model average`: the parameter-wise mean of checkpoints; a file of other sizes fails
     /// naming that file.
     #[test]

@@ -6,7 +6,7 @@
 //! indices are flattened global row indices (`b·N + i`) as `Tensor<1, Int>`, gathered with
 //! `select`. Class 1 of the 2 logits is "inside".
 
-use burn::module::{Module, Param, RunningState};
+use burn::module::{Module, Param, ParamId, RunningState};
 use burn::nn::{BatchNorm, BatchNormConfig, Dropout, DropoutConfig, Linear, LinearConfig};
 use burn::tensor::activation::{relu, sigmoid, silu, softmax};
 use burn::tensor::{Device, Int, Tensor};
@@ -116,7 +116,27 @@ fn linear(i: usize, o: usize, bias: bool, device: &Device) -> Linear {
 }
 
 fn bn(c: usize, device: &Device) -> BatchNorm {
-    BatchNormConfig::new(c).init(device)
+    let mut norm = BatchNormConfig::new(c).init(device);
+    norm.running_mean = buffer(norm.running_mean.value());
+    norm.running_var = buffer(norm.running_var.value());
+    norm
+}
+
+std::thread_local! {
+    /// The next buffer id; [`PpsurfNet::new`] starts it over (see [`NumberedIds`]).
+    static BUFFER_IDS: std::cell::Cell<u64> = const { std::cell::Cell::new(BUFFER_ID_BASE) };
+}
+/// Buffer ids start here, apart from the parameters' (1, 2, ...).
+const BUFFER_ID_BASE: u64 = 1 << 40;
+
+/// A running state (a buffer: batch-norm statistics, FKAConv's radius) with the next numbered
+/// id: burn's mappers cannot change a running state's id, so it is given at creation.
+fn buffer(value: Tensor<1>) -> RunningState<Tensor<1>> {
+    let id = BUFFER_IDS.with(|n| {
+        n.set(n.get() + 1);
+        n.get()
+    });
+    RunningState::with_id(ParamId::from(id), value)
 }
 
 /// BatchNorm over all points of `[B, N, C]`.
@@ -190,7 +210,7 @@ impl FkaConv {
             alpha: Param::from_tensor(Tensor::ones([1], device)),
             beta: Param::from_tensor(Tensor::ones([1], device)),
             cv: linear(cin * kernel, cout, false, device),
-            norm_radius: RunningState::new(Tensor::ones([1], device)),
+            norm_radius: buffer(Tensor::ones([1], device)),
             kernel,
         }
     }
@@ -549,14 +569,16 @@ pub struct ParamCounts {
 }
 
 impl PpsurfNet {
-    /// A freshly initialised network.
+    /// A freshly initialised network, its parameters numbered in module order.
     pub fn new(cfg: &NetConfig, device: &Device) -> Self {
+        BUFFER_IDS.with(|n| n.set(BUFFER_ID_BASE));
         PpsurfNet {
             encoder: Encoder::new(cfg, device),
             decoder: Decoder::new(cfg, device),
             local: LocalNet::new(cfg, device),
             head: Head::new(cfg, device),
         }
+        .map(&mut NumberedIds(0))
     }
 
     /// Trainable parameters per branch, counted from the modules.
@@ -568,6 +590,36 @@ impl PpsurfNet {
     /// Logits from the two branch features: `f_o(f_g + f_l)`.
     pub fn merge(&self, global: Tensor<2>, local: Tensor<2>) -> Tensor<2> {
         self.head.forward(global + local)
+    }
+}
+
+/// Gives each parameter the next id in module order. burn draws every parameter's and buffer's
+/// id at random and writes it into the weights record, so two runs with one seed wrote files
+/// that differed in those ids alone; numbered (buffers by [`buffer`]), one seed gives one file,
+/// byte for byte. The optimiser's state is keyed by these ids, so they are set once, at
+/// creation (a loaded network takes its file's). Only the id changes: a lazily initialised
+/// parameter stays so, and draws its values when and as it did.
+struct NumberedIds(u64);
+
+impl NumberedIds {
+    fn next(&mut self) -> ParamId {
+        self.0 += 1;
+        ParamId::from(self.0)
+    }
+}
+
+impl burn::module::ModuleMapper for NumberedIds {
+    fn map_float<const D: usize>(&mut self, mut param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        param.id = self.next();
+        param
+    }
+    fn map_int<const D: usize>(&mut self, mut param: Param<Tensor<D, Int>>) -> Param<Tensor<D, Int>> {
+        param.id = self.next();
+        param
+    }
+    fn map_bool<const D: usize>(&mut self, mut param: Param<Tensor<D, burn::tensor::Bool>>) -> Param<Tensor<D, burn::tensor::Bool>> {
+        param.id = self.next();
+        param
     }
 }
 
