@@ -9,9 +9,9 @@
 //! input (within the band) the network decides, so the surface stays where it puts it — but
 //! for the band round a thick enclosed core, which the fill takes too ([`Visibility::fills`]).
 //! The fill gives rotor its genus and, against the abc shapes' ground truth, IoU +0.10 to +0.12
-//! on three of the ten; its cost, a component or handles more on two (00994122: 1 → 2
-//! components, IoU −0.008; 00010071: genus 3 → 12). Removing whole voids ([`remove_voids`]) is
-//! safe.
+//! on three of the ten; an enclosed voxel is confirmed by finer rays
+//! ([`ENCLOSED_DIRECTIONS`]), so that a narrow opening does not let the fill take open space.
+//! Removing whole voids ([`remove_voids`]) is safe.
 //!
 //! Why rays and not a flood fill from the box: a flood reaches the inside of a solid through any
 //! scan shadow wider than the band, while a ray test needs the opening to fill a share of the
@@ -30,6 +30,14 @@ use super::TriMesh;
 
 /// Rays cast from each tested point (a Fibonacci sphere: even spread, deterministic).
 pub const DIRECTIONS: usize = 64;
+/// Rays that confirm an enclosed voxel: where none of the [`DIRECTIONS`] rays leaves the cube,
+/// these (a finer Fibonacci sphere) must all be blocked too. An opening that fills less than a
+/// 64th of the sphere of directions — a slot between parts of an object, seen only through the
+/// scan's shadows — slips between the 64 rays, and the fill took the open space behind it (abc
+/// 00994122: a block between three parts; 00010071: its main component 13 % over the truth's
+/// volume). 1,024 found a little more on 00010071 (1 / 2 against 256's 2 / 3) at 1.5× the
+/// time of the largest abc shape (BENCHMARKS.md, session 45).
+pub const ENCLOSED_DIRECTIONS: usize = 256;
 /// A voxel within this many voxels (Chebyshev) of one holding an input point blocks rays, and
 /// points in it are not judged: near the surface the network decides.
 pub const BLOCK_VOXELS: usize = 2;
@@ -43,6 +51,10 @@ const SEEN_BITS: u8 = 0x07;
 const KNOWN: u8 = 0x08;
 /// ... and is yes.
 const YES: u8 = 0x10;
+/// Cache flag: the confirming rays ([`ENCLOSED_DIRECTIONS`]) were cast from this voxel ...
+const CONFIRMED: u8 = 0x20;
+/// ... and one of them left the cube.
+const CONFIRM_LEAVES: u8 = 0x40;
 /// The value a carved point gets: plainly outside, of the size the network gives open space
 /// near a surface.
 pub const CARVED_LOGIT: f32 = 2.0;
@@ -55,6 +67,7 @@ pub struct Visibility {
     voxel: f64,
     blocked: Vec<bool>,
     dirs: Vec<[f64; 3]>,
+    confirm: Vec<[f64; 3]>,
     need: usize,
     /// Per voxel, once computed (0 = not yet): what its centre sees ([`SEEN_BITS`]; a lattice
     /// point is judged by its voxel, which holds about 8 lattice points at the default
@@ -82,17 +95,10 @@ impl Visibility {
             }
         }
         let blocked = dilate(&raw, g, BLOCK_VOXELS);
-        let dirs = (0..DIRECTIONS)
-            .map(|i| {
-                let t = (i as f64 + 0.5) / DIRECTIONS as f64;
-                let phi = (1.0 - 2.0 * t).acos();
-                let theta = std::f64::consts::PI * (1.0 + 5f64.sqrt()) * (i as f64 + 0.5);
-                [theta.cos() * phi.sin(), theta.sin() * phi.sin(), phi.cos()]
-            })
-            .collect();
+        let (dirs, confirm) = (fibonacci(DIRECTIONS), fibonacci(ENCLOSED_DIRECTIONS));
         let need = if min_escape > 0.0 { ((min_escape * DIRECTIONS as f64).ceil() as usize).clamp(1, DIRECTIONS) } else { usize::MAX };
         let cache = (0..blocked.len()).map(|_| AtomicU8::new(0)).collect();
-        Some(Visibility { g, lo, voxel, blocked, dirs, need, cache })
+        Some(Visibility { g, lo, voxel, blocked, dirs, confirm, need, cache })
     }
 
     /// What the rays from the centre of `p`'s voxel see: [`Seen::Open`] when the voxel lies
@@ -101,48 +107,85 @@ impl Visibility {
     /// else [`Seen::Near`] or [`Seen::Between`]. Points outside the cube are [`Seen::Near`]
     /// (not judged).
     pub fn seen(&self, p: &[f64; 3]) -> Seen {
-        let Some(i) = voxel_of(p, self.lo, self.voxel, self.g) else { return Seen::Near };
-        if self.blocked[i] {
-            return Seen::Near;
+        match self.coarse(p) {
+            (Seen::Enclosed, Some(i)) if !self.enclosed_voxel(i) => Seen::Between,
+            (seen, _) => seen,
         }
-        self.seen_voxel(i)
     }
 
-    /// [`Visibility::seen`] of voxel `i` (not blocked), cached.
+    /// What the [`DIRECTIONS`] rays alone see from `p`'s voxel (its index unless
+    /// [`Seen::Near`]): enough to tell [`Seen::Open`], and [`Seen::Enclosed`] before it is
+    /// confirmed.
+    fn coarse(&self, p: &[f64; 3]) -> (Seen, Option<usize>) {
+        match voxel_of(p, self.lo, self.voxel, self.g) {
+            Some(i) if !self.blocked[i] => (self.seen_voxel(i), Some(i)),
+            _ => (Seen::Near, None),
+        }
+    }
+
+    /// Voxel `i` (not blocked) is enclosed: no ray of the [`DIRECTIONS`] and none of the
+    /// [`ENCLOSED_DIRECTIONS`] leaves. The confirming rays are cast only when this is asked —
+    /// by the fill, not by the carving — and once per voxel: from an enclosed voxel every one
+    /// of them is traced to where it is blocked, and every voxel of a solid's inside beyond the
+    /// band is enclosed to the 64 rays.
+    fn enclosed_voxel(&self, i: usize) -> bool {
+        if self.seen_voxel(i) != Seen::Enclosed {
+            return false;
+        }
+        let known = self.cache[i].load(Ordering::Relaxed);
+        if known & CONFIRMED != 0 {
+            return known & CONFIRM_LEAVES == 0;
+        }
+        let p = self.centre(i);
+        let leaves = self.confirm.iter().any(|d| self.escapes(p, d));
+        self.cache[i].fetch_or(CONFIRMED | if leaves { CONFIRM_LEAVES } else { 0 }, Ordering::Relaxed);
+        !leaves
+    }
+
+    fn centre(&self, i: usize) -> [f64; 3] {
+        let (x, y, z) = (i % self.g, (i / self.g) % self.g, i / (self.g * self.g));
+        let c = [x, y, z].map(|k| k as f64 + 0.5);
+        [0, 1, 2].map(|a| self.lo[a] + c[a] * self.voxel)
+    }
+
+    /// What the [`DIRECTIONS`] rays see from voxel `i` (not blocked), cached.
     fn seen_voxel(&self, i: usize) -> Seen {
         let known = self.cache[i].load(Ordering::Relaxed) & SEEN_BITS;
         if known != 0 {
             return Seen::from_code(known);
         }
-        let (x, y, z) = (i % self.g, (i / self.g) % self.g, i / (self.g * self.g));
-        let c = [x, y, z].map(|k| k as f64 + 0.5);
-        let seen = self.rays_from([0, 1, 2].map(|a| self.lo[a] + c[a] * self.voxel));
+        let seen = self.rays_from(self.centre(i));
         self.cache[i].fetch_or(seen as u8, Ordering::Relaxed);
         seen
     }
 
-    /// The ray test from `p` (not in a blocked voxel).
+    /// The test of the [`DIRECTIONS`] rays from `p` (not in a blocked voxel).
     fn rays_from(&self, p: [f64; 3]) -> Seen {
         let mut escaped = 0;
-        let step = 0.5 * self.voxel;
         for d in &self.dirs {
-            let mut x = p;
-            let out = loop {
-                x = [0, 1, 2].map(|a| x[a] + step * d[a]);
-                match voxel_of(&x, self.lo, self.voxel, self.g) {
-                    None => break true,
-                    Some(j) if self.blocked[j] => break false,
-                    Some(_) => {}
-                }
-            };
-            if out {
+            if self.escapes(p, d) {
                 escaped += 1;
                 if escaped >= self.need {
                     return Seen::Open;
                 }
             }
         }
-        if escaped == 0 { Seen::Enclosed } else { Seen::Between }
+        if escaped > 0 { Seen::Between } else { Seen::Enclosed }
+    }
+
+    /// Whether the ray from `p` along `d`, marched in half-voxel steps, leaves the cube before
+    /// it enters a blocked voxel.
+    fn escapes(&self, p: [f64; 3], d: &[f64; 3]) -> bool {
+        let step = 0.5 * self.voxel;
+        let mut x = p;
+        loop {
+            x = [0, 1, 2].map(|a| x[a] + step * d[a]);
+            match voxel_of(&x, self.lo, self.voxel, self.g) {
+                None => return true,
+                Some(j) if self.blocked[j] => return false,
+                Some(_) => {}
+            }
+        }
     }
 
     /// Whether the fill takes `p`: its voxel is [`Seen::Enclosed`], or it lies in the blocking
@@ -152,9 +195,9 @@ impl Visibility {
     /// in the band open it (abc 00010071, rotor's flange); only a thick core reaches into the
     /// band, so the few enclosed voxels beside a noisy surface grow no blobs.
     pub fn fills(&self, p: &[f64; 3]) -> bool {
-        match self.seen(p) {
-            Seen::Enclosed => true,
-            Seen::Near => {
+        match self.coarse(p) {
+            (Seen::Enclosed, Some(i)) => self.enclosed_voxel(i),
+            (Seen::Near, _) => {
                 // Near: outside the cube, or a blocked voxel, whose cache byte holds no code.
                 let Some(i) = voxel_of(p, self.lo, self.voxel, self.g) else { return false };
                 let known = self.cache[i].load(Ordering::Relaxed);
@@ -193,12 +236,16 @@ impl Visibility {
         }
         let g = self.g;
         let c = [j % g, (j / g) % g, j / (g * g)];
-        let deep = c.iter().all(|&v| v > 0 && v + 1 < g)
-            && (0..27).all(|n| {
+        let cube = || {
+            (0..27).map(move |n| {
                 let (dx, dy, dz) = (n % 3, (n / 3) % 3, n / 9);
-                let i = ((c[2] + dz - 1) * g + c[1] + dy - 1) * g + c[0] + dx - 1;
-                !self.blocked[i] && self.seen_voxel(i) == Seen::Enclosed
-            });
+                ((c[2] + dz - 1) * g + c[1] + dy - 1) * g + c[0] + dx - 1
+            })
+        };
+        // The 64 rays first: the confirming ones only where all 27 pass them.
+        let deep = c.iter().all(|&v| v > 0 && v + 1 < g)
+            && cube().all(|i| !self.blocked[i] && self.seen_voxel(i) == Seen::Enclosed)
+            && cube().all(|i| self.enclosed_voxel(i));
         self.cache[j].fetch_or(KNOWN | if deep { YES } else { 0 }, Ordering::Relaxed);
         deep
     }
@@ -212,7 +259,7 @@ impl Visibility {
             .zip(points.par_iter())
             .map(|(v, p)| {
                 if *v < 0.0 {
-                    if self.seen(p) == Seen::Open {
+                    if self.coarse(p).0 == Seen::Open {
                         *v = CARVED_LOGIT;
                         return (1, 0);
                     }
@@ -234,7 +281,7 @@ pub enum Seen {
     Near = 1,
     /// Enough rays leave the cube: open space.
     Open,
-    /// Every ray is blocked by the input.
+    /// Every ray is blocked by the input, the [`ENCLOSED_DIRECTIONS`] confirming ones too.
     Enclosed,
     /// Some rays leave, too few.
     Between,
@@ -268,6 +315,18 @@ pub fn remove_voids(mesh: TriMesh) -> (TriMesh, u64, u64) {
     }
     let faces = comps.iter().filter(|&&c| void[c as usize]).count() as u64;
     (mesh.retain_triangles(|i| !void[comps[i] as usize]), removed, faces)
+}
+
+/// `n` unit vectors on a Fibonacci sphere: an even spread, deterministic.
+fn fibonacci(n: usize) -> Vec<[f64; 3]> {
+    (0..n)
+        .map(|i| {
+            let t = (i as f64 + 0.5) / n as f64;
+            let phi = (1.0 - 2.0 * t).acos();
+            let theta = std::f64::consts::PI * (1.0 + 5f64.sqrt()) * (i as f64 + 0.5);
+            [theta.cos() * phi.sin(), theta.sin() * phi.sin(), phi.cos()]
+        })
+        .collect()
 }
 
 fn voxel_of(p: &[f64; 3], lo: [f64; 3], voxel: f64, g: usize) -> Option<usize> {
@@ -343,6 +402,24 @@ mod tests {
         let v = Visibility::new(&bowl, [-0.5; 3], 1.0, 0.25).unwrap();
         assert_eq!(v.seen(&[0.0, 0.0, 0.0]), Seen::Open);
         assert_eq!(v.seen(&[0.0, 0.0, -0.25]), Seen::Between, "deep in the bowl the opening is small");
+    }
+
+    #[test]
+    fn a_narrow_opening_between_the_coarse_rays_is_found_by_the_confirming_ones() {
+        let (coarse, fine) = (fibonacci(DIRECTIONS), fibonacci(ENCLOSED_DIRECTIONS));
+        let angle = |a: &[f64; 3], b: &[f64; 3]| (a[0] * b[0] + a[1] * b[1] + a[2] * b[2]).clamp(-1.0, 1.0).acos();
+        let gap = |d: &[f64; 3]| coarse.iter().map(|c| angle(c, d)).fold(f64::INFINITY, f64::min);
+        // The confirming direction farthest from every coarse one.
+        let d = *fine.iter().max_by(|a, b| gap(a).total_cmp(&gap(b))).unwrap();
+        assert!(gap(&d) > 0.3, "{}", gap(&d));
+        // A closed sphere of radius 0.3 with a hole of radius 0.05 round d: wider than the
+        // blocking band (about 0.009 here), narrower than the gap between coarse rays.
+        let pts: Vec<[f64; 3]> = sphere(0.3, 40_000, 1.0).into_iter().filter(|p| angle(&p.map(|x| x / 0.3), &d) > 0.05 / 0.3).collect();
+        let v = Visibility::new(&pts, [-0.5; 3], 1.0, 0.25).unwrap();
+        assert_eq!(v.seen(&[0.0; 3]), Seen::Between, "the confirming rays leave through the hole");
+        let mut coarse_only = Visibility::new(&pts, [-0.5; 3], 1.0, 0.25).unwrap();
+        coarse_only.confirm.clear();
+        assert_eq!(coarse_only.seen(&[0.0; 3]), Seen::Enclosed, "the 64 rays alone miss it");
     }
 
     #[test]
