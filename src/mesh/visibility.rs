@@ -72,8 +72,9 @@ pub struct Visibility {
     /// Per voxel, once computed (0 = not yet): what its centre sees ([`SEEN_BITS`]; a lattice
     /// point is judged by its voxel, which holds about 8 lattice points at the default
     /// resolution) and, in [`KNOWN`] / [`YES`], [`Visibility::deep`] for a voxel outside the
-    /// band or the band fill ([`Visibility::fills`]) for one in it. Flags are set with
-    /// `fetch_or`: racing threads compute the same bits, so no store undoes another's.
+    /// band or the band fill ([`Visibility::fills`]) for one in it, and, in [`CONFIRMED`] /
+    /// [`CONFIRM_LEAVES`], the confirming rays' answer. Flags are set with `fetch_or`: racing
+    /// threads compute the same bits, so no store undoes another's.
     cache: Vec<AtomicU8>,
 }
 
