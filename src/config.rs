@@ -126,12 +126,12 @@ pub struct MeshConfig {
     /// session 44).
     pub carve_escape: f64,
     /// `recon`: a lattice point outside that band from which every one of the 64 rays is
-    /// blocked is inside, whatever the network says, and so is a point in the band near the
-    /// core of such a hollow ([`crate::mesh::visibility::Visibility::fills`]): no scanner sees
-    /// into a closed hollow. With it all five noise-free genus checks pass (rotor 1 / 6 →
-    /// 1 / 1, IoU 0.576 → 0.721; 20-scan means better but for components; abc table sums
-    /// 24 / 45 → 14 / 33). Its costs: abc 00994122 gains a component (1 → 2, Chamfer×100
-    /// 0.787 → 0.845) and abc 00010071 handles (5 / 3 → 4 / 12; BENCHMARKS.md, session 44).
+    /// blocked, and every one of 256 finer confirming rays too, is inside, whatever the network
+    /// says, and so is a point in the band near the core of such a hollow
+    /// ([`crate::mesh::visibility::Visibility::fills`]): no scanner sees into a closed hollow.
+    /// With it all five noise-free genus checks pass (rotor 1 / 6 → 1 / 1, IoU 0.576 → 0.721);
+    /// on the 10 abc shapes mean Chamfer×100 / IoU 1.235 / 0.744 → 1.126 / 0.777 against their
+    /// ground truth (BENCHMARKS.md, sessions 44–45).
     pub fill_enclosed: bool,
     /// `recon`: closed components facing inward (voids inside the object) are removed
     /// ([`crate::mesh::visibility::remove_voids`]): no scan sees into a closed hollow, so a

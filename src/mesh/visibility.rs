@@ -114,13 +114,14 @@ impl Visibility {
         }
     }
 
-    /// What the [`DIRECTIONS`] rays alone see from `p`'s voxel (its index unless
-    /// [`Seen::Near`]): enough to tell [`Seen::Open`], and [`Seen::Enclosed`] before it is
-    /// confirmed.
+    /// What the [`DIRECTIONS`] rays alone see from `p`'s voxel, and the voxel (none outside
+    /// the cube): enough to tell [`Seen::Open`], and [`Seen::Enclosed`] before it is
+    /// confirmed; a blocked voxel is [`Seen::Near`].
     fn coarse(&self, p: &[f64; 3]) -> (Seen, Option<usize>) {
         match voxel_of(p, self.lo, self.voxel, self.g) {
-            Some(i) if !self.blocked[i] => (self.seen_voxel(i), Some(i)),
-            _ => (Seen::Near, None),
+            Some(i) if self.blocked[i] => (Seen::Near, Some(i)),
+            Some(i) => (self.seen_voxel(i), Some(i)),
+            None => (Seen::Near, None),
         }
     }
 
@@ -198,9 +199,8 @@ impl Visibility {
     pub fn fills(&self, p: &[f64; 3]) -> bool {
         match self.coarse(p) {
             (Seen::Enclosed, Some(i)) => self.enclosed_voxel(i),
-            (Seen::Near, _) => {
-                // Near: outside the cube, or a blocked voxel, whose cache byte holds no code.
-                let Some(i) = voxel_of(p, self.lo, self.voxel, self.g) else { return false };
+            (Seen::Near, Some(i)) => {
+                // A blocked voxel: its cache byte holds no code, only this answer.
                 let known = self.cache[i].load(Ordering::Relaxed);
                 if known & KNOWN != 0 {
                     return known & YES != 0;
@@ -252,7 +252,7 @@ impl Visibility {
     }
 
     /// Sets every inside value (`< 0`) whose point is [`Seen::Open`] to [`CARVED_LOGIT`] and,
-    /// with `fill`, every outside value whose point is [`Seen::Enclosed`] to
+    /// with `fill`, every outside value whose point [`Visibility::fills`] takes to
     /// −[`CARVED_LOGIT`]; returns how many of each.
     pub fn carve(&self, points: &[[f64; 3]], values: &mut [f32], fill: bool) -> (u64, u64) {
         values
@@ -376,15 +376,7 @@ mod tests {
     /// Points on a sphere of radius `r` (Fibonacci), minus a polar cap above `cap_z` (an open
     /// bowl when `cap_z < r`).
     fn sphere(r: f64, n: usize, cap_z: f64) -> Vec<[f64; 3]> {
-        (0..n)
-            .map(|i| {
-                let t = (i as f64 + 0.5) / n as f64;
-                let phi = (1.0 - 2.0 * t).acos();
-                let th = std::f64::consts::PI * (1.0 + 5f64.sqrt()) * i as f64;
-                [r * th.cos() * phi.sin(), r * th.sin() * phi.sin(), r * phi.cos()]
-            })
-            .filter(|p| p[2] <= cap_z)
-            .collect()
+        fibonacci(n).into_iter().map(|d| d.map(|c| r * c)).filter(|p| p[2] <= cap_z).collect()
     }
 
     #[test]
