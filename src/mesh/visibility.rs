@@ -131,23 +131,51 @@ impl Visibility {
     /// of them is traced to where it is blocked, and every voxel of a solid's inside beyond the
     /// band is enclosed to the 64 rays.
     fn enclosed_voxel(&self, i: usize) -> bool {
-        if self.seen_voxel(i) != Seen::Enclosed {
-            return false;
+        self.seen_voxel(i) == Seen::Enclosed
+            && !self.memo(i, CONFIRMED, CONFIRM_LEAVES, || {
+                let p = self.centre(i);
+                self.confirm.iter().any(|d| self.escapes(p, d))
+            })
+    }
+
+    /// The answer held in voxel `i`'s `known` / `yes` cache bits, computed by `answer` the
+    /// first time. Racing threads compute the same answer, so `fetch_or` undoes no other's bits.
+    fn memo(&self, i: usize, known: u8, yes: u8, answer: impl FnOnce() -> bool) -> bool {
+        let bits = self.cache[i].load(Ordering::Relaxed);
+        if bits & known != 0 {
+            return bits & yes != 0;
         }
-        let known = self.cache[i].load(Ordering::Relaxed);
-        if known & CONFIRMED != 0 {
-            return known & CONFIRM_LEAVES == 0;
+        let answer = answer();
+        self.cache[i].fetch_or(known | if answer { yes } else { 0 }, Ordering::Relaxed);
+        answer
+    }
+
+    /// Whether `f` holds for one of the voxels within `k` (Chebyshev) of voxel `i`, clipped to
+    /// the cube, asked in index order until one does. Plain loops: the fill asks this of 7³
+    /// voxels per band voxel, where an iterator chain measured slower.
+    fn any_around(&self, i: usize, k: usize, mut f: impl FnMut(usize) -> bool) -> bool {
+        let (g, c) = (self.g, self.coords(i));
+        let r = |a: usize| c[a].saturating_sub(k)..=(c[a] + k).min(g - 1);
+        for z in r(2) {
+            for y in r(1) {
+                for x in r(0) {
+                    if f((z * g + y) * g + x) {
+                        return true;
+                    }
+                }
+            }
         }
-        let p = self.centre(i);
-        let leaves = self.confirm.iter().any(|d| self.escapes(p, d));
-        self.cache[i].fetch_or(CONFIRMED | if leaves { CONFIRM_LEAVES } else { 0 }, Ordering::Relaxed);
-        !leaves
+        false
+    }
+
+    /// Voxel `i`'s integer coordinates (x fastest).
+    fn coords(&self, i: usize) -> [usize; 3] {
+        [i % self.g, (i / self.g) % self.g, i / (self.g * self.g)]
     }
 
     fn centre(&self, i: usize) -> [f64; 3] {
-        let (x, y, z) = (i % self.g, (i / self.g) % self.g, i / (self.g * self.g));
-        let c = [x, y, z].map(|k| k as f64 + 0.5);
-        [0, 1, 2].map(|a| self.lo[a] + c[a] * self.voxel)
+        let c = self.coords(i);
+        [0, 1, 2].map(|a| self.lo[a] + (c[a] as f64 + 0.5) * self.voxel)
     }
 
     /// What the [`DIRECTIONS`] rays see from voxel `i` (not blocked), cached.
@@ -199,27 +227,8 @@ impl Visibility {
     pub fn fills(&self, p: &[f64; 3]) -> bool {
         match self.coarse(p) {
             (Seen::Enclosed, Some(i)) => self.enclosed_voxel(i),
-            (Seen::Near, Some(i)) => {
-                // A blocked voxel: its cache byte holds no code, only this answer.
-                let known = self.cache[i].load(Ordering::Relaxed);
-                if known & KNOWN != 0 {
-                    return known & YES != 0;
-                }
-                let g = self.g;
-                let c = [i % g, (i / g) % g, i / (g * g)];
-                let k = BLOCK_VOXELS + 1;
-                let r = |a: usize| c[a].saturating_sub(k)..=(c[a] + k).min(g - 1);
-                let fills = r(2).any(|z| {
-                    r(1).any(|y| {
-                        r(0).any(|x| {
-                            let j = (z * g + y) * g + x;
-                            self.deep(j)
-                        })
-                    })
-                });
-                self.cache[i].fetch_or(KNOWN | if fills { YES } else { 0 }, Ordering::Relaxed);
-                fills
-            }
+            // A blocked voxel: its cache byte holds no code, only this answer.
+            (Seen::Near, Some(i)) => self.memo(i, KNOWN, YES, || self.any_around(i, BLOCK_VOXELS + 1, |j| self.deep(j))),
             _ => false,
         }
     }
@@ -228,27 +237,13 @@ impl Visibility {
     /// Cached per voxel: a lattice point in the band asks about its 7³ voxels, and
     /// neighbouring points ask about the same ones.
     fn deep(&self, j: usize) -> bool {
-        if self.blocked[j] {
-            return false;
-        }
-        let known = self.cache[j].load(Ordering::Relaxed);
-        if known & KNOWN != 0 {
-            return known & YES != 0;
-        }
-        let g = self.g;
-        let c = [j % g, (j / g) % g, j / (g * g)];
-        let cube = || {
-            (0..27).map(move |n| {
-                let (dx, dy, dz) = (n % 3, (n / 3) % 3, n / 9);
-                ((c[2] + dz - 1) * g + c[1] + dy - 1) * g + c[0] + dx - 1
+        !self.blocked[j]
+            && self.memo(j, KNOWN, YES, || {
+                // The 64 rays first: the confirming ones only where all 27 pass them.
+                self.coords(j).iter().all(|&v| v > 0 && v + 1 < self.g)
+                    && !self.any_around(j, 1, |i| self.blocked[i] || self.seen_voxel(i) != Seen::Enclosed)
+                    && !self.any_around(j, 1, |i| !self.enclosed_voxel(i))
             })
-        };
-        // The 64 rays first: the confirming ones only where all 27 pass them.
-        let deep = c.iter().all(|&v| v > 0 && v + 1 < g)
-            && cube().all(|i| !self.blocked[i] && self.seen_voxel(i) == Seen::Enclosed)
-            && cube().all(|i| self.enclosed_voxel(i));
-        self.cache[j].fetch_or(KNOWN | if deep { YES } else { 0 }, Ordering::Relaxed);
-        deep
     }
 
     /// Sets every inside value (`< 0`) whose point is [`Seen::Open`] to [`CARVED_LOGIT`] and,
@@ -330,11 +325,14 @@ fn fibonacci(n: usize) -> Vec<[f64; 3]> {
         .collect()
 }
 
+/// The voxel holding `p`, none outside the cube (or NaN). No `floor`: a coordinate in
+/// `[0, g)` truncates to its floor, and `floor` is a libm call that was 8 % of the samples of
+/// a large filled hollow's `recon` (abc 00016513), every ray step calling it three times.
 fn voxel_of(p: &[f64; 3], lo: [f64; 3], voxel: f64, g: usize) -> Option<usize> {
     let mut i = [0usize; 3];
     for a in 0..3 {
-        let c = ((p[a] - lo[a]) / voxel).floor();
-        if c.is_nan() || c < 0.0 || c >= g as f64 {
+        let c = (p[a] - lo[a]) / voxel;
+        if !(c >= 0.0 && c < g as f64) {
             return None;
         }
         i[a] = c as usize;
@@ -453,5 +451,21 @@ mod tests {
         assert!(Visibility::new(&pts, [-0.5; 3], 1.0, 1.5).is_none());
         let v = Visibility::new(&pts, [-0.5; 3], 1.0, 0.25).unwrap();
         assert_eq!(v.seen(&[2.0, 0.0, 0.0]), Seen::Near);
+    }
+
+    #[test]
+    fn voxel_of_takes_the_floor_of_each_coordinate_and_nothing_outside_the_cube() {
+        let at = |x: f64| voxel_of(&[x, 0.5, 0.5], [0.0; 3], 0.5, 4);
+        // x voxels 0..4 of 0.5; y = z = voxel 1: index 1·4·4 + 1·4 + x = 20 + x.
+        assert_eq!(at(0.0), Some(20));
+        assert_eq!(at(-0.0), Some(20));
+        assert_eq!(at(0.499_999), Some(20));
+        assert_eq!(at(0.5), Some(21));
+        assert_eq!(at(1.999_999), Some(23));
+        assert_eq!(at(-1e-12), None, "just below the cube is outside, not voxel 0");
+        assert_eq!(at(2.0), None);
+        assert_eq!(at(f64::NAN), None);
+        assert_eq!(at(f64::INFINITY), None);
+        assert_eq!(at(f64::NEG_INFINITY), None);
     }
 }
